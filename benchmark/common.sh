@@ -1,0 +1,204 @@
+# Shared options and runner of the benchmark scripts. Each script sources this file, calls
+# `parse_args "$@"`, queues its runs with `add_run` / `add_stage2_run` and ends with `run_all`.
+# Every command is printed before it runs; the scripts run from the repository root.
+#
+# Options (environment variable in brackets):
+#   --dry-run                print the commands only
+#   --workers N    [WORKERS] run N commands at once on this machine (default 1); with N > 1 each run's
+#                            console output goes to OUTPUT_DIR/logs/
+#   --seeds "0 1"  [SEEDS]   seeds (default "0 1 2 3")
+#   --tasks "..."  [TASKS]   tasks (default: the paper's six)
+#   --budget N     [BUDGET]  env steps per run (default 500000)
+#   --output-dir D [OUTPUT_DIR] parent folder of the run folders (default runs)
+#   --positives D  [POSITIVES]  folder of the Stage-1 positives files {task}__{seed}.npz (default positives)
+#   --extra "ARGS" [EXTRA]   appended to every command (so it wins over the script's flags),
+#                            e.g. "--vlm random:tiny --render-quality fast"
+#   --python PATH  [PYTHON]  interpreter (default .venv/bin/python if it exists, else python)
+#   --skip-done              skip runs whose OUTPUT_DIR/{task}__{exp_name}__{seed}__*/summary.json exists
+#   --slurm                  write a Slurm job array (one array task per command) and submit it with sbatch;
+#                            with --dry-run, print the job script instead
+#   --gpus-per-task N, --cpus N, --mem M, --time T, --partition P   Slurm resources (defaults 1, 4, 32G,
+#                            48:00:00, cluster default)
+set -euo pipefail
+
+REPO_ROOT="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
+cd "$REPO_ROOT"
+BENCH_NAME="$(basename "$0" .sh)"
+
+ALL_TASKS="drawer-open door-open window-open window-close push button-press-topdown"
+DRY_RUN=0
+SKIP_DONE=0
+SLURM=0
+WORKERS="${WORKERS:-1}"
+SEEDS="${SEEDS:-0 1 2 3}"
+TASKS="${TASKS:-$ALL_TASKS}"
+BUDGET="${BUDGET:-500000}"
+OUTPUT_DIR="${OUTPUT_DIR:-runs}"
+POSITIVES="${POSITIVES:-positives}"
+EXTRA="${EXTRA:-}"
+if [[ -x .venv/bin/python ]]; then PYTHON="${PYTHON:-.venv/bin/python}"; else PYTHON="${PYTHON:-python}"; fi
+GPUS_PER_TASK=1
+CPUS=4
+MEM=32G
+TIME=48:00:00
+PARTITION=""
+
+COMMANDS=()  # one shell-quoted command line per run
+RUN_KEYS=()  # {task}__{exp_name}__{seed} of each command
+PRELOADS=()  # positives files the runs read
+
+usage() {
+    echo "usage: benchmark/$BENCH_NAME.sh [options]"
+    sed -n '/^# Options/,/^set -euo/p' "$REPO_ROOT/benchmark/common.sh" | sed '$d; s/^# \{0,1\}//'
+    exit "${1:-0}"
+}
+
+value() {
+    if (($# < 2)); then
+        echo "error: $1 needs a value" >&2
+        exit 2
+    fi
+    echo "$2"
+}
+
+parse_args() {
+    while (($#)); do
+        case "$1" in
+            --dry-run) DRY_RUN=1 ;;
+            --skip-done) SKIP_DONE=1 ;;
+            --slurm) SLURM=1 ;;
+            --workers) WORKERS="$(value "$@")"; shift ;;
+            --seeds) SEEDS="$(value "$@")"; shift ;;
+            --tasks) TASKS="$(value "$@")"; shift ;;
+            --budget) BUDGET="$(value "$@")"; shift ;;
+            --output-dir) OUTPUT_DIR="$(value "$@")"; shift ;;
+            --positives) POSITIVES="$(value "$@")"; shift ;;
+            --extra) EXTRA="$(value "$@")"; shift ;;
+            --python) PYTHON="$(value "$@")"; shift ;;
+            --gpus-per-task) GPUS_PER_TASK="$(value "$@")"; shift ;;
+            --cpus) CPUS="$(value "$@")"; shift ;;
+            --mem) MEM="$(value "$@")"; shift ;;
+            --time) TIME="$(value "$@")"; shift ;;
+            --partition) PARTITION="$(value "$@")"; shift ;;
+            -h|--help) usage ;;
+            *) echo "error: unknown option $1 (see --help)" >&2; exit 2 ;;
+        esac
+        shift
+    done
+    if ! [[ "$WORKERS" =~ ^[1-9][0-9]*$ ]]; then
+        echo "error: --workers must be a positive integer, got '$WORKERS'" >&2
+        exit 2
+    fi
+}
+
+# The Stage-1 positives file of a task and seed.
+positives_file() { echo "$POSITIVES/${1}__${2}.npz"; }
+
+# add_run SCRIPT TASK SEED EXP_NAME [FLAGS...]: queue one run.
+add_run() {
+    local script="$1" task="$2" seed="$3" exp_name="$4"
+    shift 4
+    if ((SKIP_DONE)) && compgen -G "$OUTPUT_DIR/${task}__${exp_name}__${seed}__*/summary.json" >/dev/null; then
+        echo "skip (done): $task $exp_name seed $seed" >&2
+        return
+    fi
+    local extra=()
+    read -ra extra <<<"$EXTRA"
+    local words=("$PYTHON" "$script" --task "$task" --seed "$seed" --exp-name "$exp_name"
+        --total-timesteps "$BUDGET" --output-dir "$OUTPUT_DIR" "$@" "${extra[@]}")
+    local line arg prev=""
+    printf -v line '%q ' "${words[@]}"
+    COMMANDS+=("${line% }")
+    RUN_KEYS+=("${task}__${exp_name}__${seed}")
+    for arg in "$@"; do
+        if [[ "$prev" == --preload-positives ]]; then PRELOADS+=("$arg"); fi
+        prev="$arg"
+    done
+}
+
+# add_stage2_run SCRIPT TASK SEED EXP_NAME [FLAGS...]: add_run with the Stage-2 protocol, i.e. the 50
+# positive trajectories of the same task and seed preloaded.
+add_stage2_run() {
+    add_run "$@" --preload-positives "$(positives_file "$2" "$3")" --num-preload 50
+}
+
+# Stage-2 runs need the Stage-1 positives: a local run stops without them, a Slurm submission warns.
+check_preloads() {
+    local missing=0 f
+    ((${#PRELOADS[@]})) || return 0
+    while read -r f; do
+        [[ -f "$f" ]] || { echo "missing positives file: $f" >&2; missing=1; }
+    done < <(printf '%s\n' "${PRELOADS[@]}" | sort -u)
+    if ((missing)); then
+        echo "run benchmark/stage1.sh first, or point --positives at the folder that holds them" >&2
+        ((SLURM)) || exit 1
+    fi
+}
+
+slurm_script() {
+    local n=${#COMMANDS[@]}
+    echo "#!/bin/bash"
+    echo "#SBATCH --job-name=fudrl-$BENCH_NAME"
+    echo "#SBATCH --array=0-$((n - 1))"
+    echo "#SBATCH --ntasks=1"
+    echo "#SBATCH --cpus-per-task=$CPUS"
+    echo "#SBATCH --mem=$MEM"
+    echo "#SBATCH --time=$TIME"
+    if ((GPUS_PER_TASK > 0)); then echo "#SBATCH --gpus-per-task=$GPUS_PER_TASK"; fi
+    if [[ -n "$PARTITION" ]]; then echo "#SBATCH --partition=$PARTITION"; fi
+    echo "#SBATCH --output=$OUTPUT_DIR/slurm/%x_%A_%a.out"
+    echo "set -euo pipefail"
+    echo "cd $(printf '%q' "$REPO_ROOT")"
+    echo "COMMANDS=("
+    local cmd
+    for cmd in "${COMMANDS[@]}"; do echo "    ${cmd@Q}"; done
+    echo ")"
+    echo 'echo "${COMMANDS[$SLURM_ARRAY_TASK_ID]}"'
+    echo 'eval "${COMMANDS[$SLURM_ARRAY_TASK_ID]}"'
+}
+
+run_all() {
+    local n=${#COMMANDS[@]} cmd i failed=0
+    if ((n == 0)); then
+        echo "nothing to run" >&2
+        return
+    fi
+    if ((SLURM)); then
+        if ((DRY_RUN)); then
+            slurm_script
+            return
+        fi
+        check_preloads
+        command -v sbatch >/dev/null || { echo "error: sbatch not found" >&2; exit 1; }
+        mkdir -p "$OUTPUT_DIR/slurm"
+        local job="$OUTPUT_DIR/slurm/$BENCH_NAME.sbatch"
+        slurm_script >"$job"
+        echo "wrote $job ($n array tasks)"
+        sbatch "$job"
+        return
+    fi
+    if ((DRY_RUN)); then
+        printf '%s\n' "${COMMANDS[@]}"
+        return
+    fi
+    check_preloads
+    if ((WORKERS == 1)); then
+        for ((i = 0; i < n; i++)); do
+            cmd="${COMMANDS[$i]}"
+            echo "[$((i + 1))/$n] $cmd"
+            eval "$cmd" || { echo "failed: $cmd" >&2; failed=1; }
+        done
+    else
+        # xargs keeps WORKERS commands running; each logs to its own file ($0 = log, $1 = command).
+        mkdir -p "$OUTPUT_DIR/logs"
+        local worker='echo "$1  (log: $0)"; eval "$1" >"$0" 2>&1 || { echo "failed: $1" >&2; exit 1; }'
+        for ((i = 0; i < n; i++)); do
+            printf '%s\0%s\0' "$OUTPUT_DIR/logs/${RUN_KEYS[$i]}.log" "${COMMANDS[$i]}"
+        done | xargs -0 -n 2 -P "$WORKERS" bash -c "$worker" || failed=1
+    fi
+    if ((failed)); then
+        echo "some runs failed" >&2
+        exit 1
+    fi
+    echo "all $n runs done"
+}

@@ -1,0 +1,507 @@
+"""Tables and figures of the FuD-RL paper's Section V from run folders.
+
+Run:  python benchmark/report.py --runs runs --out benchmark/out --compare
+
+Reads every run folder under --runs (as written by the sac_*.py scripts: `episodes.csv`, `summary.json`,
+`traces/`), keeps one run per (exp_name, task, seed) (the latest), and writes `report.md` and the figures to
+--out; the tables are printed too. Runs without `summary.json` (unfinished or crashed) are read from their
+folder name and `episodes.csv` and listed under the tables.
+
+Expected exp names (the benchmark/*.sh scripts set them; TABLES maps them to the paper's rows):
+    furl_scratch_rho0.05                 Table I, Fig. 3     table1.sh
+    furl_stage1_rho0.05                  Table I (the same runs, stopped after 50 successes)   stage1.sh
+    furl_rho{0.05,0.25,1.0,2.0,4.0}      Table II, Fig. 4    table2.sh
+    sac, furl_rho1.0,
+    fudrl_rho0.05_lam{30,80,150}         Table III, Fig. 4   table3.sh
+    fudrl_generic_rho0.05_lam80          Tables IV, V, VI    table4.sh
+    fudrl_nopos_rho0.05_lam80            Table V             table5.sh
+    fudrl_generic_rho{1.0_lam4,2.0_lam2} Table VI            table6.sh
+    fudrl_dironly_rho0.05_lam30          Table VII           table7.sh
+Any other exp name goes to an "Other settings" table.
+
+Metrics (Section V-C): RAS(e; w) = mean success over the last w episodes (clipped at the first), taken at the
+episode that ends closest to the budget, in percent, mean over seeds; TTFS = 1-based index of the first
+successful episode, mean ± std over the seeds that succeeded (std with ddof = 0).
+"""
+import argparse
+import csv
+import json
+import sys
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Optional
+
+import numpy as np
+
+HERE = Path(__file__).resolve().parent
+TASKS = ["drawer-open", "door-open", "window-open", "window-close", "push", "button-press-topdown"]
+DEFAULT_BUDGET = 500_000  # the paper's budget, used for runs without summary.json
+
+# Our exp names -> the paper's rows: table id -> (title, key in paper_tables.json, {exp_name: paper row}).
+TABLES = {
+    "table1": ("Table I. TTFS (episodes), FuRL rho=0.05 from scratch", "table1_ttfs_furl_rho0.05", {
+        "furl_scratch_rho0.05": "FuRL rho=0.05",
+        "furl_stage1_rho0.05": "FuRL rho=0.05 (Stage-1 runs)",
+    }),
+    "table2": ("Table II. FuRL rho sweep, RAS (%)", "table2_furl_rho_sweep_avg_ras", {
+        "furl_rho0.05": "0.05", "furl_rho0.25": "0.25", "furl_rho1.0": "1.0", "furl_rho2.0": "2.0",
+        "furl_rho4.0": "4.0",
+    }),
+    "table3": ("Table III. FuD-RL lambda sweep at rho=0.05, SAC and FuRL rho=1.0, RAS (%)", "table3_ras", {
+        "sac": "SAC", "furl_rho1.0": "FuRL rho=1.0", "fudrl_rho0.05_lam30": "FuD-RL lam=30",
+        "fudrl_rho0.05_lam80": "FuD-RL lam=80", "fudrl_rho0.05_lam150": "FuD-RL lam=150",
+    }),
+    "table4": ("Table IV. Task-specific vs. generic l_b, rho=0.05 lam=80, RAS (%)", "table4_baseline_text_ras", {
+        "fudrl_rho0.05_lam80": "specific", "fudrl_generic_rho0.05_lam80": "generic",
+    }),
+    "table5": ("Table V. Without r_P, rho=0.05 lam=80, generic l_b, RAS (%)", "table5_positional_ablation_ras", {
+        "fudrl_generic_rho0.05_lam80": "with r_P", "fudrl_nopos_rho0.05_lam80": "without r_P",
+    }),
+    "table6": ("Table VI. rho * lam = 4, generic l_b, RAS (%)", "table6_tradeoff_ras", {
+        "fudrl_generic_rho0.05_lam80": "rho=0.05 lam=80", "fudrl_generic_rho1.0_lam4": "rho=1.0 lam=4",
+        "fudrl_generic_rho2.0_lam2": "rho=2.0 lam=2",
+    }),
+    "table7": ("Table VII. Directional input s_t + delta_s_t vs. delta_s_t only, RAS (%)",
+               "table7_directional_input_ras", {
+        "fudrl_rho0.05_lam80": "concat lam=80", "fudrl_dironly_rho0.05_lam30": "dir-only lam=30",
+    }),
+}
+FIG3_EXP = "furl_scratch_rho0.05"
+FIG4_EXPS = ["fudrl_rho0.05_lam30", "fudrl_rho0.05_lam80", "fudrl_rho0.05_lam150",
+             "furl_rho0.05", "furl_rho0.25", "furl_rho1.0", "furl_rho2.0", "sac"]
+FIG4_TASKS = ["door-open", "button-press-topdown"]
+
+
+# Metrics (Section V-C)
+def running_average_success(successes: list, w: int) -> np.ndarray:
+    """RAS(e; w) = (1/w) sum_{i=e-w+1}^{e} z_i for every episode e, the window clipped at i >= 1."""
+    z = np.asarray(successes, dtype=np.float64)
+    total = np.concatenate([[0.0], np.cumsum(z)])  # total[e] = z_1 + ... + z_e
+    e = np.arange(1, len(z) + 1)
+    first = np.maximum(e - w, 0)
+    return (total[e] - total[first]) / (e - first)
+
+
+def ras_at_budget(end_steps: list, successes: list, budget: int, w: int) -> Optional[float]:
+    """RAS at the episode whose end step is closest to the budget (the earlier one on a tie)."""
+    if not successes:
+        return None
+    e = int(np.argmin(np.abs(np.asarray(end_steps) - budget)))
+    return float(running_average_success(successes, w)[e])
+
+
+def time_to_first_success(successes: list) -> Optional[int]:
+    """TTFS = min{i | z_i = 1}, 1-based; None if the run never succeeded."""
+    return next((i + 1 for i, z in enumerate(successes) if z), None)
+
+
+# Run folders
+@dataclass
+class Run:
+    path: Path
+    exp_name: str
+    task: str
+    seed: int
+    start_time: int  # the unix time of the folder name: the latest of duplicate runs wins
+    end_steps: list  # global step at the end of each episode
+    successes: list  # z_i of each episode
+    summary: Optional[dict]  # None while the run is unfinished (or crashed)
+
+    def budget(self, budget: Optional[int]) -> int:
+        if budget is not None:
+            return budget
+        return self.summary["args"]["total_timesteps"] if self.summary else DEFAULT_BUDGET
+
+    def ras(self, budget: Optional[int], w: int) -> Optional[float]:
+        s, budget = self.summary, self.budget(budget)
+        if s and s.get("ras_window") == w and s["args"].get("total_timesteps") == budget:
+            return s["ras_at_budget"]
+        return ras_at_budget(self.end_steps, self.successes, budget, w)
+
+    def ttfs(self) -> Optional[int]:
+        if self.summary and "ttfs" in self.summary:
+            return self.summary["ttfs"]
+        return time_to_first_success(self.successes)
+
+    def ttfs_step(self) -> Optional[int]:
+        """The env step at which the TTFS episode ended (for the vertical lines of Figs. 3 and 4)."""
+        t = self.ttfs()
+        return self.end_steps[t - 1] if t is not None and t <= len(self.end_steps) else None
+
+
+def read_episodes(path: Path) -> tuple:
+    end_steps, successes = [], []
+    if path.is_file():
+        with open(path, newline="") as f:
+            for row in csv.DictReader(f):
+                if not row.get("success"):  # a line cut short by a crash
+                    continue
+                end_steps.append(int(row["global_step"]))
+                successes.append(int(float(row["success"])))
+    return end_steps, successes
+
+
+def read_run(run_dir: Path) -> Optional[Run]:
+    """A run folder `{task}__{exp_name}__{seed}__{unix time}`; summary.json, when present, names the run."""
+    parts = run_dir.name.split("__")
+    summary_path = run_dir / "summary.json"
+    summary = json.loads(summary_path.read_text()) if summary_path.is_file() else None
+    start_time = int(parts[-1]) if len(parts) >= 4 and parts[-1].isdigit() else int(run_dir.stat().st_mtime)
+    if summary is not None:
+        args = summary["args"]
+        task, exp_name, seed = args["task"], args["exp_name"], int(args["seed"])
+    elif len(parts) >= 4 and parts[-2].lstrip("-").isdigit():
+        task, exp_name, seed = parts[0], "__".join(parts[1:-2]), int(parts[-2])
+    else:
+        return None
+    task = task[: -len("-v3")] if task.endswith("-v3") else task
+    end_steps, successes = read_episodes(run_dir / "episodes.csv")
+    return Run(run_dir, exp_name, task, seed, start_time, end_steps, successes, summary)
+
+
+def load_runs(root: Path) -> dict:
+    """{(exp_name, task, seed): Run} for every run folder under root, the latest run of each key."""
+    folders = {p.parent for name in ("episodes.csv", "summary.json") for p in root.rglob(name)}
+    runs = {}
+    for folder in sorted(folders):
+        run = read_run(folder)
+        if run is None:
+            print(f"skipped {folder}: neither summary.json nor a run-folder name", file=sys.stderr)
+            continue
+        key = (run.exp_name, run.task, run.seed)
+        if key in runs:
+            older, run = sorted([runs[key], run], key=lambda r: r.start_time)
+            print(f"duplicate run {key}: using {run.path}, ignoring {older.path}", file=sys.stderr)
+        runs[key] = run
+    return runs
+
+
+def by_setting(runs: dict) -> dict:
+    """{exp_name: {task: [Run, ...] sorted by seed}}."""
+    out = {}
+    for (exp_name, task, _), run in sorted(runs.items()):
+        out.setdefault(exp_name, {}).setdefault(task, []).append(run)
+    return out
+
+
+# Tables
+def paper_entry(paper: dict, key: str, row: str, col: str):
+    """The paper's number for a row and column ("avg" for the average), or None where it has none."""
+    p = paper[key]
+    if row in p:
+        p = p[row]
+    if isinstance(p, dict):
+        return p.get(col)
+    return p if col == "avg" else None  # Table II gives only the average
+
+
+def markdown(header: list, rows: list) -> str:
+    lines = ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
+    lines += ["| " + " | ".join(row) + " |" for row in rows]
+    return "\n".join(lines)
+
+
+def ras_cells(settings: dict, exp_name: str, budget, w: int) -> tuple:
+    """({task: mean RAS over seeds in %, "avg": mean over the tasks present}, seed counts)."""
+    cells, seeds = {}, []
+    for task, runs in settings.get(exp_name, {}).items():
+        values = [v for v in (r.ras(budget, w) for r in runs) if v is not None]
+        if values:
+            cells[task] = 100 * float(np.mean(values))
+            seeds.append(len(values))
+    if cells:
+        cells["avg"] = float(np.mean(list(cells.values())))
+    return cells, seeds
+
+
+def ras_table(title: str, rows: dict, settings: dict, budget, w: int, paper=None) -> str:
+    """Rows = settings, columns = the tasks + Avg; the best entry of each column in bold (**).
+
+    paper: (the paper's tables, key) to print `ours vs paper (difference)` in every cell the paper has.
+    """
+    cells = {e: ras_cells(settings, e, budget, w) for e in rows}
+    cells = {e: c for e, c in cells.items() if c[0]}
+    if not cells:
+        return ""
+    present = {t for values, _ in cells.values() for t in values} - {"avg"}
+    columns = [t for t in TASKS if t in present] + sorted(present - set(TASKS)) + ["avg"]
+    best = {c: max(round(v[c], 1) for v, _ in cells.values() if c in v) for c in columns}
+    table = []
+    for exp_name, (values, seeds) in cells.items():
+        label = rows[exp_name]
+        row = [f"{label} (`{exp_name}`)" if label != exp_name else f"`{exp_name}`"]
+        for c in columns:
+            v = values.get(c)
+            text = "" if v is None else f"{v:.1f}"
+            if v is not None and len(cells) > 1 and round(v, 1) == best[c]:
+                text = f"**{text}**"
+            if c == "avg" and len(values) - 1 < len(TASKS):
+                text += f" ({len(values) - 1}/{len(TASKS)} tasks)"
+            p = None if paper is None or v is None else paper_entry(*paper, label, c)
+            if p is not None:
+                text += f" vs {p:.1f} ({v - p:+.1f})"
+            row.append(text)
+        row.append(str(min(seeds)) if min(seeds) == max(seeds) else f"{min(seeds)}-{max(seeds)}")
+        table.append(row)
+    header = ["Setting"] + [c if c != "avg" else "Avg" for c in columns] + ["seeds"]
+    return f"### {title}\n\n" + markdown(header, table)
+
+
+def ttfs_table(title: str, rows: dict, settings: dict, paper=None) -> str:
+    """TTFS mean ± std over the seeds that succeeded; seeds that never did are counted apart."""
+    columns = [t for t in TASKS if any(t in settings.get(e, {}) for e in rows)]
+    table = []
+    for exp_name, label in rows.items():
+        if exp_name not in settings:
+            continue
+        row = [f"{label} (`{exp_name}`)"]
+        for task in columns:
+            runs = settings[exp_name].get(task, [])
+            values = [r.ttfs() for r in runs if r.ttfs() is not None]
+            text = f"{np.mean(values):.0f} ± {np.std(values):.0f}" if values else "none"
+            if len(values) < len(runs):
+                text += f" ({len(runs) - len(values)}/{len(runs)} never)"
+            if paper is not None and values:
+                p = paper_entry(*paper, label, task)
+                text += "" if p is None else f" vs {p[0]:.0f} ± {p[1]:.0f} ({np.mean(values) - p[0]:+.0f})"
+            row.append(text)
+        table.append(row)
+    if not table:
+        return ""
+    return f"### {title}\n\n" + markdown(["Setting"] + columns, table)
+
+
+# Figures
+def colors(exp_names: list) -> dict:
+    """FuD-RL in reds, FuRL in blues, SAC in green (Fig. 4); anything else from tab10."""
+    import matplotlib
+
+    families = {"fudrl": "Reds", "furl": "Blues"}
+    out, others = {}, iter(matplotlib.colormaps["tab10"].colors)
+    for prefix, cmap in families.items():
+        members = [e for e in exp_names if e.split("_")[0] == prefix]
+        for i, e in enumerate(members):
+            out[e] = matplotlib.colormaps[cmap](0.45 + 0.5 * (i + 1) / (len(members) + 1))
+    for e in exp_names:
+        out.setdefault(e, "tab:green" if e == "sac" else next(others))
+    return out
+
+
+def mean_curve(runs: list, w: int) -> tuple:
+    """Mean over seeds of RAS(e; w), episode by episode (x = mean end step); short runs drop out."""
+    n = max(len(r.successes) for r in runs)
+    ras = np.full((len(runs), n), np.nan)
+    steps = np.full((len(runs), n), np.nan)
+    for i, r in enumerate(runs):
+        ras[i, : len(r.successes)] = running_average_success(r.successes, w)
+        steps[i, : len(r.end_steps)] = r.end_steps
+    return np.nanmean(steps, 0), np.nanmean(ras, 0)
+
+
+def plot_curves(settings: dict, exp_names: list, tasks: list, w: int, path: Path, title: str,
+                per_seed: bool = False, max_cols: int = 3) -> Optional[Path]:
+    """Running-average success against env steps, one panel per task; TTFS as vertical lines.
+
+    per_seed: one line per seed (shades of blue) with grey TTFS lines (Fig. 3); else one line per setting, the
+    mean over seeds, and a dashed line at the setting's mean TTFS step (Fig. 4).
+    """
+    import matplotlib
+    import matplotlib.pyplot as plt
+
+    exp_names = [e for e in exp_names if any(settings.get(e, {}).get(t) for t in tasks)]
+    tasks = [t for t in tasks if any(settings.get(e, {}).get(t) for e in exp_names)]
+    if not tasks:
+        return None
+    ncols = min(max_cols, len(tasks))
+    nrows = -(-len(tasks) // ncols)
+    fig, axes = plt.subplots(nrows, ncols, figsize=(max(4.5 * ncols, 7), 3.2 * nrows + 0.5), squeeze=False)
+    color = colors(exp_names)
+    for ax, task in zip(axes.flat, tasks):
+        for e in exp_names:
+            runs = [r for r in settings.get(e, {}).get(task, []) if r.successes]
+            if not runs:
+                continue
+            if per_seed:
+                for i, r in enumerate(runs):
+                    shade = matplotlib.colormaps["Blues"](0.45 + 0.5 * (i + 1) / (len(runs) + 1))
+                    ax.plot(r.end_steps, 100 * running_average_success(r.successes, w), color=shade, lw=1,
+                            label=f"seed {r.seed}")
+                    if r.ttfs_step() is not None:
+                        ax.axvline(r.ttfs_step(), color="grey", lw=0.8)
+            else:
+                x, y = mean_curve(runs, w)
+                ax.plot(x, 100 * y, color=color[e], lw=1.5, label=e)
+                ttfs_steps = [r.ttfs_step() for r in runs if r.ttfs_step() is not None]
+                if ttfs_steps:
+                    ax.axvline(np.mean(ttfs_steps), color=color[e], lw=0.8, ls="--")
+        ax.set_title(task)
+        ax.set_xlabel("env steps")
+        ax.set_ylabel(f"RAS (%), w={w}")
+        ax.set_ylim(-2, 102)
+        ax.grid(alpha=0.3)
+    for ax in axes.flat[len(tasks):]:
+        ax.axis("off")
+    axes.flat[0].legend(fontsize=7)
+    fig.suptitle(title, fontsize=11)
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+    return path
+
+
+def read_trace(path: Path) -> dict:
+    with open(path, newline="") as f:
+        rows = list(csv.DictReader(f))
+    return {k: np.array([float(r[k]) for r in rows]) for k in ("step", "r_P", "r_D")}
+
+
+def has_traces(run: Run) -> bool:
+    """Both Fig. 6 traces, with an r_D column (FuRL runs trace r_P only)."""
+    for kind in ("success", "failure"):
+        path = run.path / "traces" / f"last_{kind}.csv"
+        if not path.is_file():
+            return False
+        with open(path) as f:
+            if "r_D" not in f.readline().strip().split(","):
+                return False
+    return True
+
+
+def find_trace_run(runs: dict, exp_name: str, task: str, seed: Optional[int]) -> Optional[Run]:
+    """The run of Fig. 6: the requested setting (lowest seed), else the first run that has both traces."""
+    have = [r for _, r in sorted(runs.items()) if has_traces(r)]
+    wanted = [r for r in have if r.exp_name == exp_name and r.task == task and seed in (None, r.seed)]
+    return (wanted or have or [None])[0]
+
+
+def read_traces(run: Run) -> dict:
+    return {"positive": read_trace(run.path / "traces" / "last_success.csv"),
+            "negative": read_trace(run.path / "traces" / "last_failure.csv")}
+
+
+def high_rd_counts(traces: dict, threshold: float) -> dict:
+    """The directional diagnostic (Section V-F): steps with r_D above the threshold, per episode."""
+    return {kind: int((t["r_D"] > threshold).sum()) for kind, t in traces.items()}
+
+
+def plot_traces(run: Run, traces: dict, threshold: float, path: Path) -> Path:
+    """Fig. 6: r_P and r_D along the last positive and the last negative episode of a run."""
+    import matplotlib.pyplot as plt
+
+    high = high_rd_counts(traces, threshold)
+    fig, (ax_p, ax_d) = plt.subplots(2, 1, figsize=(8, 5.5), sharex=True)
+    for (kind, t), c in zip(traces.items(), ["tab:blue", "tab:orange"]):
+        ax_p.plot(t["step"], t["r_P"], color=c, lw=1, label=kind)
+        ax_d.plot(t["step"], t["r_D"], color=c, lw=1, label=f"{kind}: {high[kind]} steps with r_D > {threshold}")
+    ax_d.axhline(threshold, color="grey", lw=0.8, ls="--")
+    ax_p.set_ylabel("r_P")
+    ax_d.set_ylabel("r_D")
+    ax_d.set_xlabel("step in episode")
+    ax_p.legend(fontsize=8)
+    ax_d.legend(fontsize=8)
+    ax_p.set_title(f"{run.task}, {run.exp_name}, seed {run.seed}: high-r_D steps "
+                   f"{high['positive']} (positive) vs {high['negative']} (negative)")
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+    return path
+
+
+def write_figures(settings: dict, others: dict, run6: Optional[Run], out: Path, w: int, threshold: float) -> str:
+    """Figs. 3, 4 and 6, and one set of curves per RAS table; returns the Markdown that shows them."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    figures = [
+        plot_curves(settings, [FIG3_EXP], TASKS, w, out / "fig3.png",
+                    "Fig. 3: FuRL rho=0.05 from scratch, running-average success and TTFS per seed", per_seed=True),
+        plot_curves(settings, FIG4_EXPS, FIG4_TASKS, w, out / "fig4.png",
+                    "Fig. 4: FuD-RL (red), FuRL (blue), SAC (green), mean over seeds", max_cols=1),
+    ]
+    for table_id, (title, _, rows) in TABLES.items():
+        if table_id != "table1":
+            figures.append(plot_curves(settings, list(rows), TASKS, w, out / f"curves_{table_id}.png",
+                                       title.split(",")[0]))
+    if others:
+        figures.append(plot_curves(settings, list(others), TASKS, w, out / "curves_other.png", "Other settings"))
+    if run6 is not None:
+        figures.append(plot_traces(run6, read_traces(run6), threshold, out / "fig6.png"))
+    return "### Figures\n\n" + "\n".join(f"![{f.stem}]({f.name})" for f in figures if f is not None)
+
+
+def build_report(runs: dict, out: Path, budget: Optional[int], w: int, threshold: float, compare: bool,
+                 paper: dict, fig6: tuple, figures: bool = True) -> str:
+    """report.md in out (and the figures unless figures=False); returns its text."""
+    out.mkdir(parents=True, exist_ok=True)
+    settings = by_setting(runs)
+    budget_text = f"{budget} steps" if budget is not None else "each run's --total-timesteps"
+    sections = [f"# FuD-RL reproduction: Section V\n\nRuns: {len(runs)}. RAS at the episode ending closest to "
+                f"{budget_text}, w = {w} episodes; mean over seeds. Best entry of each column in **bold**."
+                + (" Cells read `ours vs paper (ours - paper)`." if compare else "")]
+
+    for table_id, (title, key, rows) in TABLES.items():
+        cmp = (paper, key) if compare else None
+        text = ttfs_table(title, rows, settings, cmp) if table_id == "table1" else \
+            ras_table(title, rows, settings, budget, w, cmp)
+        if text:
+            sections.append(text)
+    known = {e for _, _, rows in TABLES.values() for e in rows}
+    others = {e: e for e in settings if e not in known}
+    if others:
+        sections.append(ras_table("Other settings, RAS (%)", others, settings, budget, w))
+
+    run6 = find_trace_run(runs, *fig6)
+    if run6 is not None:
+        high = high_rd_counts(read_traces(run6), threshold)
+        text = (f"### Fig. 6. High-r_D steps (r_D > {threshold}), {run6.task} `{run6.exp_name}` seed {run6.seed}"
+                f"\n\npositive episode: {high['positive']}, negative episode: {high['negative']}")
+        if compare:
+            p = paper["fig6_high_rd_steps"]
+            text += f" (paper, door-open rho=0.05 lam=80: {p['positive']} and {p['negative']})"
+        sections.append(text)
+    if figures:
+        sections.append(write_figures(settings, others, run6, out, w, threshold))
+
+    unfinished = sorted((r for r in runs.values() if r.summary is None), key=lambda r: r.path.name)
+    if unfinished:
+        sections.append("### Unfinished runs (no summary.json; read from episodes.csv)\n\n" + "\n".join(
+            f"- `{r.path.name}`: {len(r.successes)} episodes, last step {r.end_steps[-1] if r.end_steps else 0}"
+            for r in unfinished))
+    report = "\n\n".join(sections) + "\n"
+    (out / "report.md").write_text(report)
+    return report
+
+
+def main(argv=None) -> str:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    parser.add_argument("--runs", type=Path, default=Path("runs"), help="folder searched for run folders")
+    parser.add_argument("--out", type=Path, default=HERE / "out", help="folder for report.md and the figures")
+    parser.add_argument("--budget", type=int, default=None,
+                        help=f"step budget of RAS (default: each run's --total-timesteps, {DEFAULT_BUDGET} "
+                             "for runs without summary.json)")
+    parser.add_argument("--window", type=int, default=150, help="RAS window w in episodes")
+    parser.add_argument("--threshold", type=float, default=0.5, help="r_D above this counts as high (Fig. 6)")
+    parser.add_argument("--compare", action="store_true",
+                        help="put the paper's numbers and the differences next to ours")
+    parser.add_argument("--no-figures", action="store_true", help="write the tables only")
+    parser.add_argument("--paper", type=Path, default=HERE / "paper_tables.json", help="the paper's numbers")
+    parser.add_argument("--fig6-exp", default="fudrl_rho0.05_lam80", help="setting of the Fig. 6 traces")
+    parser.add_argument("--fig6-task", default="door-open", help="task of the Fig. 6 traces")
+    parser.add_argument("--fig6-seed", type=int, default=None, help="seed of the Fig. 6 traces (default: lowest)")
+    args = parser.parse_args(argv)
+    if args.window <= 0:
+        parser.error("--window must be positive")
+
+    runs = load_runs(args.runs)
+    if not runs:
+        sys.exit(f"error: no run folders (episodes.csv or summary.json) under {args.runs}")
+    paper = json.loads(args.paper.read_text())
+    report = build_report(runs, args.out, args.budget, args.window, args.threshold, args.compare, paper,
+                          (args.fig6_exp, args.fig6_task, args.fig6_seed), figures=not args.no_figures)
+    print(report)
+    print(f"wrote {args.out / 'report.md'}", file=sys.stderr)
+    return report
+
+
+if __name__ == "__main__":
+    main()
