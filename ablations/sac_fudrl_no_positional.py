@@ -940,13 +940,17 @@ RELAY_FREQS = (50, 100, 150, 200)  # FuRL: relay block length drawn per episode
 def main(args: Args) -> dict:
     check_common_args(args)
     check_vlm_args(args)
-    run_name = f"{args.task}__{args.exp_name}__{args.seed}__{int(time.time())}"
-    run_dir = Path(args.output_dir) / run_name
-    run_dir.mkdir(parents=True, exist_ok=True)
     preload = None
     if args.preload_positives:  # read and check before any heavy work
         preload = load_positives(args.preload_positives, args.task, args.seed, args.num_preload, vlm=args.vlm)
         check_positives_pipeline(preload["meta"], args)
+    device = torch.device("cuda" if torch.cuda.is_available() and args.cuda else "cpu")
+    vlm = load_vlm(args.vlm, args.vlm_checkpoint, args.seed, device)  # no weights: one clear error, in seconds
+    if preload is not None and preload["meta"].get("emb_dim") != vlm.dim:
+        fail(f"--preload-positives: embeddings of dim {preload['meta'].get('emb_dim')}, --vlm {args.vlm} gives {vlm.dim}")
+    run_name = f"{args.task}__{args.exp_name}__{args.seed}__{int(time.time())}"
+    run_dir = Path(args.output_dir) / run_name
+    run_dir.mkdir(parents=True, exist_ok=True)
 
     if args.track:
         import wandb
@@ -969,11 +973,7 @@ def main(args: Args) -> dict:
 
     # TRY NOT TO MODIFY: seeding
     seed_everything(args.seed, args.torch_deterministic)
-    device = torch.device("cuda" if torch.cuda.is_available() and args.cuda else "cpu")
 
-    vlm = load_vlm(args.vlm, args.vlm_checkpoint, args.seed, device)
-    if preload is not None and preload["meta"].get("emb_dim") != vlm.dim:
-        fail(f"--preload-positives: embeddings of dim {preload['meta'].get('emb_dim')}, --vlm {args.vlm} gives {vlm.dim}")
     env = make_env(args.task, args.seed)
     obs_dim, act_dim = env.observation_space.shape[0], env.action_space.shape[0]
     render = FrameRenderer(env, args.render_quality)
