@@ -1,0 +1,53 @@
+# make setup | test | run | demo    (extra script arguments: make run ARGS="--seed 1")
+
+PYTHON ?= python3
+VENV := .venv
+PY := $(VENV)/bin/python
+STAMP := $(VENV)/.requirements.stamp
+TEST_CMD := $(PY) -m pytest -q tests
+GL_PACKAGES := libegl1 libgl1 libegl-mesa0 libgl1-mesa-dri libglx-mesa0 libglvnd0
+SUDO := $(shell [ "$$(id -u)" = 0 ] || echo sudo)
+
+ifneq ($(wildcard sac_fudrl.py),)
+RUN_CMD := $(PY) sac_fudrl.py --task door-open --lam 80
+DEMO_CMD := $(PY) sac_fudrl.py --task door-open --vlm random:tiny --render-quality fast \
+	--total-timesteps 3000 --learning-starts 1000
+DEMO_NOTE := Its VLM has random weights (--vlm random:tiny): the VLM reward is meaningless.
+else
+RUN_CMD := $(PY) sac_baseline.py --task door-open
+DEMO_CMD := $(PY) sac_baseline.py --task door-open --total-timesteps 3000 --learning-starts 1000
+DEMO_NOTE := sac_fudrl.py is missing, so this runs the SAC baseline (task reward only, no VLM).
+endif
+
+.PHONY: setup gl-libs test run demo
+
+setup: gl-libs $(STAMP)
+
+# MuJoCo's headless (EGL) rendering needs these; installed only when missing.
+gl-libs:
+	@command -v dpkg >/dev/null || { echo "no dpkg: install EGL and Mesa GL libraries yourself"; exit 0; }; \
+	missing=""; for p in $(GL_PACKAGES); do dpkg -s $$p >/dev/null 2>&1 || missing="$$missing $$p"; done; \
+	if [ -n "$$missing" ]; then \
+		echo "installing$$missing"; \
+		$(SUDO) apt-get update && $(SUDO) env DEBIAN_FRONTEND=noninteractive apt-get install -y --no-install-recommends $$missing; \
+	fi
+
+$(PY):
+	$(PYTHON) -m venv $(VENV)
+
+$(STAMP): requirements.txt | $(PY)
+	$(PY) -m pip install -r requirements.txt
+	touch $@
+
+test: setup
+	$(TEST_CMD)
+
+run: setup
+	$(RUN_CMD) $(ARGS)
+
+demo: setup
+	@echo "========================================================================================"
+	@echo " DEMO: a 3,000-step smoke run on door-open, not an experiment: nothing is learnt here."
+	@echo " $(DEMO_NOTE)"
+	@echo "========================================================================================"
+	$(DEMO_CMD) $(ARGS)
