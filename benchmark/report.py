@@ -399,8 +399,9 @@ def plot_traces(run: Run, traces: dict, threshold: float, path: Path) -> Path:
     ax_d.set_xlabel("step in episode")
     ax_p.legend(fontsize=8)
     ax_d.legend(fontsize=8)
-    ax_p.set_title(f"{run.task}, {run.exp_name}, seed {run.seed}: high-r_D steps "
-                   f"{high['positive']} (positive) vs {high['negative']} (negative)")
+    ax_p.ticklabel_format(axis="y", useOffset=False)
+    ax_p.set_title(f"{run.task}, {run.exp_name}, seed {run.seed}\nhigh-r_D steps: "
+                   f"{high['positive']} (positive) vs {high['negative']} (negative)", fontsize=10)
     fig.tight_layout()
     fig.savefig(path, dpi=120)
     plt.close(fig)
