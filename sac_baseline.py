@@ -151,7 +151,8 @@ class FrameRenderer:
 
     `fast` turns off MSAA, shadows and reflections (about 8x faster on a CPU, nearly the same picture);
     `default` keeps MetaWorld's XML settings. One renderer per process: two MuJoCo GL contexts in one
-    process corrupt each other's frames.
+    process corrupt each other's frames. Make it after the networks and their optimizers: importing triton (which
+    torch's optimizers do on first use) once a Mesa EGL context exists crashes the process.
     """
 
     size, crop = 256, (32, 224)
@@ -330,10 +331,14 @@ def load_positives(path: str, task: str, seed: int, num_episodes: int, vlm: Opti
     A file made for another task, seed or VLM (when `vlm` is given) is an error, never a silent mix.
     """
     try:
-        data = np.load(path, allow_pickle=False)
+        with np.load(path, allow_pickle=False) as f:
+            data = {k: f[k] for k in f.files}  # each read of an npz member decompresses it again: read once
         meta = json.loads(str(data["meta"]))
     except Exception as e:  # a truncated or foreign file
         fail(f"--preload-positives: {path!r} is not a positives file ({type(e).__name__}: {e})")
+    missing = {"obs", "actions", "next_obs", "success", "episode_ends"} - set(data)
+    if missing:
+        fail(f"--preload-positives: {path!r} lacks {sorted(missing)}")
     if meta.get("format") != POSITIVES_FORMAT:
         fail(f"--preload-positives: {path!r} has format {meta.get('format')!r}, expected {POSITIVES_FORMAT!r}")
     for key, want in (("task", task), ("seed", seed)) + ((("vlm", vlm),) if vlm is not None else ()):
@@ -353,6 +358,12 @@ def load_positives(path: str, task: str, seed: int, num_episodes: int, vlm: Opti
             ep["emb"], ep["reset_emb"] = data["emb"][sl], data["reset_emb"][e]
         episodes.append(ep)
     return {"meta": meta, "episodes": episodes}
+
+
+def check_preload_fits(preload: dict, buffer_size: int) -> None:
+    n = sum(len(ep["success"]) for ep in preload["episodes"])
+    if n > buffer_size:
+        fail(f"--preload-positives: {n} transitions do not fit in --buffer-size {buffer_size}")
 
 
 # TRY NOT TO MODIFY: metrics (paper Section V-C) and run records
@@ -402,19 +413,22 @@ def package_versions() -> dict:
     from importlib.metadata import PackageNotFoundError, version
 
     out = {"python": platform.python_version(), "project": PROJECT_VERSION}
-    for pkg in ("torch", "metaworld", "mujoco", "gymnasium", "open_clip_torch", "numpy"):
+    for pkg in ("metaworld", "mujoco", "gymnasium", "open_clip_torch", "numpy"):
         try:
             out[pkg] = version(pkg)
         except PackageNotFoundError:
             out[pkg] = None
+    out.update(torch=torch.__version__, cuda=torch.version.cuda)  # "+cu130" tells a CUDA build from a CPU one
     return out
 
 
 def git_commit() -> Optional[str]:
+    """HEAD of the checkout the script lives in, with "-dirty" when it has uncommitted changes."""
     try:
         here = Path(__file__).resolve().parent
-        out = subprocess.run(["git", "rev-parse", "HEAD"], cwd=here, capture_output=True, text=True, timeout=5)
-        return out.stdout.strip() or None
+        git = lambda *cmd: subprocess.run(["git", *cmd], cwd=here, capture_output=True, text=True, timeout=5).stdout  # noqa: E731
+        commit = git("rev-parse", "HEAD").strip()
+        return (commit + ("-dirty" if git("status", "--porcelain", "--untracked-files=no").strip() else "")) or None
     except Exception:
         return None
 
@@ -447,12 +461,13 @@ EPISODE_FIELDS = ["global_step", "episode", "success", "first_success_step", "ep
 
 def main(args: Args) -> dict:
     check_common_args(args)
-    run_name = f"{args.task}__{args.exp_name}__{args.seed}__{int(time.time())}"
-    run_dir = Path(args.output_dir) / run_name
-    run_dir.mkdir(parents=True, exist_ok=True)
     preload = None
     if args.preload_positives:  # read and check before any heavy work
         preload = load_positives(args.preload_positives, args.task, args.seed, args.num_preload)
+        check_preload_fits(preload, args.buffer_size)
+    run_name = f"{args.task}__{args.exp_name}__{args.seed}__{int(time.time())}"
+    run_dir = Path(args.output_dir) / run_name
+    run_dir.mkdir(parents=True, exist_ok=True)
 
     if args.track:
         import wandb
@@ -479,9 +494,8 @@ def main(args: Args) -> dict:
 
     env = make_env(args.task, args.seed)
     obs_dim, act_dim = env.observation_space.shape[0], env.action_space.shape[0]
+    agent = SAC(obs_dim, act_dim, args, device)  # before any renderer: see FrameRenderer
     render = FrameRenderer(env, "fast") if args.capture_video else None
-
-    agent = SAC(obs_dim, act_dim, args, device)
     rb = ReplayBuffer(args.buffer_size, obs_dim, act_dim, device)
     if preload is not None:
         for ep in preload["episodes"]:

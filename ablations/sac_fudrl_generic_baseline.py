@@ -212,7 +212,8 @@ class FrameRenderer:
 
     `fast` turns off MSAA, shadows and reflections (about 8x faster on a CPU, nearly the same picture);
     `default` keeps MetaWorld's XML settings. One renderer per process: two MuJoCo GL contexts in one
-    process corrupt each other's frames.
+    process corrupt each other's frames. Make it after the networks and their optimizers: importing triton (which
+    torch's optimizers do on first use) once a Mesa EGL context exists crashes the process.
     """
 
     size, crop = 256, (32, 224)
@@ -758,10 +759,14 @@ def load_positives(path: str, task: str, seed: int, num_episodes: int, vlm: Opti
     A file made for another task, seed or VLM (when `vlm` is given) is an error, never a silent mix.
     """
     try:
-        data = np.load(path, allow_pickle=False)
+        with np.load(path, allow_pickle=False) as f:
+            data = {k: f[k] for k in f.files}  # each read of an npz member decompresses it again: read once
         meta = json.loads(str(data["meta"]))
     except Exception as e:  # a truncated or foreign file
         fail(f"--preload-positives: {path!r} is not a positives file ({type(e).__name__}: {e})")
+    missing = {"obs", "actions", "next_obs", "success", "episode_ends"} - set(data)
+    if missing:
+        fail(f"--preload-positives: {path!r} lacks {sorted(missing)}")
     if meta.get("format") != POSITIVES_FORMAT:
         fail(f"--preload-positives: {path!r} has format {meta.get('format')!r}, expected {POSITIVES_FORMAT!r}")
     for key, want in (("task", task), ("seed", seed)) + ((("vlm", vlm),) if vlm is not None else ()):
@@ -781,6 +786,12 @@ def load_positives(path: str, task: str, seed: int, num_episodes: int, vlm: Opti
             ep["emb"], ep["reset_emb"] = data["emb"][sl], data["reset_emb"][e]
         episodes.append(ep)
     return {"meta": meta, "episodes": episodes}
+
+
+def check_preload_fits(preload: dict, buffer_size: int) -> None:
+    n = sum(len(ep["success"]) for ep in preload["episodes"])
+    if n > buffer_size:
+        fail(f"--preload-positives: {n} transitions do not fit in --buffer-size {buffer_size}")
 
 
 def check_positives_pipeline(meta: dict, args) -> None:
@@ -889,19 +900,22 @@ def package_versions() -> dict:
     from importlib.metadata import PackageNotFoundError, version
 
     out = {"python": platform.python_version(), "project": PROJECT_VERSION}
-    for pkg in ("torch", "metaworld", "mujoco", "gymnasium", "open_clip_torch", "numpy"):
+    for pkg in ("metaworld", "mujoco", "gymnasium", "open_clip_torch", "numpy"):
         try:
             out[pkg] = version(pkg)
         except PackageNotFoundError:
             out[pkg] = None
+    out.update(torch=torch.__version__, cuda=torch.version.cuda)  # "+cu130" tells a CUDA build from a CPU one
     return out
 
 
 def git_commit() -> Optional[str]:
+    """HEAD of the checkout the script lives in, with "-dirty" when it has uncommitted changes."""
     try:
         here = Path(__file__).resolve().parent
-        out = subprocess.run(["git", "rev-parse", "HEAD"], cwd=here, capture_output=True, text=True, timeout=5)
-        return out.stdout.strip() or None
+        git = lambda *cmd: subprocess.run(["git", *cmd], cwd=here, capture_output=True, text=True, timeout=5).stdout  # noqa: E731
+        commit = git("rev-parse", "HEAD").strip()
+        return (commit + ("-dirty" if git("status", "--porcelain", "--untracked-files=no").strip() else "")) or None
     except Exception:
         return None
 
@@ -943,6 +957,7 @@ def main(args: Args) -> dict:
     if args.preload_positives:  # read and check before any heavy work
         preload = load_positives(args.preload_positives, args.task, args.seed, args.num_preload, vlm=args.vlm)
         check_positives_pipeline(preload["meta"], args)
+        check_preload_fits(preload, args.buffer_size)
     device = torch.device("cuda" if torch.cuda.is_available() and args.cuda else "cpu")
     vlm = load_vlm(args.vlm, args.vlm_checkpoint, args.seed, device)  # no weights: one clear error, in seconds
     if preload is not None and preload["meta"].get("emb_dim") != vlm.dim:
@@ -975,20 +990,18 @@ def main(args: Args) -> dict:
 
     env = make_env(args.task, args.seed)
     obs_dim, act_dim = env.observation_space.shape[0], env.action_space.shape[0]
-    render = FrameRenderer(env, args.render_quality)
-
-    # ALGO LOGIC: Algorithm 1's Init: s_g = phi_I(o_g), g = phi_L(l_g), the heads, the agents
+    # ALGO LOGIC: Algorithm 1's Init: the heads, the agents, s_g = phi_I(o_g), g = phi_L(l_g)
+    pos_heads = RewardHeads(vlm.dim, vlm.dim).to(device)  # f^P_I, f^P_L
+    dir_heads = RewardHeads(2 * vlm.dim, vlm.dim).to(device)  # f^D_I on x_t = norm(s_t) (+) norm(Delta s_t), f^D_L on d
+    head_optimizer = torch.optim.Adam([*pos_heads.parameters(), *dir_heads.parameters()], lr=args.head_lr)
+    agent = SAC(obs_dim, act_dim, args, device)  # the VLM agent: evaluated and logged
+    relay_agent = SAC(obs_dim, act_dim, args, device) if args.relay else None  # learns from r_task only
+    render = FrameRenderer(env, args.render_quality)  # after the optimizers: see FrameRenderer
     goal_text, baseline_text = TASK_TEXTS[args.task]
     baseline_text = "robot arm beside table"  # ABLATION: one generic l_b for every task (Tables IV-VI)
     s_g = vlm.encode_images(goal_frame(env, render, args.task)[None])  # (1, d)
     g = vlm.encode_texts([goal_text])  # (1, d)
     d = g - vlm.encode_texts([baseline_text])  # Eq. 1: d = g - b, the desired change on the text side
-    pos_heads = RewardHeads(vlm.dim, vlm.dim).to(device)  # f^P_I, f^P_L
-    dir_heads = RewardHeads(2 * vlm.dim, vlm.dim).to(device)  # f^D_I on x_t = norm(s_t) (+) norm(Delta s_t), f^D_L on d
-    head_optimizer = torch.optim.Adam([*pos_heads.parameters(), *dir_heads.parameters()], lr=args.head_lr)
-
-    agent = SAC(obs_dim, act_dim, args, device)  # the VLM agent: evaluated and logged
-    relay_agent = SAC(obs_dim, act_dim, args, device) if args.relay else None  # learns from r_task only
     rb = EmbeddingReplayBuffer(args.buffer_size, obs_dim, act_dim, vlm.dim, device, args.k)
     positives, negatives = ranking_buffers(args, vlm.dim, device)
     ep = EpisodeFrames(vlm.dim, device)

@@ -15,8 +15,9 @@ from conftest import ROOT, only_run_dir, read_episodes, read_scalars, run_script
 
 
 def git_head():
-    out = subprocess.run(["git", "rev-parse", "HEAD"], cwd=ROOT, capture_output=True, text=True)
-    return out.stdout.strip() or None
+    git = lambda *cmd: subprocess.run(["git", *cmd], cwd=ROOT, capture_output=True, text=True).stdout.strip()  # noqa: E731
+    dirty = git("status", "--porcelain", "--untracked-files=no")
+    return git("rev-parse", "HEAD") + ("-dirty" if dirty else "")
 
 
 def test_smoke_run_outputs(tmp_path):
@@ -54,7 +55,7 @@ def test_smoke_run_outputs(tmp_path):
     assert summary["ras_at_budget"] == pytest.approx(sum(successes) / 3)  # w=150 covers all 3 episodes
     assert summary["ttfs"] == (successes.index(1) + 1 if 1 in successes else None)
     assert summary["sps"] > 0
-    assert summary["versions"]["torch"] == version("torch") and torch.__version__.startswith(version("torch"))
+    assert summary["versions"]["torch"] == torch.__version__ and torch.__version__.startswith(version("torch"))
     assert summary["git_commit"] == git_head()
 
 
@@ -166,11 +167,6 @@ def test_mismatched_positives_file_fails_in_one_line(tmp_path):
     assert len(lines) == 1 and lines[0].startswith("error: --preload-positives:") and "seed 1" in lines[0], proc.stderr
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="sac_baseline.py makes the Mesa EGL context before the first Adam imports triton, and importing "
-    "triton after that segfaults; remove this mark once the renderer is made after the agent",
-)
 def test_capture_video(tmp_path):
     from PIL import Image
 
