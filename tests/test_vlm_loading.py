@@ -1,0 +1,235 @@
+"""VLM loading of sac_furl.py (shared by sac_fudrl.py and the ablations): LIV's checkpoint layout, the random VLMs,
+and the clear errors when weights cannot be had.
+
+LIV's model.pt is OpenAI's CLIP RN50 in OpenAI's `clip/model.py` layout, wrapped as {"liv": DataParallel state dict,
+CLIP under `module.model.`}. The tests build small random models with OpenAI's own model code (PyPI package
+clip-anytorch; its `clip/__init__.py` imports pkg_resources, so `clip/model.py` is loaded on its own), wrap them the
+same way and check that the script's loader gives the same embeddings as the model they came from.
+"""
+import importlib.machinery
+import importlib.util
+import time
+
+import numpy as np
+import pytest
+import torch
+
+import sac_furl as sf
+from conftest import ROOT, run_python, run_script
+
+CPU = torch.device("cpu")
+TEXTS = ["open a door with a revolving joint", "closed door with a revolving joint"]
+CLIP_MEAN = (0.48145466, 0.4578275, 0.40821073)
+CLIP_STD = (0.26862954, 0.26130258, 0.27577711)
+
+
+def openai_clip_module():
+    path = importlib.machinery.PathFinder.find_spec("clip").submodule_search_locations[0] + "/model.py"
+    spec = importlib.util.spec_from_file_location("openai_clip_model", path)
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+OPENAI_ARCHS = {
+    # LIV's family (ModifiedResNet image tower), as small as it goes
+    "resnet": dict(vision_layers=(1, 1, 1, 1), vision_width=8, vision_patch_size=None),
+    # a one-layer ViT with 32-px patches: the other branch of the loader
+    "vit": dict(vision_layers=1, vision_width=64, vision_patch_size=32),
+}
+
+
+def openai_clip(arch: str, seed: int = 0):
+    """A random OpenAI-layout CLIP, float32, eval mode. Noise on every weight, so that none stays at OpenAI's zero
+    init (the last BatchNorm of each residual block) and every key of the checkpoint matters."""
+    torch.manual_seed(seed)
+    model = openai_clip_module().CLIP(
+        embed_dim=64, image_resolution=224, context_length=77, vocab_size=49408,
+        transformer_width=64, transformer_heads=1, transformer_layers=1, **OPENAI_ARCHS[arch],
+    )  # fmt: skip
+    with torch.no_grad():
+        for p in model.parameters():
+            p.add_(0.05 * torch.randn_like(p))
+    return model.float().eval()
+
+
+def save_liv_layout(model, path):
+    """The wrapping of LIV's model.pt: DataParallel prefix `module.`, CLIP as `.model`, plus LIV's own parameters."""
+    sd = {"module.model." + k: v for k, v in model.state_dict().items()}
+    sd["module.some_other_param"] = torch.randn(4)  # not CLIP's: must be dropped
+    torch.save({"liv": sd}, path)
+    return path
+
+
+def preprocessed_images(n: int = 2):
+    torch.manual_seed(1)
+    return torch.randn(n, 3, 224, 224)
+
+
+@pytest.mark.parametrize("arch", list(OPENAI_ARCHS))
+def test_liv_checkpoint_gives_the_same_embeddings(arch, tmp_path):
+    import open_clip
+
+    reference = openai_clip(arch)
+    vlm = sf.load_vlm("liv", str(save_liv_layout(reference, tmp_path / "model.pt")), 0, CPU)
+    assert vlm.dim == 64 and vlm.id == "liv"
+
+    x = preprocessed_images()
+    with torch.no_grad():
+        want_images = reference.encode_image(x)
+        want_texts = reference.encode_text(open_clip.tokenize(TEXTS))
+        got_images = vlm.model.encode_image(x)
+    got_texts = vlm.encode_texts(TEXTS)
+    assert got_images.shape == (2, 64) and got_texts.shape == (2, 64)
+    assert (got_images - want_images).abs().max().item() < 1e-5
+    assert (got_texts - want_texts).abs().max().item() < 1e-5
+    # the inputs really differ, by more than the tolerance
+    assert (want_texts[0] - want_texts[1]).abs().max() > 1e-3 and (want_images[0] - want_images[1]).abs().max() > 1e-4
+
+
+def test_liv_checkpoint_preprocessing_of_a_flat_frame(tmp_path):
+    # A frame of one colour stays that colour through the resize 192 -> 224, so the VLM's input is, per channel,
+    # (value / 255 - CLIP mean) / CLIP std, a tensor the reference model can be given directly. (The ViT, whose
+    # random image embeddings depend on their input much more than the small ResNet's.)
+    reference = openai_clip("vit")
+    vlm = sf.load_vlm("liv", str(save_liv_layout(reference, tmp_path / "model.pt")), 0, CPU)
+
+    def normalised(rgb):
+        x = (torch.tensor(rgb / 255.0) - torch.tensor(CLIP_MEAN)) / torch.tensor(CLIP_STD)
+        return x.float().view(1, 3, 1, 1).expand(1, 3, 224, 224)
+
+    rgb = np.array([200, 30, 90], dtype=np.uint8)
+    frames = np.broadcast_to(rgb, (1, 192, 192, 3)).copy()
+    with torch.no_grad():
+        want = reference.encode_image(normalised(rgb))
+        want_if_bgr = reference.encode_image(normalised(rgb[::-1].copy()))
+    got = vlm.encode_images(frames)
+    assert got.shape == (1, 64) and got.dtype == torch.float32
+    assert (got - want).abs().max().item() < 1e-4
+    assert (got - want_if_bgr).abs().max().item() > 1e-2  # RGB, not BGR, would be told apart
+
+
+@pytest.mark.xfail(
+    raises=KeyError, reason="a torch file without CLIP weights ends in a KeyError traceback, not a one-line error"
+)
+def test_checkpoint_without_clip_weights_is_a_one_line_error(tmp_path):
+    path = tmp_path / "not_clip.pt"
+    torch.save({"foo": torch.zeros(3)}, path)
+    with pytest.raises(SystemExit, match="--vlm-checkpoint"):
+        sf.load_vlm("liv", str(path), 0, CPU)
+
+
+def test_unreadable_checkpoint_is_a_clear_error(tmp_path):
+    path = tmp_path / "model.pt"
+    path.write_text("<html>not a torch file</html>")  # say, an error page saved in place of the weights
+    with pytest.raises(SystemExit, match="^error: --vlm-checkpoint: cannot read .*model.pt"):
+        sf.load_vlm("liv", str(path), 0, CPU)
+
+
+@pytest.mark.xfail(
+    raises=AssertionError, reason="read_checkpoint copies torch.load's message, several lines long for a non-torch file"
+)
+def test_unreadable_checkpoint_error_is_one_line(tmp_path):
+    path = tmp_path / "model.pt"
+    path.write_text("<html>not a torch file</html>")
+    with pytest.raises(SystemExit) as exc:
+        sf.load_vlm("liv", str(path), 0, CPU)
+    assert "\n" not in str(exc.value.code)
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# No weights, no network: one clear line, in seconds
+
+
+def offline_env(tmp_path, **extra):
+    return {"HF_HUB_OFFLINE": "1", "HF_HOME": str(tmp_path / "hf_home"), **extra}
+
+
+def test_liv_without_checkpoint_offline_is_one_clear_line(tmp_path):
+    start = time.time()
+    proc = run_python(ROOT / "sac_furl.py", "--task", "door-open", "--output-dir", tmp_path / "runs",
+                      env=offline_env(tmp_path), timeout=60)  # fmt: skip
+    elapsed = time.time() - start
+    assert proc.returncode != 0
+    lines = proc.stderr.strip().splitlines()
+    assert len(lines) == 1, proc.stderr
+    assert lines[0].startswith("error: ") and "--vlm-checkpoint" in lines[0] and "random:tiny" in lines[0]
+    assert "Traceback" not in proc.stdout + proc.stderr
+    assert elapsed < 30  # seconds (mostly imports), not a hub client's retries
+    assert not (tmp_path / "runs").exists()  # nothing written for a run that cannot start
+
+
+def test_liv_without_checkpoint_unreachable_hub_is_one_clear_line(tmp_path):
+    # Not offline by flag, but the hub's address refuses connections (port 9 on this machine): the quick probe.
+    env = {"HF_HOME": str(tmp_path / "hf_home"), "HF_ENDPOINT": "http://127.0.0.1:9", "HF_HUB_OFFLINE": "0"}
+    proc = run_python(ROOT / "sac_furl.py", "--output-dir", tmp_path / "runs", env=env, timeout=60)
+    lines = proc.stderr.strip().splitlines()
+    assert proc.returncode != 0 and len(lines) == 1, proc.stderr
+    assert "not reachable" in lines[0] and "--vlm-checkpoint" in lines[0] and "random:tiny" in lines[0]
+
+
+def test_openclip_without_network_is_one_clear_line(tmp_path):
+    proc = run_python(ROOT / "sac_furl.py", "--vlm", "openclip:ViT-B-32:laion2b_s34b_b79k",
+                      "--output-dir", tmp_path / "runs", env=offline_env(tmp_path), timeout=60)  # fmt: skip
+    lines = proc.stderr.strip().splitlines()
+    assert proc.returncode != 0 and len(lines) == 1, proc.stderr
+    assert "--vlm-checkpoint" in lines[0] and "random:tiny" in lines[0]
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# Random VLMs
+
+
+def test_random_tiny_warns_loudly(capsys):
+    vlm = sf.load_vlm("random:tiny", None, 0, CPU)
+    out = capsys.readouterr().out
+    assert "WARNING" in out and "RANDOM WEIGHTS" in out and "random:tiny" in out
+    assert vlm.dim == 64
+
+
+def test_random_vlm_is_the_same_for_the_same_seed():
+    frames = np.random.default_rng(0).integers(0, 256, (2, 192, 192, 3), dtype=np.uint8)
+    a, b, c = (sf.load_vlm("random:tiny", None, seed, CPU) for seed in (0, 0, 1))
+    assert torch.equal(a.encode_images(frames), b.encode_images(frames))
+    assert torch.equal(a.encode_texts(TEXTS), b.encode_texts(TEXTS))
+    assert not torch.allclose(a.encode_texts(TEXTS), c.encode_texts(TEXTS))
+
+
+def test_random_vlm_leaves_the_global_rng_alone():
+    torch.manual_seed(123)
+    want = torch.rand(3)
+    torch.manual_seed(123)
+    sf.load_vlm("random:tiny", None, 7, CPU)
+    assert torch.equal(torch.rand(3), want)
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# Bad --vlm arguments: one line, before anything is built or written
+
+
+def check_fails(tmp_path, message, **fields):
+    args = sf.Args(output_dir=str(tmp_path / "runs"), **fields)
+    with pytest.raises(SystemExit, match=message) as exc:
+        sf.main(args)
+    assert "\n" not in str(exc.value.code)
+    assert not (tmp_path / "runs").exists()
+
+
+def test_unknown_vlm_is_one_line(tmp_path):
+    check_fails(tmp_path, "unknown --vlm 'foo'.*random:tiny", vlm="foo")
+    check_fails(tmp_path, "unknown --vlm 'openclip:'", vlm="openclip:")
+
+
+def test_random_vlm_takes_no_checkpoint(tmp_path):
+    ckpt = tmp_path / "x.pt"
+    ckpt.write_bytes(b"")
+    check_fails(tmp_path, "takes no --vlm-checkpoint", vlm="random:tiny", vlm_checkpoint=str(ckpt))
+    check_fails(tmp_path, "no such file", vlm="random:tiny", vlm_checkpoint=str(tmp_path / "missing.pt"))
+
+
+def test_bad_vlm_on_the_command_line_is_one_line(tmp_path):
+    proc = run_script("sac_furl.py", "--vlm", "foo", "--output-dir", tmp_path / "runs", check=False, timeout=60)
+    assert proc.returncode != 0
+    assert proc.stderr.strip().splitlines() == [
+        "error: unknown --vlm 'foo'; use liv, openclip:MODEL:PRETRAINED, random:tiny or random:RN50"
+    ]
