@@ -346,6 +346,8 @@ def load_positives(path: str, task: str, seed: int, num_episodes: int, vlm: Opti
             fail(f"--preload-positives: {path!r} was made for {key} {meta.get(key)!r}, this run has {key} {want!r}")
     ends = data["episode_ends"]
     starts = np.concatenate([[0], ends[:-1]])
+    if np.any(ends - starts != MAX_EPISODE_STEPS):  # MetaWorld episodes always run 500 steps
+        fail(f"--preload-positives: {path!r} holds episodes that are not {MAX_EPISODE_STEPS} steps long")
     success = data["success"]
     chosen = [e for e in range(len(ends)) if success[starts[e] : ends[e]].any()][:num_episodes]
     if len(chosen) < num_episodes:

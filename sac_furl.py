@@ -317,9 +317,22 @@ def clip_from_openai_state_dict(sd: dict):
 
 def read_checkpoint(path: str) -> dict:
     try:
-        return torch.load(path, map_location="cpu", weights_only=True)
+        checkpoint = torch.load(path, map_location="cpu", weights_only=True)
     except Exception as e:
-        fail(f"--vlm-checkpoint: cannot read {path!r} as a torch checkpoint ({type(e).__name__}: {e})")
+        fail(f"--vlm-checkpoint: cannot read {path!r} as a torch checkpoint ({type(e).__name__})")
+    if not isinstance(checkpoint, dict):
+        fail(f"--vlm-checkpoint: {path!r} holds a {type(checkpoint).__name__}, not a state dict")
+    return checkpoint
+
+
+def load_clip_weights(path: str, build):
+    """`build(state_dict)` -> model with the weights loaded strictly; any mismatch is one clear error."""
+    sd = clip_state_dict(read_checkpoint(path))
+    try:
+        return build(sd)
+    except (KeyError, RuntimeError, ValueError) as e:
+        first = str(e).strip().splitlines()[0] if str(e).strip() else type(e).__name__
+        fail(f"--vlm-checkpoint: {path!r} does not hold the CLIP weights this --vlm needs ({type(e).__name__}: {first[:200]})")
 
 
 def hub_reachable(timeout: float = 3.0) -> bool:
@@ -372,12 +385,12 @@ def load_vlm(name: str, checkpoint: Optional[str], seed: int, device) -> VLM:
         print(f"WARNING: --vlm {name} has RANDOM WEIGHTS: the VLM reward is meaningless (tests, timing, demos only).")
         print("=" * 100)
     elif kind == "liv":
-        model = clip_from_openai_state_dict(clip_state_dict(read_checkpoint(checkpoint or download_liv())))
+        model = load_clip_weights(checkpoint or download_liv(), clip_from_openai_state_dict)
     else:
         model_name, _, pretrained = rest.partition(":")
         if checkpoint is not None:
             model = open_clip.create_model(model_name, pretrained=None)
-            model.load_state_dict(clip_state_dict(read_checkpoint(checkpoint)), strict=True)
+            load_clip_weights(checkpoint, lambda sd: model.load_state_dict(sd, strict=True))
         else:
             if not hub_reachable():
                 fail(
@@ -617,9 +630,10 @@ class RankingBuffer:
 
     def add(self, **batch) -> None:
         n = len(next(iter(batch.values())))
-        idx = (self.ptr + torch.arange(n, device=self.device)) % self.size
+        keep = min(n, self.size)  # of a batch longer than the ring, only its last `size` frames survive
+        idx = (self.ptr + n - keep + torch.arange(keep, device=self.device)) % self.size
         for name, value in batch.items():
-            self.data[name][idx] = value.to(self.data[name].dtype)  # a later frame wins if n > size
+            self.data[name][idx] = value[n - keep :].to(self.data[name].dtype)
         self.ptr, self.count = (self.ptr + n) % self.size, self.count + n
 
     def sample(self, batch_size: int) -> dict:
@@ -713,6 +727,8 @@ def load_positives(path: str, task: str, seed: int, num_episodes: int, vlm: Opti
             fail(f"--preload-positives: {path!r} was made for {key} {meta.get(key)!r}, this run has {key} {want!r}")
     ends = data["episode_ends"]
     starts = np.concatenate([[0], ends[:-1]])
+    if np.any(ends - starts != MAX_EPISODE_STEPS):  # MetaWorld episodes always run 500 steps
+        fail(f"--preload-positives: {path!r} holds episodes that are not {MAX_EPISODE_STEPS} steps long")
     success = data["success"]
     chosen = [e for e in range(len(ends)) if success[starts[e] : ends[e]].any()][:num_episodes]
     if len(chosen) < num_episodes:

@@ -41,12 +41,12 @@ def hand_episode(rng, steps: int, first_success: int):
 
 @pytest.fixture
 def written(tmp_path):
-    """A file with two successful episodes (20 and 15 transitions) written as `--save-positives` writes it."""
+    """A file with two successful 500-step episodes (successes from steps 12 and 3 on), as `--save-positives` writes it."""
     rng = np.random.default_rng(0)
     path = tmp_path / "pos.npz"
     writer = sf.PositivesWriter(str(path), meta())
     episodes = []
-    for steps, first_success in ((20, 12), (15, 3)):
+    for steps, first_success in ((500, 12), (500, 3)):
         ep, arrays = hand_episode(rng, steps, first_success)
         writer.add(ep)
         episodes.append(arrays)
@@ -70,8 +70,8 @@ def test_file_layout(written):
     path, _ = written
     data = np.load(path)
     assert sorted(data.files) == sorted(["meta", "obs", "actions", "next_obs", "success", "emb", "reset_emb", "episode_ends"])
-    assert data["episode_ends"].tolist() == [20, 35]  # cumulative ends of the 20- and 15-step episodes
-    assert data["obs"].shape == (35, 39) and data["emb"].shape == (35, DIM) and data["reset_emb"].shape == (2, DIM)
+    assert data["episode_ends"].tolist() == [500, 1000]  # cumulative ends of the two 500-step episodes
+    assert data["obs"].shape == (1000, 39) and data["emb"].shape == (1000, DIM) and data["reset_emb"].shape == (2, DIM)
     assert data["success"].dtype == bool and data["emb"].dtype == np.float16
     assert json.loads(str(data["meta"]))["num_episodes"] == 2
     assert not path.with_name(path.name + ".tmp").exists()  # written atomically through a temporary file
@@ -80,7 +80,7 @@ def test_file_layout(written):
 def test_first_episodes_only_and_too_few_is_an_error(written):
     path, episodes = written
     one = sf.load_positives(str(path), "door-open", 0, 1, vlm="random:tiny")["episodes"]
-    assert len(one) == 1 and len(one[0]["obs"]) == 20
+    assert len(one) == 1 and len(one[0]["obs"]) == 500
     with pytest.raises(SystemExit, match="holds 2 successful episodes, --num-preload asks for 3"):
         sf.load_positives(str(path), "door-open", 0, 3, vlm="random:tiny")
 
@@ -163,3 +163,13 @@ def test_emb_dim_mismatch_is_one_line_from_main(script, tmp_path):
         "error: --preload-positives: embeddings of dim 8, --vlm random:tiny gives 64"
     ], proc.stderr
     assert not (tmp_path / "runs").exists()
+
+
+def test_episodes_of_another_length_are_refused(tmp_path):
+    """MetaWorld episodes run 500 steps: a file whose episodes do not was not written by these scripts."""
+    rng = np.random.default_rng(1)
+    path = tmp_path / "short.npz"
+    writer = sf.PositivesWriter(str(path), meta())
+    writer.add(hand_episode(rng, 20, 5)[0])
+    with pytest.raises(SystemExit, match="not 500 steps long"):
+        sf.load_positives(str(path), "door-open", 0, 1, vlm="random:tiny")

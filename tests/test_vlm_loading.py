@@ -109,9 +109,6 @@ def test_liv_checkpoint_preprocessing_of_a_flat_frame(tmp_path):
     assert (got - want_if_bgr).abs().max().item() > 1e-2  # RGB, not BGR, would be told apart
 
 
-@pytest.mark.xfail(
-    raises=KeyError, reason="a torch file without CLIP weights ends in a KeyError traceback, not a one-line error"
-)
 def test_checkpoint_without_clip_weights_is_a_one_line_error(tmp_path):
     path = tmp_path / "not_clip.pt"
     torch.save({"foo": torch.zeros(3)}, path)
@@ -126,9 +123,6 @@ def test_unreadable_checkpoint_is_a_clear_error(tmp_path):
         sf.load_vlm("liv", str(path), 0, CPU)
 
 
-@pytest.mark.xfail(
-    raises=AssertionError, reason="read_checkpoint copies torch.load's message, several lines long for a non-torch file"
-)
 def test_unreadable_checkpoint_error_is_one_line(tmp_path):
     path = tmp_path / "model.pt"
     path.write_text("<html>not a torch file</html>")
