@@ -247,11 +247,12 @@ class SAC:
         self.qf = TwinQ(obs_dim, act_dim).to(device)
         self.qf_target = TwinQ(obs_dim, act_dim).to(device)
         self.qf_target.load_state_dict(self.qf.state_dict())
-        self.q_optimizer = torch.optim.Adam(self.qf.parameters(), lr=args.q_lr)
-        self.actor_optimizer = torch.optim.Adam(self.actor.parameters(), lr=args.policy_lr)
+        fused = torch.device(device).type == "cuda"  # one kernel per optimizer step on a GPU
+        self.q_optimizer = torch.optim.Adam(self.qf.parameters(), lr=args.q_lr, fused=fused)
+        self.actor_optimizer = torch.optim.Adam(self.actor.parameters(), lr=args.policy_lr, fused=fused)
         self.target_entropy = -args.target_entropy_scale * act_dim
         self.log_alpha = torch.zeros(1, requires_grad=True, device=device)  # alpha starts at 1
-        self.a_optimizer = torch.optim.Adam([self.log_alpha], lr=args.alpha_lr)
+        self.a_optimizer = torch.optim.Adam([self.log_alpha], lr=args.alpha_lr, fused=fused)
         self.gamma, self.tau = args.gamma, args.tau
 
     @torch.no_grad()

@@ -504,11 +504,12 @@ class SAC:
         self.qf = TwinQ(obs_dim, act_dim).to(device)
         self.qf_target = TwinQ(obs_dim, act_dim).to(device)
         self.qf_target.load_state_dict(self.qf.state_dict())
-        self.q_optimizer = torch.optim.Adam(self.qf.parameters(), lr=args.q_lr)
-        self.actor_optimizer = torch.optim.Adam(self.actor.parameters(), lr=args.policy_lr)
+        fused = torch.device(device).type == "cuda"  # one kernel per optimizer step on a GPU
+        self.q_optimizer = torch.optim.Adam(self.qf.parameters(), lr=args.q_lr, fused=fused)
+        self.actor_optimizer = torch.optim.Adam(self.actor.parameters(), lr=args.policy_lr, fused=fused)
         self.target_entropy = -args.target_entropy_scale * act_dim
         self.log_alpha = torch.zeros(1, requires_grad=True, device=device)  # alpha starts at 1
-        self.a_optimizer = torch.optim.Adam([self.log_alpha], lr=args.alpha_lr)
+        self.a_optimizer = torch.optim.Adam([self.log_alpha], lr=args.alpha_lr, fused=fused)
         self.gamma, self.tau = args.gamma, args.tau
 
     @torch.no_grad()
@@ -627,13 +628,15 @@ def directional_input(s, delta):
 def directional_loss_negative(r_D, s, s_k, s_g, d):
     """Eq. 4: mean(r_D(s (+) norm(s - s_{t-k})) - r_D(s (+) norm(s_g - s))): at the same s, the goal-ward proxy must
     outscore the observed (unsuccessful) change. Raw differences, no hinge (paper and authors' code)."""
-    return (r_D(directional_input(s, s - s_k), d) - r_D(directional_input(s, s_g - s), d)).mean()
+    observed, goalward = r_D(torch.cat([directional_input(s, s - s_k), directional_input(s, s_g - s)]), d).chunk(2)
+    return (observed - goalward).mean()  # (one batched call of the heads for both terms)
 
 
 def directional_loss_positive(r_D, s, s_k, d):
     """Eq. 7: mean(r_D(s (+) norm(s_{t-k} - s)) - r_D(s (+) norm(s - s_{t-k}))): on a positive, the reverse of the
     observed change must score lower than the change itself. Raw differences, no hinge."""
-    return (r_D(directional_input(s, s_k - s), d) - r_D(directional_input(s, s - s_k), d)).mean()
+    reverse, observed = r_D(torch.cat([directional_input(s, s_k - s), directional_input(s, s - s_k)]), d).chunk(2)
+    return (reverse - observed).mean()
 
 
 def episode_positive_end(success: np.ndarray) -> Optional[int]:
@@ -679,7 +682,7 @@ class EmbeddingReplayBuffer(ReplayBuffer):
         self.emb = torch.zeros(size, emb_dim, dtype=torch.float16, device=device)
         self.dist_to_goal = torch.zeros(size, device=device)
         # s_{t-k} is found, not copied: a row of `emb`, or (-1 - j) for row j of the reset frames o_0
-        self.k, self.emb_k_row = k, torch.zeros(size, dtype=torch.long, device=device)
+        self.k, self.emb_k_row = k, torch.zeros(size, dtype=torch.int32, device=device)
         self.reset_emb = torch.zeros(size // MAX_EPISODE_STEPS + 2, emb_dim, dtype=torch.float16, device=device)
         self.reset_ptr = 0
 
@@ -1010,7 +1013,8 @@ def main(args: Args) -> dict:
     # ALGO LOGIC: Algorithm 1's Init: the heads, the agents, s_g = phi_I(o_g), g = phi_L(l_g)
     pos_heads = RewardHeads(vlm.dim, vlm.dim).to(device)  # f^P_I, f^P_L
     dir_heads = RewardHeads(2 * vlm.dim, vlm.dim).to(device)  # f^D_I on x_t = norm(s_t) (+) norm(Delta s_t), f^D_L on d
-    head_optimizer = torch.optim.Adam([*pos_heads.parameters(), *dir_heads.parameters()], lr=args.head_lr)
+    head_params = [*pos_heads.parameters(), *dir_heads.parameters()]
+    head_optimizer = torch.optim.Adam(head_params, lr=args.head_lr, fused=device.type == "cuda")
     agent = SAC(obs_dim, act_dim, args, device)  # the VLM agent: evaluated and logged
     relay_agent = SAC(obs_dim, act_dim, args, device) if args.relay else None  # learns from r_task only
     render = FrameRenderer(env, args.render_quality)  # after the optimizers: see FrameRenderer

@@ -97,12 +97,13 @@ def test_eq4_calls_r_D_at_the_same_state_with_d():
         return x[:, D]
 
     sd.directional_loss_negative(recording, S, S_K, S_G, TEXT_D)
-    assert len(calls) == 2
-    for x, d in calls:
-        assert d is TEXT_D  # the text side is d = g - b, passed through untouched
-        assert x.shape == (2, 2 * D)
-        assert_close(x[:, :D], [[1.0, 0.0], [0.0, 1.0]])  # norm(s) in both terms
-    observed, proxy = (x[:, D:] for x, _ in calls)
+    # both terms go through the heads in one batched call: rows [observed; goal-ward proxy]
+    assert len(calls) == 1
+    x, d = calls[0]
+    assert d is TEXT_D  # the text side is d = g - b, passed through untouched
+    assert x.shape == (4, 2 * D)
+    assert_close(x[:, :D], [[1.0, 0.0], [0.0, 1.0]] * 2)  # norm(s) in both terms: the same state
+    observed, proxy = x[:2, D:], x[2:, D:]
     assert_close(observed, [[1.0, 0.0], [0.0, -1.0]])
     r10 = 1 / math.sqrt(10)
     assert_close(proxy, [[-r10, 3 * r10], [0.0, 1.0]])
