@@ -149,6 +149,7 @@ slurm_script() {
     echo "#SBATCH --output=$OUTPUT_DIR/slurm/%x_%A_%a.out"
     echo "set -euo pipefail"
     echo "cd $(printf '%q' "$REPO_ROOT")"
+    echo 'export OMP_NUM_THREADS="${OMP_NUM_THREADS:-${SLURM_CPUS_PER_TASK:-1}}"  # torch threads = the cores this task got'
     echo "COMMANDS=("
     local cmd
     for cmd in "${COMMANDS[@]}"; do echo "    ${cmd@Q}"; done
@@ -189,6 +190,12 @@ run_all() {
             eval "$cmd" || { echo "failed: $cmd" >&2; failed=1; }
         done
     else
+        # Share the cores between the runs: torch's default of one thread per core in each of N processes
+        # oversubscribes the machine and slows every run down several times.
+        if [[ -z "${OMP_NUM_THREADS:-}" ]]; then
+            export OMP_NUM_THREADS=$(( $(nproc) / WORKERS > 0 ? $(nproc) / WORKERS : 1 ))
+            echo "OMP_NUM_THREADS=$OMP_NUM_THREADS for each of $WORKERS parallel runs"
+        fi
         # xargs keeps WORKERS commands running; each logs to its own file ($0 = log, $1 = command).
         mkdir -p "$OUTPUT_DIR/logs"
         local worker='echo "$1  (log: $0)"; eval "$1" >"$0" 2>&1 || { echo "failed: $1" >&2; exit 1; }'
