@@ -715,7 +715,7 @@ class EpisodeFrames:
         self.r_D = torch.zeros(MAX_EPISODE_STEPS, device=device)
         self.reset(None)
 
-    def reset(self, reset_emb, reset_row: int = -1) -> None:
+    def reset(self, reset_emb, reset_row: Optional[int] = None) -> None:
         self.t, self.rows, self.success, self.transitions = 0, [], [], []
         self.reset_row = reset_row
         if reset_emb is not None:
