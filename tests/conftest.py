@@ -1,5 +1,6 @@
 """Shared helpers for the tests: import the scripts, run them as subprocesses, read their outputs."""
 import csv
+import importlib.util
 import json
 import os
 import subprocess
@@ -90,3 +91,12 @@ def write_positives(path, task="door-open", seed=0, successes=(False, True), vlm
             episode_ends=np.arange(1, n_ep + 1, dtype=np.int64) * steps,
         )
     return Path(path)
+
+
+def load_script(relative_path: str):
+    """Import a script that is not on sys.path (the ablations) from its file."""
+    path = ROOT / relative_path
+    spec = importlib.util.spec_from_file_location(path.stem, path)
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module

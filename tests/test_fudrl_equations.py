@@ -4,7 +4,6 @@ Every expected value is worked out by hand in the comment next to it, from the p
 directional reward `first_of_change` returns the first component of norm(Delta s), the part of x_t right after
 norm(s_t), so the losses can be worked out on paper.
 """
-import importlib.util
 import inspect
 import math
 
@@ -12,18 +11,10 @@ import pytest
 import torch
 
 import sac_fudrl as sd
-from conftest import ROOT
+from conftest import load_script
 
 D = 2  # embedding size of the hand-built examples
 
-
-def load_script(relative_path: str):
-    """Import a script that is not on sys.path (the ablations) from its file."""
-    path = ROOT / relative_path
-    spec = importlib.util.spec_from_file_location(path.stem, path)
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
 
 
 dir_only = load_script("ablations/sac_fudrl_dir_only.py")

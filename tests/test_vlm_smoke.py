@@ -6,7 +6,6 @@ episode ending at step 500 while training. The runs are subprocesses (one MuJoCo
 together two at a time when the module's first smoke test asks for one, each configuration once.
 """
 import csv
-import importlib.util
 import inspect
 import json
 import re
@@ -17,7 +16,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from conftest import ROOT, only_run_dir, read_episodes, read_scalars, run_python, run_script
+from conftest import load_script, only_run_dir, read_episodes, read_scalars, run_python, run_script
 
 STEPS, LEARNING_STARTS, LOG_EVERY = 550, 450, 50
 SMOKE_ARGS = (
@@ -72,13 +71,6 @@ def write_smoke_positives(path: Path) -> Path:
         )
     return path
 
-
-def load_script(relative_path: str):
-    path = ROOT / relative_path
-    spec = importlib.util.spec_from_file_location(path.stem, path)
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
 
 
 @dataclass
