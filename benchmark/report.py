@@ -355,28 +355,36 @@ def read_trace(path: Path) -> dict:
     return {k: np.array([float(r[k]) for r in rows]) for k in ("step", "r_P", "r_D")}
 
 
+def trace_paths(run: Run) -> dict:
+    """The run's Fig. 6 traces that exist and carry r_D (FuRL runs trace r_P only): {"positive": path, ...}."""
+    out = {}
+    for kind, name in (("positive", "success"), ("negative", "failure")):
+        path = run.path / "traces" / f"last_{name}.csv"
+        if path.is_file():
+            with open(path) as f:
+                if "r_D" in f.readline().strip().split(","):
+                    out[kind] = path
+    return out
+
+
 def has_traces(run: Run) -> bool:
-    """Both Fig. 6 traces, with an r_D column (FuRL runs trace r_P only)."""
-    for kind in ("success", "failure"):
-        path = run.path / "traces" / f"last_{kind}.csv"
-        if not path.is_file():
-            return False
-        with open(path) as f:
-            if "r_D" not in f.readline().strip().split(","):
-                return False
-    return True
+    """Both Fig. 6 traces, with an r_D column."""
+    return len(trace_paths(run)) == 2
 
 
 def find_trace_run(runs: dict, exp_name: str, task: str, seed: Optional[int]) -> Optional[Run]:
     """The run of Fig. 6: the requested setting (lowest seed), else the first run that has both traces."""
-    have = [r for _, r in sorted(runs.items()) if has_traces(r)]
-    wanted = [r for r in have if r.exp_name == exp_name and r.task == task and seed in (None, r.seed)]
-    return (wanted or have or [None])[0]
+    both = [r for _, r in sorted(runs.items()) if has_traces(r)]
+    some = [r for _, r in sorted(runs.items()) if trace_paths(r)]  # a run without a success has no positive trace
+    for have in (both, some):
+        wanted = [r for r in have if r.exp_name == exp_name and r.task == task and seed in (None, r.seed)]
+        if wanted or have:
+            return (wanted or have)[0]
+    return None
 
 
 def read_traces(run: Run) -> dict:
-    return {"positive": read_trace(run.path / "traces" / "last_success.csv"),
-            "negative": read_trace(run.path / "traces" / "last_failure.csv")}
+    return {kind: read_trace(path) for kind, path in trace_paths(run).items()}
 
 
 def high_rd_counts(traces: dict, threshold: float) -> dict:
@@ -400,8 +408,8 @@ def plot_traces(run: Run, traces: dict, threshold: float, path: Path) -> Path:
     ax_p.legend(fontsize=8)
     ax_d.legend(fontsize=8)
     ax_p.ticklabel_format(axis="y", useOffset=False)
-    ax_p.set_title(f"{run.task}, {run.exp_name}, seed {run.seed}\nhigh-r_D steps: "
-                   f"{high['positive']} (positive) vs {high['negative']} (negative)", fontsize=10)
+    counts = " vs ".join(f"{n} ({kind})" for kind, n in high.items())
+    ax_p.set_title(f"{run.task}, {run.exp_name}, seed {run.seed}\nhigh-r_D steps: {counts}", fontsize=10)
     fig.tight_layout()
     fig.savefig(path, dpi=120)
     plt.close(fig)
@@ -455,7 +463,7 @@ def build_report(runs: dict, out: Path, budget: Optional[int], w: int, threshold
     if run6 is not None:
         high = high_rd_counts(read_traces(run6), threshold)
         text = (f"### Fig. 6. High-r_D steps (r_D > {threshold}), {run6.task} `{run6.exp_name}` seed {run6.seed}"
-                f"\n\npositive episode: {high['positive']}, negative episode: {high['negative']}")
+                "\n\n" + ", ".join(f"{kind} episode: {n}" for kind, n in high.items()))
         if compare:
             p = paper["fig6_high_rd_steps"]
             text += f" (paper, door-open rho=0.05 lam=80: {p['positive']} and {p['negative']})"
