@@ -1009,6 +1009,7 @@ def main(args: Args) -> dict:
 
     env = make_env(args.task, args.seed)
     obs_dim, act_dim = env.observation_space.shape[0], env.action_space.shape[0]
+
     # ALGO LOGIC: Algorithm 1's Init: the heads, the agents, s_g = phi_I(o_g), g = phi_L(l_g)
     pos_heads = RewardHeads(vlm.dim, vlm.dim).to(device)  # f^P_I, f^P_L
     dir_heads = RewardHeads(2 * vlm.dim, vlm.dim).to(device)  # f^D_I on x_t = norm(s_t) (+) norm(Delta s_t), f^D_L on d
