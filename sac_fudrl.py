@@ -967,6 +967,12 @@ EPISODE_FIELDS = [
 RELAY_FREQS = (50, 100, 150, 200)  # FuRL: relay block length drawn per episode
 
 
+def relay_acts(t: int, relay_freq: int, episode: int) -> bool:
+    """Relay exploration: control alternates between the two agents in blocks of relay_freq steps, the VLM agent
+    starting even episodes and the relay agent odd ones."""
+    return (t // relay_freq + episode) % 2 == 1
+
+
 def main(args: Args) -> dict:
     check_common_args(args)
     check_vlm_args(args)
@@ -1057,7 +1063,7 @@ def main(args: Args) -> dict:
     ep.reset(s_0, rb.add_reset(s_0))
     for global_step in range(args.total_timesteps):
         # ALGO LOGIC: put action logic here; relay exploration alternates the agents in blocks of relay_freq steps
-        use_relay = relay_on and (ep.t // relay_freq + episode) % 2 == 1  # the starting agent alternates per episode
+        use_relay = relay_on and relay_acts(ep.t, relay_freq, episode)
         if global_step < args.learning_starts:
             action = env.action_space.sample()
         elif use_relay:

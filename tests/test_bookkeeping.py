@@ -230,3 +230,15 @@ def test_replay_samples_only_filled_rows_before_it_wraps():
     collect(rb, ep, 2, base=100, steps=7)
     torch.manual_seed(0)
     assert set(rb.sample_idx(2000).tolist()) == set(range(7))
+
+
+@pytest.mark.parametrize("module", [sf, sd], ids=["furl", "fudrl"])
+def test_relay_blocks_alternate_and_the_starting_agent_alternates_per_episode(module):
+    # relay_freq 50: episode 0 gives steps 0-49 to the VLM agent, 50-99 to the relay agent, 100-149 to the VLM
+    # agent again; episode 1 starts with the relay agent.
+    acts = lambda t, episode: module.relay_acts(t, 50, episode)  # noqa: E731
+    assert [acts(t, 0) for t in (0, 49, 50, 99, 100, 149, 150)] == [False, False, True, True, False, False, True]
+    assert [acts(t, 1) for t in (0, 49, 50, 99, 100)] == [True, True, False, False, True]
+    assert [acts(t, 2) for t in (0, 50)] == [False, True]
+    # relay_freq 200 over a 500-step episode: blocks [0, 200), [200, 400), [400, 500)
+    assert [module.relay_acts(t, 200, 0) for t in (199, 200, 399, 400, 499)] == [False, True, True, False, False]

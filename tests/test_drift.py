@@ -25,7 +25,7 @@ SHARED_BY_VLM_SCRIPTS = SHARED_BY_ALL + [
     "RANDOM_VLMS", "LIV_REPO", "LIV_FILE", "VLM", "tiny_clip", "clip_state_dict", "clip_from_openai_state_dict",
     "read_checkpoint", "hub_reachable", "download_liv", "load_vlm", "expert_policy", "goal_frame", "Head",
     "RewardHeads", "positional_loss_stage1", "positional_loss_stage2", "episode_positive_end", "RankingBuffer",
-    "check_positives_pipeline", "image_pipeline", "PositivesWriter", "write_trace", "RELAY_FREQS",
+    "check_positives_pipeline", "image_pipeline", "PositivesWriter", "write_trace", "RELAY_FREQS", "relay_acts",
 ]  # fmt: skip
 # Where sac_fudrl.py is allowed to differ from sac_furl.py: the directional stream and its bookkeeping.
 DIRECTIONAL = {
