@@ -64,10 +64,11 @@ def read_scalars(run_dir, tag: str) -> list:
     return [(s.step, s.value) for s in acc.Scalars(tag)]
 
 
-def write_positives(path, task="door-open", seed=0, successes=(False, True), vlm="random:tiny", emb_dim=8, steps=500, meta_update=None):
+def write_positives(path, task="door-open", seed=0, successes=(False, True), vlm="random:tiny", emb_dim=8, steps=500,
+                    meta_update=None, success_steps=(80, 110)):
     """A positives file in the documented format ("fudrl-positives/1"): one episode of `steps` per entry of
-    `successes`; a successful episode has `info["success"]` = 1 on its steps 80-109 (not sticky, as MetaWorld).
-    `meta_update` overrides metadata fields (to make a foreign file)."""
+    `successes`; a successful episode has `info["success"]` = 1 on its steps in range(*success_steps) (by default
+    80-109: not sticky, as MetaWorld). `meta_update` overrides metadata fields (to make a foreign file)."""
     rng = np.random.default_rng(0)
     n_ep, T = len(successes), len(successes) * steps
     obs = rng.uniform(-1, 1, (T, 39)).astype(np.float32)
@@ -75,7 +76,7 @@ def write_positives(path, task="door-open", seed=0, successes=(False, True), vlm
     success = np.zeros(T, bool)
     for e, ok in enumerate(successes):
         if ok:
-            success[e * steps + 80 : e * steps + 110] = True
+            success[e * steps + success_steps[0] : e * steps + success_steps[1]] = True
     meta = {"format": "fudrl-positives/1", "task": task, "seed": seed, "vlm": vlm, "emb_dim": emb_dim}
     meta.update(meta_update or {})
     with open(path, "wb") as f:  # a file object: np.savez would append ".npz" to a bare name

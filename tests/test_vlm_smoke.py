@@ -16,7 +16,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from conftest import load_script, only_run_dir, read_episodes, read_scalars, run_python, run_script
+from conftest import (
+    load_script, only_run_dir, read_episodes, read_scalars, run_python, run_script, write_positives,
+)
 
 STEPS, LEARNING_STARTS, LOG_EVERY = 550, 450, 50
 SMOKE_ARGS = (
@@ -47,29 +49,10 @@ PRELOAD_EPISODES, PRELOAD_FIRST_SUCCESS = 6, 60
 
 
 def write_smoke_positives(path: Path) -> Path:
-    """A positives file in the documented layout, written here without the scripts' own writer."""
-    rng = np.random.default_rng(0)
-    n = PRELOAD_EPISODES * 500
-    obs = rng.uniform(-1, 1, (n, 39)).astype(np.float32)
-    obs[:, -3:] = 0.0  # the goal is hidden
-    meta = {
-        "format": "fudrl-positives/1", "task": "door-open", "seed": 0, "vlm": "random:tiny", "emb_dim": 64,
-        "image": {"camera": "corner2", "render_size": 256, "crop": [32, 224], "flip": "vertical", "render_quality": "fast"},
-        "project_version": "0.1.0", "num_episodes": PRELOAD_EPISODES,
-    }  # fmt: skip
-    with open(path, "wb") as f:
-        np.savez(
-            f,
-            meta=np.array(json.dumps(meta)),
-            obs=obs,
-            actions=rng.uniform(-1, 1, (n, 4)).astype(np.float32),
-            next_obs=np.roll(obs, -1, axis=0),
-            success=np.tile(np.arange(500) >= PRELOAD_FIRST_SUCCESS, PRELOAD_EPISODES),
-            emb=rng.standard_normal((n, 64)).astype(np.float16),
-            reset_emb=rng.standard_normal((PRELOAD_EPISODES, 64)).astype(np.float16),
-            episode_ends=np.arange(1, PRELOAD_EPISODES + 1, dtype=np.int64) * 500,
-        )
-    return path
+    """A positives file in the documented layout, written without the scripts' own writer (conftest)."""
+    image = {"camera": "corner2", "render_size": 256, "crop": [32, 224], "flip": "vertical", "render_quality": "fast"}
+    return write_positives(path, successes=(True,) * PRELOAD_EPISODES, emb_dim=64, meta_update={"image": image},
+                           success_steps=(PRELOAD_FIRST_SUCCESS, 500))  # fmt: skip
 
 
 
