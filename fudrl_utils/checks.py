@@ -1,0 +1,117 @@
+"""Argument checks: bad input fails in one line, before any heavy work, and leaves nothing behind."""
+import math
+import os
+import re
+import sys
+from dataclasses import fields
+from pathlib import Path
+from typing import Optional
+
+
+class UsageError(SystemExit):
+    """A bad input: printed as one `error: ...` line, exit status 2 (as argparse and tyro)."""
+
+    def __init__(self, message: str):
+        super().__init__(message)  # str(error) is the message
+        self.code = 2  # the exit status; the message is printed by `fail`
+
+
+def fail(message: str):
+    print(f"error: {message}", file=sys.stderr, flush=True)
+    raise UsageError(message)
+
+
+_INTERVAL = re.compile(r"^\s*([\[(])\s*(-?inf|[-+0-9.e]+)\s*,\s*(-?inf|[-+0-9.e]+)\s*([\])])\s*$")
+
+
+def in_interval(value, interval: str) -> bool:
+    """`in_interval(0.5, "(0, 1]")`: `(`/`)` open, `[`/`]` closed, `inf` allowed as a bound."""
+    m = _INTERVAL.match(interval)
+    if m is None:
+        raise ValueError(f"bad interval {interval!r}")
+    lo_br, lo, hi, hi_br = m.groups()
+    lo, hi = float(lo), float(hi)
+    above = value > lo if lo_br == "(" else value >= lo
+    below = value < hi if hi_br == ")" else value <= hi
+    return above and below
+
+
+def check_ranges(args, ranges: dict) -> None:
+    """Every float field of `args` must be finite; every field named in `ranges` must lie in its interval.
+
+    A field that is None (an optional number left unset) is not checked.
+    """
+    for f in fields(args):
+        value = getattr(args, f.name)
+        if isinstance(value, float) and not math.isfinite(value):
+            fail(f"--{flag(f.name)} must be a finite number, got {value}")
+    for name, interval in ranges.items():
+        value = getattr(args, name)
+        if value is not None and not in_interval(value, interval):
+            fail(f"--{flag(name)} must lie in {interval}, got {value}")
+
+
+def flag(name: str) -> str:
+    return name.replace("_", "-")
+
+
+def resolve_task(task: str, tasks) -> str:
+    """Short name of a task; the full v3 name (`door-open-v3`) is accepted too."""
+    short = task[: -len("-v3")] if task.endswith("-v3") else task
+    if short not in tasks:
+        fail(f"unknown task {task!r}; choose one of: {', '.join(tasks)}")
+    return short
+
+
+def check_exp_name(name: str) -> None:
+    """The run folder's name is built from it: no path separators, no `..`, nothing empty."""
+    if not name or "/" in name or "\\" in name or name in (".", "..") or "\0" in name:
+        fail(f"--exp-name {name!r} must be a plain name (no '/', no '..'): it becomes part of the run folder's name")
+
+
+def _nearest_existing(path: Path) -> Path:
+    path = path.resolve()
+    while not path.exists():
+        path = path.parent
+    return path
+
+
+def check_writable_dir(path: str, what: str) -> None:
+    """`path` exists as a writable folder, or can be created (its nearest existing parent is writable)."""
+    p = Path(path)
+    if p.exists() and not p.is_dir():
+        fail(f"{what} {path!r} is a file, not a folder")
+    base = _nearest_existing(p)
+    if not base.is_dir() or not os.access(base, os.W_OK | os.X_OK):
+        fail(f"{what} {path!r} is not writable (checked {str(base)!r})")
+
+
+def check_new_file(path: Optional[str], what: str, overwrite: bool) -> None:
+    """A file the run will write: its folder must be writable, and an existing file is kept unless `overwrite`."""
+    if path is None:
+        return
+    p = Path(path)
+    if p.is_dir():
+        fail(f"{what} {path!r} is a folder, not a file")
+    if p.exists() and not overwrite:
+        fail(f"{what} {path!r} exists; pass --overwrite to replace it, or choose another path")
+    check_writable_dir(str(p.parent), f"{what}'s folder")
+
+
+def check_file(path: Optional[str], what: str) -> None:
+    if path is not None and not Path(path).is_file():
+        fail(f"{what}: no such file {path!r}")
+
+
+def make_run_dir(output_dir: str, run_name: str) -> Path:
+    """Create the run's folder exclusively: two runs started in the same second never share one."""
+    parent = Path(output_dir)
+    parent.mkdir(parents=True, exist_ok=True)
+    for n in range(1000):
+        run_dir = parent / (run_name if n == 0 else f"{run_name}_{n}")
+        try:
+            run_dir.mkdir()
+            return run_dir
+        except FileExistsError:
+            continue
+    fail(f"cannot create a new run folder for {run_name!r} under {output_dir!r}")

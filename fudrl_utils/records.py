@@ -1,0 +1,228 @@
+"""Run records and console output: episodes.csv, traces, summary.json, the metrics of paper Sec. V-C, the start
+block, the progress line and GIFs."""
+import csv
+import json
+import os
+import platform
+import subprocess
+import time
+from collections import deque
+from dataclasses import asdict
+from pathlib import Path
+from typing import Optional
+
+import numpy as np
+import torch
+
+from fudrl_utils import PROJECT_VERSION
+
+
+# Metrics (paper Section V-C)
+def running_average_success(successes: list, w: int) -> list:
+    """RAS(e; w) for every episode e: mean of z_i over the last w episodes, clipped at the first episode."""
+    z = np.asarray(successes, dtype=np.float64)
+    c = np.concatenate([[0.0], np.cumsum(z)])
+    e = np.arange(1, len(z) + 1)
+    lo = np.maximum(e - w, 0)
+    return list((c[e] - c[lo]) / (e - lo))
+
+
+def ras_at_budget(end_steps: list, successes: list, budget: int, w: int) -> Optional[float]:
+    """RAS at the episode whose end step is closest to the budget (the earlier one on a tie)."""
+    if not successes:
+        return None
+    e = int(np.argmin(np.abs(np.asarray(end_steps) - budget)))
+    return running_average_success(successes, w)[e]
+
+
+def time_to_first_success(successes: list) -> Optional[int]:
+    """TTFS: 1-based index of the first successful episode, or None."""
+    return next((i + 1 for i, z in enumerate(successes) if z), None)
+
+
+class EpisodeLog:
+    """`episodes.csv`, one row per finished episode, appended and flushed as it ends (a crash keeps every row).
+
+    `keep_rows` (resume): keep the first `keep_rows` rows of an existing file, drop the rest (written after the
+    checkpoint the run resumes from), and append from there.
+    """
+
+    def __init__(self, path: Path, fields: list, keep_rows: Optional[int] = None):
+        self.path, self.fields, self.end_steps, self.successes = Path(path), fields, [], []
+        rows = []
+        if keep_rows is not None:
+            with open(self.path, newline="") as f:
+                rows = list(csv.DictReader(f))[:keep_rows]
+            if len(rows) < keep_rows:
+                raise ValueError(f"{self.path} holds {len(rows)} episodes, the checkpoint {keep_rows}")
+        tmp = self.path.with_name(self.path.name + ".tmp")
+        with open(tmp, "w", newline="") as f:
+            w = csv.DictWriter(f, fieldnames=fields)
+            w.writeheader()
+            w.writerows(rows)
+        os.replace(tmp, self.path)
+        for row in rows:
+            self.end_steps.append(int(row["global_step"]))
+            self.successes.append(int(row["success"]))
+        self.file = open(self.path, "a", newline="")
+        self.writer = csv.DictWriter(self.file, fieldnames=fields)
+
+    def __len__(self) -> int:
+        return len(self.successes)
+
+    def write(self, row: dict) -> None:
+        self.writer.writerow(row)
+        self.file.flush()
+        self.end_steps.append(row["global_step"])
+        self.successes.append(int(row["success"]))
+
+    def close(self) -> None:
+        self.file.close()
+
+
+def write_trace(path: Path, columns: dict) -> None:
+    """Per-step rewards of one episode (Fig. 6), as a small CSV."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    with open(path, "w", newline="") as f:
+        w = csv.writer(f)
+        w.writerow(["step", *columns])
+        for t, values in enumerate(zip(*columns.values())):
+            w.writerow([t + 1, *(round(float(v), 6) for v in values)])
+
+
+def save_gif(frames: list, path: Path) -> None:
+    from PIL import Image
+
+    path.parent.mkdir(parents=True, exist_ok=True)
+    images = [Image.fromarray(f) for f in frames]
+    images[0].save(path, save_all=True, append_images=images[1:], duration=40, loop=0)
+
+
+def package_versions() -> dict:
+    from importlib.metadata import PackageNotFoundError, version
+
+    out = {"python": platform.python_version(), "project": PROJECT_VERSION}
+    for pkg in ("metaworld", "mujoco", "gymnasium", "open_clip_torch", "numpy"):
+        try:
+            out[pkg] = version(pkg)
+        except PackageNotFoundError:
+            out[pkg] = None
+    out.update(torch=torch.__version__, cuda=torch.version.cuda)  # "+cu130" tells a CUDA build from a CPU one
+    return out
+
+
+def git_commit() -> Optional[str]:
+    """HEAD of this checkout, with "-dirty" when it has uncommitted changes."""
+    try:
+        here = Path(__file__).resolve().parents[1]
+        git = lambda *cmd: subprocess.run(["git", *cmd], cwd=here, capture_output=True, text=True, timeout=5).stdout  # noqa: E731
+        commit = git("rev-parse", "HEAD").strip()
+        return (commit + ("-dirty" if git("status", "--porcelain", "--untracked-files=no").strip() else "")) or None
+    except Exception:
+        return None
+
+
+def write_summary(run_dir: Path, args, log: EpisodeLog, sps: float, wall_time: float, extra: dict) -> dict:
+    summary = {
+        "args": asdict(args),
+        "episodes": len(log.successes),
+        "ras_at_budget": ras_at_budget(log.end_steps, log.successes, args.total_timesteps, args.ras_window),
+        "ras_window": args.ras_window,
+        "ttfs": time_to_first_success(log.successes),
+        "sps": sps,
+        "wall_time_s": round(wall_time, 1),
+        "versions": package_versions(),
+        "git_commit": git_commit(),
+        **extra,
+    }
+    tmp = run_dir / "summary.json.tmp"
+    tmp.write_text(json.dumps(summary, indent=2))
+    os.replace(tmp, run_dir / "summary.json")
+    return summary
+
+
+def hyperparameters_text(args) -> str:
+    return "|param|value|\n|-|-|\n%s" % "\n".join(f"|{key}|{value}|" for key, value in vars(args).items())
+
+
+# Console
+def pick_device(cuda: bool) -> torch.device:
+    """CUDA when asked for and usable; otherwise the CPU, said loudly when CUDA was asked for explicitly."""
+    if cuda and torch.cuda.is_available():
+        return torch.device("cuda")
+    return torch.device("cpu")
+
+
+def cpu_has_bf16() -> bool:
+    """Native bfloat16 on this CPU (AVX512-BF16 or AMX): there autocast to bfloat16 speeds the image tower up."""
+    try:
+        flags = next((line for line in open("/proc/cpuinfo") if line.startswith("flags")), "").split()
+    except OSError:
+        return False
+    return "avx512_bf16" in flags or "amx_bf16" in flags
+
+
+def device_name(device: torch.device) -> str:
+    if device.type == "cuda":
+        return torch.cuda.get_device_name(device)
+    try:
+        for line in open("/proc/cpuinfo"):
+            if line.startswith("model name"):
+                return f"CPU: {line.split(':', 1)[1].strip()}"
+    except OSError:
+        pass
+    return f"CPU: {platform.processor() or platform.machine()}"
+
+
+def start_block(run_dir: Path, device: torch.device, cuda_asked: bool, extra: Optional[dict] = None) -> dict:
+    """The lines a long run starts with: where it writes, what it runs on, and whether the machine is overloaded."""
+    cores, load = os.cpu_count() or 1, os.getloadavg()[0]
+    info = {"run_dir": str(run_dir), "device": device.type, "device_name": device_name(device),
+            "torch_threads": torch.get_num_threads(), "cpu_cores": cores, "load_avg_1min": round(load, 2)}  # fmt: skip
+    print("-" * 100)
+    print(f"run folder    {run_dir}")
+    print(f"device        {info['device_name']}" + (" (CUDA)" if device.type == "cuda" else ""))
+    if device.type == "cpu" and cuda_asked:
+        print("              CUDA is not available: THIS RUN IS ON THE CPU (pass --no-cuda to silence this line)")
+    print(f"torch threads {info['torch_threads']} on {cores} cores; load average {load:.2f}")
+    for key, value in (extra or {}).items():
+        print(f"{key:<13} {value}")
+    if load > cores:
+        print(f"WARNING: the load average ({load:.1f}) exceeds the {cores} cores: other processes compete with this "
+              "run and torch's threads spin against theirs (runs can be 10x slower). Run fewer jobs at once, or give "
+              "each a share of the cores, e.g. OMP_NUM_THREADS=1 python ...")  # fmt: skip
+    print("-" * 100, flush=True)
+    return info
+
+
+def hms(seconds: float) -> str:
+    seconds = int(max(seconds, 0))
+    return f"{seconds // 3600}:{seconds % 3600 // 60:02d}:{seconds % 60:02d}"
+
+
+class Progress:
+    """Steps/s over a recent window (not since the start: the random phase runs far faster than training), and
+    the progress line: step / total, percent, speed, elapsed, ETA and what the caller adds."""
+
+    def __init__(self, total: int, start_step: int = 0, elapsed: float = 0.0, window: int = 10):
+        self.total, self.t0, self.elapsed0, self.start_step = total, time.time(), elapsed, start_step
+        self.marks = deque([(start_step, self.t0)], maxlen=window + 1)
+
+    def elapsed(self) -> float:
+        return self.elapsed0 + time.time() - self.t0
+
+    def mark(self, step: int) -> float:
+        """Record that `step` steps are done; returns steps/s over the window of the last marks."""
+        self.marks.append((step, time.time()))
+        (s0, t0), (s1, t1) = self.marks[0], self.marks[-1]
+        return (s1 - s0) / max(t1 - t0, 1e-9)
+
+    def rate(self, step: int) -> float:
+        """Steps/s of this process's part of the run (a resumed run counts from where it resumed)."""
+        return (step - self.start_step) / max(time.time() - self.t0, 1e-9)
+
+    def line(self, step: int, sps: float, **extra) -> str:
+        eta = (self.total - step) / sps if sps > 0 else float("inf")
+        tail = "".join(f" | {k} {v}" for k, v in extra.items())
+        return (f"step {step:,}/{self.total:,} ({100 * step / self.total:.1f}%) | {sps:.1f} steps/s | "
+                f"elapsed {hms(self.elapsed())} | ETA {hms(eta) if eta != float('inf') else '?'}{tail}")  # fmt: skip

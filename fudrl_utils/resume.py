@@ -1,0 +1,222 @@
+"""Checkpoints, resume and preemption: a killed run continues exactly where its checkpoint left it.
+
+`checkpoint.pt` in the run folder holds everything the loop needs to go on as if it had never stopped: the
+networks and optimizers, the filled part of the replay buffer, the ranking buffers, the running episode (down to
+MuJoCo's integration state), the loop counters and the Python / NumPy / torch RNG states. It is written to a
+temporary file and renamed, so a kill during the write leaves the previous checkpoint intact. `agent.pt` (the
+policy, critics and reward heads with the arguments that rebuild them) is written beside it; `tools/evaluate.py`
+reads it.
+"""
+import copy
+import os
+import random
+import signal
+import sys
+import time
+from dataclasses import asdict, fields
+from pathlib import Path
+from typing import Optional
+
+import numpy as np
+import torch
+
+from fudrl_utils.checks import fail
+
+CHECKPOINT, AGENT = "checkpoint.pt", "agent.pt"
+AGENT_FORMAT = "fudrl-agent/1"
+RESUMABLE_CHANGES = ("total_timesteps", "resume", "checkpoint_every", "output_dir")  # may differ on resume
+
+
+# Arguments
+def resume_args(args, defaults, script: str):
+    """The arguments of the run in `args.resume`: those given now must equal the run's, except the budget.
+
+    A flag left at its default takes the run's value, so `--resume RUN_DIR` alone continues a run as it was.
+    Returns (merged args, the checkpoint).
+    """
+    run_dir = Path(args.resume)
+    path = run_dir / CHECKPOINT
+    if not path.is_file():
+        fail(f"--resume {args.resume!r}: no {CHECKPOINT} there (runs write one every --checkpoint-every episodes)")
+    try:
+        ckpt = torch.load(path, map_location="cpu", weights_only=False)  # our own file, written by this code
+        saved = ckpt["args"]
+    except Exception as e:
+        fail(f"--resume {args.resume!r}: cannot read {CHECKPOINT} ({type(e).__name__}: {str(e)[:200]})")
+    if ckpt.get("script") != script:
+        fail(f"--resume {args.resume!r}: the checkpoint is of {ckpt.get('script')!r}, not of {script!r}")
+    merged = {}
+    for f in fields(args):
+        now, default, before = getattr(args, f.name), getattr(defaults, f.name), saved.get(f.name, getattr(defaults, f.name))
+        if f.name in RESUMABLE_CHANGES:
+            merged[f.name] = now if now != default else before
+        elif now == default or now == before:
+            merged[f.name] = before
+        else:
+            fail(f"--resume: --{f.name.replace('_', '-')} {now!r} differs from the run's {before!r}; only the budget "
+                 "(--total-timesteps) may change on resume")  # fmt: skip
+    merged["resume"] = args.resume
+    return type(args)(**merged), ckpt
+
+
+# RNG and environment state
+def rng_state() -> dict:
+    return {
+        "python": random.getstate(),
+        "numpy": np.random.get_state(),
+        "torch": torch.get_rng_state(),
+        "cuda": torch.cuda.get_rng_state_all() if torch.cuda.is_available() else None,
+    }
+
+
+def set_rng_state(state: dict) -> None:
+    random.setstate(state["python"])
+    np.random.set_state(state["numpy"])
+    torch.set_rng_state(state["torch"])
+    if state["cuda"] is not None and torch.cuda.is_available():
+        torch.cuda.set_rng_state_all(state["cuda"])
+
+
+def _plain(value) -> bool:
+    return value is None or isinstance(value, (bool, int, float, str, np.ndarray, np.generic))
+
+
+def STATE_SPEC() -> int:
+    """MuJoCo's integration state plus the solver's warm start: stepping on from it is bit-for-bit the same."""
+    import mujoco
+
+    return int(mujoco.mjtState.mjSTATE_INTEGRATION) | int(mujoco.mjtState.mjSTATE_WARMSTART)
+
+
+def env_state(env) -> dict:
+    """MuJoCo's full integration state and warm start, the env's plain attributes (path length, previous observation, reset
+    positions) and the action space's sampler."""
+    import mujoco
+
+    u = env.unwrapped
+    spec = STATE_SPEC()
+    mj = np.empty(mujoco.mj_stateSize(u.model, spec))
+    mujoco.mj_getState(u.model, u.data, mj, spec)
+    attrs = {k: copy.deepcopy(v) for k, v in vars(u).items() if _plain(v)}
+    return {"mj": mj, "attrs": attrs, "action_space": env.action_space.np_random.bit_generator.state,
+            "np_random": u.np_random.bit_generator.state}  # fmt: skip
+
+
+def set_env_state(env, state: dict) -> None:
+    import mujoco
+
+    u = env.unwrapped
+    for k, v in state["attrs"].items():
+        setattr(u, k, copy.deepcopy(v))
+    mujoco.mj_setState(u.model, u.data, state["mj"], STATE_SPEC())
+    # no mj_forward here: it would move the solver's warm start, and the next step recomputes everything
+    env.action_space.np_random.bit_generator.state = state["action_space"]
+    u.np_random.bit_generator.state = state["np_random"]
+
+
+# The state of the loop's objects
+def capture(objects: dict) -> dict:
+    """The state of each object: a module's or optimizer's state_dict, or the attributes of a buffer-like object
+    (tensors, dicts of tensors, plain values; of a tensor with one row per slot of a ring, only the filled rows)."""
+    return {name: _state(obj) for name, obj in objects.items() if obj is not None}
+
+
+def restore(objects: dict, state: dict) -> None:
+    for name, obj in objects.items():
+        if obj is not None:
+            _load(obj, state[name])
+
+
+def _state(obj):
+    if isinstance(obj, (torch.nn.Module, torch.optim.Optimizer)):
+        return obj.state_dict()
+    size, filled = getattr(obj, "size", None), len(obj) if hasattr(obj, "__len__") else None
+    out = {}
+    for key, value in vars(obj).items():
+        if isinstance(value, (torch.nn.Module, torch.optim.Optimizer)):
+            out[key] = value.state_dict()
+        elif isinstance(value, torch.Tensor):
+            out[key] = value[:filled].clone() if size is not None and value.dim() and len(value) == size else value.clone()
+        elif isinstance(value, dict) and all(isinstance(v, torch.Tensor) for v in value.values()):
+            out[key] = {k: v[:filled].clone() if size is not None and len(v) == size else v.clone() for k, v in value.items()}
+        elif isinstance(value, (bool, int, float, str, list, tuple, type(None))):
+            out[key] = copy.deepcopy(value)
+    return out
+
+
+def _load(obj, state) -> None:
+    if isinstance(obj, (torch.nn.Module, torch.optim.Optimizer)):
+        obj.load_state_dict(state)
+        return
+    for key, value in state.items():
+        current = getattr(obj, key)
+        if isinstance(current, (torch.nn.Module, torch.optim.Optimizer)):
+            current.load_state_dict(value)
+        elif isinstance(current, torch.Tensor):
+            with torch.no_grad():
+                current[: len(value)].copy_(value) if current.dim() else current.copy_(value)
+        elif isinstance(current, dict) and isinstance(value, dict):
+            for k, v in value.items():
+                current[k][: len(v)].copy_(v)
+        else:
+            setattr(obj, key, value)
+
+
+# Files
+def atomic_save(obj, path: Path) -> float:
+    """torch.save to a temporary file, then rename; returns the seconds it took."""
+    t0 = time.time()
+    tmp = path.with_name(path.name + ".tmp")
+    torch.save(obj, tmp)
+    os.replace(tmp, path)
+    return time.time() - t0
+
+
+def save_checkpoint(run_dir: Path, script: str, args, state: dict) -> float:
+    return atomic_save({**state, "script": script, "args": asdict(args)}, Path(run_dir) / CHECKPOINT)
+
+
+def save_agent(run_dir: Path, script: str, args, obs_dim: int, act_dim: int, global_step: int,
+               emb_dim: Optional[int], nets: dict) -> Path:  # fmt: skip
+    """`agent.pt`: state dicts of the policy, critics and reward heads, with what rebuilds them."""
+    agent = {"format": AGENT_FORMAT, "script": script, "args": asdict(args), "obs_dim": obs_dim, "act_dim": act_dim,
+             "emb_dim": emb_dim, "global_step": global_step,
+             **{name: net.state_dict() for name, net in nets.items() if net is not None}}  # fmt: skip
+    path = Path(run_dir) / AGENT
+    atomic_save(agent, path)
+    return path
+
+
+# Signals
+class Preemption:
+    """SIGTERM (Slurm's preemption, `scancel`) and SIGINT (Ctrl-C) ask the loop to checkpoint at the next step
+    boundary and exit; a second signal exits at once."""
+
+    EXIT = {signal.SIGTERM: 143, signal.SIGINT: 130}
+
+    def __init__(self):
+        self.signum = None
+        self.previous = {s: signal.signal(s, self.handle) for s in self.EXIT}
+
+    def handle(self, signum, frame) -> None:
+        if self.signum is not None:
+            print(f"\nsecond {signal.Signals(signum).name}: exiting now, without a checkpoint", flush=True)
+            os._exit(self.EXIT.get(signum, 1))
+        self.signum = signum
+        print(f"\n{signal.Signals(signum).name}: writing a checkpoint at the next step boundary, then exiting "
+              "(send it again to exit at once)", flush=True)  # fmt: skip
+
+    @property
+    def requested(self) -> bool:
+        return self.signum is not None
+
+    def exit(self, run_dir: Path, *to_close) -> None:
+        for thing in to_close:  # the episode log, the TensorBoard writer, the renderer
+            thing.close()
+        print(f"stopped by {signal.Signals(self.signum).name}: checkpoint written; continue with "
+              f"--resume {run_dir}", flush=True)  # fmt: skip
+        sys.exit(self.EXIT[self.signum])
+
+    def restore(self) -> None:
+        for s, handler in self.previous.items():
+            signal.signal(s, handler)
