@@ -1,24 +1,21 @@
-"""SAC on the sparse MetaWorld task reward only: the "SAC" rows of the FuD-RL paper's tables.
+"""SAC on the sparse task reward only: the "SAC" rows of the FuD-RL paper's Table III.
 
-Paper: "Rewarding Change Beyond State: Directional VLM Rewards for Sample-Efficient Robot RL" (FuD-RL).
+"Rewarding Change Beyond State: Directional VLM Rewards for Sample-Efficient Robot RL"; FuRL's SAC settings.
+The parent of sac_furl.py, which adds the VLM reward.
 Run:   python sac_baseline.py --task door-open --seed 0
-Docs:  README.md (settings, implementation details, outputs).
+Docs:  README.md (settings, implementation details, outputs). Plumbing (files, records): fudrl_utils/.
 """
 import os
 
 os.environ.setdefault("MUJOCO_GL", "egl")  # headless rendering: must be set before mujoco is imported
 
-import csv
-import json
+import atexit
 import math
-import platform
 import random
-import subprocess
-import sys
 import time
-from dataclasses import asdict, dataclass
+from dataclasses import dataclass
 from pathlib import Path
-from typing import Optional
+from typing import Literal, Optional
 
 import numpy as np
 import torch
@@ -26,7 +23,7 @@ import torch.nn as nn
 import torch.nn.functional as F
 import tyro
 
-PROJECT_VERSION = "0.1.0"
+from fudrl_utils import checks, positives_file, records, resume
 
 # The six paper tasks: goal text l_g (FuRL code) and task-specific baseline text l_b (authors' code).
 TASK_TEXTS = {
@@ -37,6 +34,10 @@ TASK_TEXTS = {
     "push": ("push the puck to a goal", "puck on table not at goal"),
     "button-press-topdown": ("press a button from the top", "unpressed button"),
 }
+Task = Literal[
+    "drawer-open", "door-open", "window-open", "window-close", "push", "button-press-topdown",
+    "drawer-open-v3", "door-open-v3", "window-open-v3", "window-close-v3", "push-v3", "button-press-topdown-v3",
+]  # fmt: skip
 MAX_EPISODE_STEPS = 500  # MetaWorld's max_path_length: truncation, never termination
 
 
@@ -62,14 +63,22 @@ class Args:
     """episodes between two captured videos"""
     output_dir: str = "runs"
     """folder that receives one sub-folder per run"""
+    save_model: bool = True
+    """save the trained agent (policy, critics, reward heads) to `agent.pt` at the end and with each checkpoint"""
+    checkpoint_every: int = 50
+    """episodes between two checkpoints (`checkpoint.pt`, to resume a killed run); 0: none"""
+    keep_checkpoint: bool = False
+    """keep `checkpoint.pt` after the run ends (to extend it later with --resume and a larger budget)"""
+    resume: Optional[str] = None
+    """continue the run in this run folder from its checkpoint.pt (the budget may change, nothing else)"""
 
     # Algorithm specific arguments
-    task: str = "door-open"
-    """MetaWorld v3 task: drawer-open, door-open, window-open, window-close, push, button-press-topdown"""
+    task: Task = "door-open"
+    """MetaWorld v3 task"""
     total_timesteps: int = 500_000
     """total environment steps of the run (the paper's budget: 500k = 1,000 episodes)"""
-    buffer_size: int = 500_000
-    """the replay memory buffer size"""
+    buffer_size: int = 1_000_000
+    """the replay memory buffer size (the authors' SAC baseline: 1,000,000; the VLM runs: 500,000)"""
     gamma: float = 0.99
     """the discount factor gamma"""
     tau: float = 0.01
@@ -88,49 +97,38 @@ class Args:
     """target entropy = -scale * act_dim (FuRL: -act_dim / 2)"""
     preload_positives: Optional[str] = None
     """a positives file (written by `sac_furl.py --save-positives`) whose episodes go into the replay buffer first"""
-    num_preload: int = 50
-    """how many successful episodes of the positives file to preload"""
+    num_preload: Optional[int] = None
+    """how many successful episodes of the positives file to preload (default: all it holds; the paper: 50)"""
     log_every: int = 1000
-    """steps between two loss / SPS log lines (each one syncs with the device)"""
+    """steps between two progress lines and loss logs (each one syncs with the device)"""
     ras_window: int = 150
     """window w (episodes) of the running average success RAS(e; w)"""
 
 
-# TRY NOT TO MODIFY: argument checks, so that bad input fails in one line before any heavy work
-def fail(message: str):
-    sys.exit(f"error: {message}")
+ARG_RANGES = {  # every float must also be finite
+    "video_interval": "[1, inf)", "checkpoint_every": "[0, inf)", "total_timesteps": "[1, inf)",
+    "buffer_size": "[1, inf)", "gamma": "[0, 1]", "tau": "(0, 1]", "batch_size": "[1, inf)",
+    "learning_starts": "[0, inf)", "policy_lr": "(0, inf)", "q_lr": "(0, inf)", "alpha_lr": "(0, inf)",
+    "target_entropy_scale": "[0, inf)", "num_preload": "[1, inf)", "log_every": "[1, inf)", "ras_window": "[1, inf)",
+}  # fmt: skip
 
 
-def resolve_task(task: str) -> str:
-    """Short name of a paper task; the full v3 name (`door-open-v3`) is accepted too."""
-    short = task[: -len("-v3")] if task.endswith("-v3") else task
-    if short not in TASK_TEXTS:
-        fail(f"unknown task {task!r}; choose one of: {', '.join(TASK_TEXTS)}")
-    return short
-
-
-def check_common_args(args) -> None:
-    args.task = resolve_task(args.task)
-    if args.total_timesteps <= 0:
-        fail(f"--total-timesteps must be positive, got {args.total_timesteps}")
-    if args.learning_starts < 0:
-        fail(f"--learning-starts must be >= 0, got {args.learning_starts}")
+def check_args(args: Args) -> None:
+    """Every bad input is one line here, before anything heavy runs or anything is written."""
+    args.task = checks.resolve_task(args.task, TASK_TEXTS)
+    checks.check_ranges(args, ARG_RANGES)
+    checks.check_exp_name(args.exp_name)
     if args.total_timesteps <= args.learning_starts:
-        fail(
-            f"--total-timesteps ({args.total_timesteps}) must exceed --learning-starts ({args.learning_starts}): "
-            "no update would ever run"
-        )
-    if args.batch_size <= 0 or args.buffer_size < args.batch_size:
-        fail(f"need 0 < --batch-size <= --buffer-size, got {args.batch_size} and {args.buffer_size}")
-    if args.num_preload <= 0:
-        fail(f"--num-preload must be positive, got {args.num_preload}")
-    if args.preload_positives is not None and not Path(args.preload_positives).is_file():
-        fail(f"--preload-positives: no such file {args.preload_positives!r}")
-    if args.ras_window <= 0 or args.log_every <= 0 or args.video_interval <= 0:
-        fail("--ras-window, --log-every and --video-interval must be positive")
+        checks.fail(f"--total-timesteps ({args.total_timesteps}) must exceed --learning-starts ({args.learning_starts}): "
+                    "no update would ever run")  # fmt: skip
+    if args.buffer_size < args.batch_size:
+        checks.fail(f"--buffer-size {args.buffer_size} must hold a batch ({args.batch_size})")
+    checks.check_file(args.preload_positives, "--preload-positives")
+    if args.resume is None:
+        checks.check_writable_dir(args.output_dir, "--output-dir")
 
 
-# TRY NOT TO MODIFY: the environment
+# TRY NOT TO MODIFY: the environment and the image pipeline
 def make_env(task: str, seed: int):
     """MetaWorld v3 task with a fixed goal, as FuRL's `-goal-hidden` envs.
 
@@ -138,7 +136,6 @@ def make_env(task: str, seed: int):
     `reset(seed=...)`); the 3 goal dimensions of the 39-d observation are zeros. Episodes are truncated at
     500 steps and never terminate.
     """
-    import metaworld  # noqa: F401  (registers nothing we need; imported here so `--help` stays fast)
     from metaworld.env_dict import ALL_V3_ENVIRONMENTS_GOAL_HIDDEN
 
     env = ALL_V3_ENVIRONMENTS_GOAL_HIDDEN[f"{task}-v3-goal-hidden"](seed=seed)
@@ -164,6 +161,7 @@ class FrameRenderer:
         if quality == "fast":
             self.env.model.vis.quality.offsamples = 0  # read when the GL context is made
         self.renderer = mujoco.Renderer(self.env.model, self.size, self.size)
+        atexit.register(self.close)  # also when the run ends in an error: see close()
         if quality == "fast":
             self.renderer.scene.flags[mujoco.mjtRndFlag.mjRND_SHADOW] = 0
             self.renderer.scene.flags[mujoco.mjtRndFlag.mjRND_REFLECTION] = 0
@@ -177,44 +175,43 @@ class FrameRenderer:
     def after_reset(self) -> None:
         self.mujoco.mj_forward(self.env.model, self.env.data)  # else window-close shows a stale frame
 
-
-def save_gif(frames: list, path: Path) -> None:
-    from PIL import Image
-
-    path.parent.mkdir(parents=True, exist_ok=True)
-    images = [Image.fromarray(f) for f in frames]
-    images[0].save(path, save_all=True, append_images=images[1:], duration=40, loop=0)
+    def close(self) -> None:
+        """Free the GL context on every exit path: left to the interpreter's teardown, it raises EGL errors."""
+        self.renderer.close()
+        atexit.unregister(self.close)
 
 
-# ALGO LOGIC: SAC networks (CleanRL's, with the twin critics in one batched module as LeanRL)
-LOG_STD_MAX = 2
-LOG_STD_MIN = -5
+# ALGO LOGIC: networks start as FuRL's (Flax defaults)
+def dense_init_(layer: nn.Linear) -> nn.Linear:
+    """Flax Dense's default init (FuRL's networks): LeCun-normal kernel (truncated at 2 sigma), zero bias."""
+    std = math.sqrt(1.0 / layer.in_features) / 0.87962566103423978  # the truncation's variance correction
+    nn.init.trunc_normal_(layer.weight, std=std, a=-2 * std, b=2 * std)
+    nn.init.zeros_(layer.bias)
+    return layer
 
 
+# ALGO LOGIC: SAC (FuRL's: tanh-Gaussian actor with softplus std, twin critics batched as in LeanRL)
 class Actor(nn.Module):
-    """Tanh-Gaussian policy, 256-256 ReLU; MetaWorld actions already lie in [-1, 1]."""
+    """Tanh-Gaussian policy, 256-256 ReLU; std = softplus(layer) + 1e-3, no log-std bounds (FuRL code)."""
 
     def __init__(self, obs_dim: int, act_dim: int, hidden: int = 256):
         super().__init__()
-        self.fc1 = nn.Linear(obs_dim, hidden)
-        self.fc2 = nn.Linear(hidden, hidden)
-        self.fc_mean = nn.Linear(hidden, act_dim)
-        self.fc_logstd = nn.Linear(hidden, act_dim)
+        self.fc1 = dense_init_(nn.Linear(obs_dim, hidden))
+        self.fc2 = dense_init_(nn.Linear(hidden, hidden))
+        self.fc_mean = dense_init_(nn.Linear(hidden, act_dim))
+        self.fc_std = dense_init_(nn.Linear(hidden, act_dim))
 
     def forward(self, x):
         x = F.relu(self.fc2(F.relu(self.fc1(x))))
-        mean = self.fc_mean(x)
-        log_std = torch.tanh(self.fc_logstd(x))
-        log_std = LOG_STD_MIN + 0.5 * (LOG_STD_MAX - LOG_STD_MIN) * (log_std + 1)  # CleanRL's squashing
-        return mean, log_std
+        return self.fc_mean(x), F.softplus(self.fc_std(x)) + 1e-3  # starts near softplus(0) = 0.69
 
     def get_action(self, x):
-        mean, log_std = self(x)
-        normal = torch.distributions.Normal(mean, log_std.exp())
-        x_t = normal.rsample()
-        action = torch.tanh(x_t)
-        log_prob = normal.log_prob(x_t) - torch.log(1 - action.pow(2) + 1e-6)
-        return action, log_prob.sum(-1), torch.tanh(mean)
+        """(sampled action, its log-probability, the deterministic action tanh(mean))."""
+        mean, std = self(x)
+        u = torch.distributions.Normal(mean, std).rsample()
+        # log pi(a) = log N(u) - log|d tanh(u)/du|, with log(1 - tanh(u)^2) = 2 (log 2 - u - softplus(-2u)), exact
+        log_prob = torch.distributions.Normal(mean, std).log_prob(u) - 2 * (math.log(2) - u - F.softplus(-2 * u))
+        return torch.tanh(u), log_prob.sum(-1), torch.tanh(mean)
 
 
 class TwinQ(nn.Module):
@@ -226,9 +223,9 @@ class TwinQ(nn.Module):
         self.weights = nn.ParameterList()
         self.biases = nn.ParameterList()
         for d_in, d_out in zip(dims[:-1], dims[1:]):
-            bound = 1 / math.sqrt(d_in)  # nn.Linear's default init, per critic
-            self.weights.append(nn.Parameter(torch.empty(n, d_in, d_out).uniform_(-bound, bound)))
-            self.biases.append(nn.Parameter(torch.empty(n, 1, d_out).uniform_(-bound, bound)))
+            std = math.sqrt(1.0 / d_in) / 0.87962566103423978  # Flax Dense's LeCun-normal, per critic (dense_init_)
+            self.weights.append(nn.Parameter(nn.init.trunc_normal_(torch.empty(n, d_in, d_out), std=std, a=-2 * std, b=2 * std)))
+            self.biases.append(nn.Parameter(torch.zeros(n, 1, d_out)))
 
     def forward(self, obs, actions):
         x = torch.cat([obs, actions], -1).expand(len(self.weights[0]), -1, -1)
@@ -240,7 +237,8 @@ class TwinQ(nn.Module):
 
 
 class SAC:
-    """Soft actor-critic with FuRL's settings: twin critics, learned temperature, one step of each per call."""
+    """Soft actor-critic as FuRL's train_step: actor and temperature against the current critics, then the critics
+    against targets from the actor and temperature of before this step, then the Polyak update."""
 
     def __init__(self, obs_dim: int, act_dim: int, args, device):
         self.actor = Actor(obs_dim, act_dim).to(device)
@@ -261,40 +259,35 @@ class SAC:
 
     def update(self, obs, actions, rewards, next_obs, dones) -> dict:
         alpha = self.log_alpha.exp().detach()
-        with torch.no_grad():
+        with torch.no_grad():  # the critics' target, from the actor and alpha of before this step (FuRL)
             next_actions, next_log_pi, _ = self.actor.get_action(next_obs)
             min_q_next = self.qf_target(next_obs, next_actions).min(0).values - alpha * next_log_pi
             target_q = rewards + (1 - dones) * self.gamma * min_q_next  # done = terminated only
+
+        pi, log_pi, _ = self.actor.get_action(obs)
+        actor_loss = (alpha * log_pi - self.qf(obs, pi).min(0).values).mean()
+        alpha_loss = (-self.log_alpha.exp() * (log_pi.detach() + self.target_entropy)).mean()  # FuRL: -alpha (log pi + H)
+        self.actor_optimizer.zero_grad()
+        self.a_optimizer.zero_grad()
+        (actor_loss + alpha_loss).backward()  # the critics' gradients from this loss are cleared below
+        self.actor_optimizer.step()
+        self.a_optimizer.step()
+
         q = self.qf(obs, actions)
         qf_loss = (q - target_q).pow(2).mean(1).sum()  # qf1_loss + qf2_loss
         self.q_optimizer.zero_grad()
         qf_loss.backward()
         self.q_optimizer.step()
 
-        pi, log_pi, _ = self.actor.get_action(obs)
-        actor_loss = (alpha * log_pi - self.qf(obs, pi).min(0).values).mean()
-        self.actor_optimizer.zero_grad()
-        actor_loss.backward()
-        self.actor_optimizer.step()
-
-        alpha_loss = (-self.log_alpha.exp() * (log_pi.detach() + self.target_entropy)).mean()
-        self.a_optimizer.zero_grad()
-        alpha_loss.backward()
-        self.a_optimizer.step()
-
         with torch.no_grad():  # Polyak averaging of both target critics in one fused op
             torch._foreach_lerp_(list(self.qf_target.parameters()), list(self.qf.parameters()), self.tau)
-        return {
-            "qf_loss": qf_loss.detach(),
-            "qf_values": q.detach().mean(),
-            "actor_loss": actor_loss.detach(),
-            "alpha_loss": alpha_loss.detach(),
-            "alpha": alpha,
-        }
+        return {"qf_loss": qf_loss.detach(), "qf_values": q.detach().mean(), "actor_loss": actor_loss.detach(),
+                "alpha_loss": alpha_loss.detach(), "alpha": alpha}  # fmt: skip
 
 
+# ALGO LOGIC: buffers: replay (r_task only, never a shaped reward), and the positive / negative rings
 class ReplayBuffer:
-    """Transitions on the training device; `r_task` is stored, never a shaped reward."""
+    """Transitions on the training device; `sample` returns float32 tensors."""
 
     def __init__(self, size: int, obs_dim: int, act_dim: int, device):
         self.size, self.ptr, self.full, self.device = size, 0, False, device
@@ -321,262 +314,175 @@ class ReplayBuffer:
     def sample_idx(self, batch_size: int) -> torch.Tensor:
         return torch.randint(0, len(self), (batch_size,), device=self.device)
 
-
-# TRY NOT TO MODIFY: positives files (format in README.md, "Outputs")
-POSITIVES_FORMAT = "fudrl-positives/1"
-
-
-def load_positives(path: str, task: str, seed: int, num_episodes: int, vlm: Optional[str] = None) -> dict:
-    """Read the first `num_episodes` successful episodes of a positives file, after checking what it was made for.
-
-    A file made for another task, seed or VLM (when `vlm` is given) is an error, never a silent mix.
-    """
-    try:
-        with np.load(path, allow_pickle=False) as f:
-            data = {k: f[k] for k in f.files}  # each read of an npz member decompresses it again: read once
-        meta = json.loads(str(data["meta"]))
-    except Exception as e:  # a truncated or foreign file
-        fail(f"--preload-positives: {path!r} is not a positives file ({type(e).__name__}: {e})")
-    missing = {"obs", "actions", "next_obs", "success", "episode_ends"} - set(data)
-    if missing:
-        fail(f"--preload-positives: {path!r} lacks {sorted(missing)}")
-    if meta.get("format") != POSITIVES_FORMAT:
-        fail(f"--preload-positives: {path!r} has format {meta.get('format')!r}, expected {POSITIVES_FORMAT!r}")
-    for key, want in (("task", task), ("seed", seed)) + ((("vlm", vlm),) if vlm is not None else ()):
-        if meta.get(key) != want:
-            fail(f"--preload-positives: {path!r} was made for {key} {meta.get(key)!r}, this run has {key} {want!r}")
-    ends = data["episode_ends"]
-    starts = np.concatenate([[0], ends[:-1]])
-    if np.any(ends - starts != MAX_EPISODE_STEPS):  # MetaWorld episodes always run 500 steps
-        fail(f"--preload-positives: {path!r} holds episodes that are not {MAX_EPISODE_STEPS} steps long")
-    success = data["success"]
-    chosen = [e for e in range(len(ends)) if success[starts[e] : ends[e]].any()][:num_episodes]
-    if len(chosen) < num_episodes:
-        fail(f"--preload-positives: {path!r} holds {len(chosen)} successful episodes, --num-preload asks for {num_episodes}")
-    episodes = []
-    for e in chosen:
-        sl = slice(starts[e], ends[e])
-        ep = {k: data[k][sl] for k in ("obs", "actions", "next_obs", "success")}
-        if "emb" in data and vlm is not None:
-            ep["emb"], ep["reset_emb"] = data["emb"][sl], data["reset_emb"][e]
-        episodes.append(ep)
-    return {"meta": meta, "episodes": episodes}
+    def sample(self, batch_size: int) -> dict:
+        idx = self.sample_idx(batch_size)
+        names = ("obs", "actions", "r_task", "next_obs", "dones")
+        return {"idx": idx, **{name: getattr(self, name)[idx] for name in names}}
 
 
-def check_preload_fits(preload: dict, buffer_size: int) -> None:
-    n = sum(len(ep["success"]) for ep in preload["episodes"])
-    if n > buffer_size:
-        fail(f"--preload-positives: {n} transitions do not fit in --buffer-size {buffer_size}")
-
-
-# TRY NOT TO MODIFY: metrics (paper Section V-C) and run records
-def running_average_success(successes: list, w: int) -> list:
-    """RAS(e; w) for every episode e: mean of z_i over the last w episodes, clipped at the first episode."""
-    z = np.asarray(successes, dtype=np.float64)
-    c = np.concatenate([[0.0], np.cumsum(z)])
-    e = np.arange(1, len(z) + 1)
-    lo = np.maximum(e - w, 0)
-    return list((c[e] - c[lo]) / (e - lo))
-
-
-def ras_at_budget(end_steps: list, successes: list, budget: int, w: int) -> Optional[float]:
-    """RAS at the episode whose end step is closest to the budget (the earlier one on a tie)."""
-    if not successes:
-        return None
-    e = int(np.argmin(np.abs(np.asarray(end_steps) - budget)))
-    return running_average_success(successes, w)[e]
-
-
-def time_to_first_success(successes: list) -> Optional[int]:
-    """TTFS: 1-based index of the first successful episode, or None."""
-    return next((i + 1 for i, z in enumerate(successes) if z), None)
-
-
-class EpisodeLog:
-    """`episodes.csv`, one row per finished episode, appended and flushed as it ends (a crash keeps every row)."""
-
-    def __init__(self, path: Path, fields: list):
-        self.fields = fields
-        self.file = open(path, "w", newline="")
-        self.writer = csv.DictWriter(self.file, fieldnames=fields)
-        self.writer.writeheader()
-        self.end_steps, self.successes = [], []
-
-    def write(self, row: dict) -> None:
-        self.writer.writerow(row)
-        self.file.flush()
-        self.end_steps.append(row["global_step"])
-        self.successes.append(int(row["success"]))
-
-    def close(self) -> None:
-        self.file.close()
-
-
-def package_versions() -> dict:
-    from importlib.metadata import PackageNotFoundError, version
-
-    out = {"python": platform.python_version(), "project": PROJECT_VERSION}
-    for pkg in ("metaworld", "mujoco", "gymnasium", "open_clip_torch", "numpy"):
-        try:
-            out[pkg] = version(pkg)
-        except PackageNotFoundError:
-            out[pkg] = None
-    out.update(torch=torch.__version__, cuda=torch.version.cuda)  # "+cu130" tells a CUDA build from a CPU one
-    return out
-
-
-def git_commit() -> Optional[str]:
-    """HEAD of the checkout the script lives in, with "-dirty" when it has uncommitted changes."""
-    try:
-        here = Path(__file__).resolve().parent
-        git = lambda *cmd: subprocess.run(["git", *cmd], cwd=here, capture_output=True, text=True, timeout=5).stdout  # noqa: E731
-        commit = git("rev-parse", "HEAD").strip()
-        return (commit + ("-dirty" if git("status", "--porcelain", "--untracked-files=no").strip() else "")) or None
-    except Exception:
-        return None
-
-
-def write_summary(run_dir: Path, args, log: EpisodeLog, sps: float, extra: dict) -> dict:
-    summary = {
-        "args": asdict(args),
-        "episodes": len(log.successes),
-        "ras_at_budget": ras_at_budget(log.end_steps, log.successes, args.total_timesteps, args.ras_window),
-        "ras_window": args.ras_window,
-        "ttfs": time_to_first_success(log.successes),
-        "sps": sps,
-        "versions": package_versions(),
-        "git_commit": git_commit(),
-        **extra,
-    }
-    (run_dir / "summary.json").write_text(json.dumps(summary, indent=2))
-    return summary
-
-
-def seed_everything(seed: int, torch_deterministic: bool) -> None:
-    random.seed(seed)
-    np.random.seed(seed)
-    torch.manual_seed(seed)
-    torch.backends.cudnn.deterministic = torch_deterministic
-
-
+# TRY NOT TO MODIFY: the loop's bookkeeping
 EPISODE_FIELDS = ["global_step", "episode", "success", "first_success_step", "episodic_return", "wall_time"]
 
 
-def main(args: Args) -> dict:
-    check_common_args(args)
-    preload = None
-    if args.preload_positives:  # read and check before any heavy work
-        preload = load_positives(args.preload_positives, args.task, args.seed, args.num_preload)
-        check_preload_fits(preload, args.buffer_size)
-    run_name = f"{args.task}__{args.exp_name}__{args.seed}__{int(time.time())}"
-    run_dir = Path(args.output_dir) / run_name
-    run_dir.mkdir(parents=True, exist_ok=True)
+def log_episode(writer, log, run_dir: Path, args, success: list, global_step: int, elapsed: float, frames: list) -> dict:
+    """One finished episode: its row of episodes.csv, the console line and the scalars."""
+    success = np.asarray(success, dtype=bool)
+    row = {
+        "global_step": global_step,
+        "episode": len(log) + 1,
+        "success": int(success.any()),  # success at any step (authors' code)
+        "first_success_step": int(np.argmax(success)) + 1 if success.any() else "",
+        "episodic_return": float(success.sum() - len(success)),  # r_task = success - 1 per step
+        "wall_time": round(elapsed, 2),
+    }
+    log.write(row)
+    ras = records.running_average_success(log.successes, args.ras_window)[-1]
+    print(f"episode={row['episode']}, global_step={global_step}, success={row['success']}, ras={ras:.3f}")
+    writer.add_scalar("charts/episodic_success", row["success"], global_step)
+    writer.add_scalar("charts/episodic_return", row["episodic_return"], global_step)
+    writer.add_scalar("charts/ras", ras, global_step)
+    ttfs = records.time_to_first_success(log.successes)
+    if ttfs is not None:
+        writer.add_scalar("charts/ttfs", ttfs, global_step)
+    if frames:
+        records.save_gif(frames, run_dir / "videos" / f"episode_{row['episode']}.gif")
+    return row
 
+
+def main(args: Args) -> dict:
+    # TRY NOT TO MODIFY: checks, then the run folder (a start that fails writes nothing)
+    ckpt = None
+    if args.resume is not None:
+        args, ckpt = resume.resume_args(args, Args(), Path(__file__).stem)
+    check_args(args)
+    preload = None
+    if args.preload_positives and ckpt is None:  # read and check before any heavy work: the state part only
+        preload = positives_file.load(args.preload_positives, args.task, args.seed, args.num_preload, MAX_EPISODE_STEPS)
+        positives_file.check_fits(preload, args.buffer_size)
+    device = records.pick_device(args.cuda)
+    run_name = f"{args.task}__{args.exp_name}__{args.seed}__{int(time.time())}"
+    run_dir = Path(args.resume) if ckpt else checks.make_run_dir(args.output_dir, run_name)
+    start = records.start_block(run_dir, device, args.cuda)
     if args.track:
         import wandb
 
-        wandb.init(
-            project=args.wandb_project_name,
-            entity=args.wandb_entity,
-            sync_tensorboard=True,
-            config=vars(args),
-            name=run_name,
-            save_code=True,
-        )
+        wandb.init(project=args.wandb_project_name, entity=args.wandb_entity, sync_tensorboard=True, config=vars(args),
+                   name=run_dir.name, save_code=True)  # fmt: skip
     from torch.utils.tensorboard import SummaryWriter
 
-    writer = SummaryWriter(str(run_dir))
-    writer.add_text(
-        "hyperparameters",
-        "|param|value|\n|-|-|\n%s" % ("\n".join([f"|{key}|{value}|" for key, value in vars(args).items()])),
-    )
+    start_step = ckpt["loop"]["global_step"] if ckpt else 0
+    writer = SummaryWriter(str(run_dir), purge_step=start_step + 1 if ckpt else None)  # no duplicate steps on resume
+    writer.add_text("hyperparameters", records.hyperparameters_text(args))
 
     # TRY NOT TO MODIFY: seeding
-    seed_everything(args.seed, args.torch_deterministic)
-    device = torch.device("cuda" if torch.cuda.is_available() and args.cuda else "cpu")
+    random.seed(args.seed)
+    np.random.seed(args.seed)
+    torch.manual_seed(args.seed)
+    torch.backends.cudnn.deterministic = args.torch_deterministic
 
     env = make_env(args.task, args.seed)
     obs_dim, act_dim = env.observation_space.shape[0], env.action_space.shape[0]
-    agent = SAC(obs_dim, act_dim, args, device)  # before any renderer: see FrameRenderer
-    render = FrameRenderer(env, "fast") if args.capture_video else None
+    agent = SAC(obs_dim, act_dim, args, device)
+    render = FrameRenderer(env, "fast") if args.capture_video else None  # after the optimizers: see FrameRenderer
     rb = ReplayBuffer(args.buffer_size, obs_dim, act_dim, device)
     if preload is not None:
-        for ep in preload["episodes"]:
-            for t in range(len(ep["success"])):
-                rb.add(ep["obs"][t], ep["actions"][t], float(ep["success"][t]) - 1.0, ep["next_obs"][t], False)
-        print(f"preloaded {len(preload['episodes'])} successful episodes ({len(rb)} transitions) into the replay buffer")
+        for e in preload["episodes"]:
+            for t in range(MAX_EPISODE_STEPS):
+                rb.add(e["obs"][t], e["actions"][t], float(e["success"][t]) - 1.0, e["next_obs"][t], False)
+        print(f"preloaded {len(preload['episodes'])} successful episodes of {preload['path']} ({len(rb)} transitions) "
+              "into the replay buffer")  # fmt: skip
+    obs, _ = env.reset()
+    ep_success, frames, elapsed = [], [], 0.0
 
-    log = EpisodeLog(run_dir / "episodes.csv", EPISODE_FIELDS)
-    start_time = time.time()
-    episode, ep_return, ep_first_success, frames = 0, 0.0, None, []
+    # TRY NOT TO MODIFY: resume, checkpoints and the agent file
+    nets = {"agent": agent, "rb": rb}
+    if ckpt is not None:  # the state of the step boundary the checkpoint was written at
+        loop = ckpt["loop"]
+        resume.restore(nets, ckpt["nets"])
+        resume.set_env_state(env, ckpt["env"])
+        elapsed, obs, ep_success = loop["elapsed"], loop["obs"], loop["ep_success"]
+        resume.set_rng_state(ckpt["rng"])
+        print(f"resumed at step {start_step:,} (episode {loop['log_rows']})")
+    log = records.EpisodeLog(run_dir / "episodes.csv", EPISODE_FIELDS, keep_rows=ckpt["loop"]["log_rows"] if ckpt else None)
+    progress, stop = records.Progress(args.total_timesteps, start_step, elapsed), resume.Preemption()
+
+    def save_agent(global_step: int) -> None:
+        if args.save_model:
+            resume.save_agent(run_dir, Path(__file__).name, args, obs_dim, act_dim, global_step, None,
+                              {"actor": agent.actor, "qf": agent.qf})  # fmt: skip
+
+    def checkpoint(global_step: int) -> None:
+        loop = {"global_step": global_step, "elapsed": progress.elapsed(), "obs": obs, "ep_success": ep_success,
+                "log_rows": len(log)}  # fmt: skip
+        state = {"nets": resume.capture(nets), "env": resume.env_state(env), "loop": loop, "rng": resume.rng_state()}
+        seconds = resume.save_checkpoint(run_dir, Path(__file__).stem, args, state)
+        save_agent(global_step)
+        print(f"checkpoint at step {global_step:,} ({seconds:.1f} s)")
 
     # TRY NOT TO MODIFY: start the game
-    obs, _ = env.reset()
     if render is not None:
         render.after_reset()
-    for global_step in range(args.total_timesteps):
+    steps_done = start_step
+    for global_step in range(start_step, args.total_timesteps):
+        steps_done = global_step + 1
         # ALGO LOGIC: put action logic here
         if global_step < args.learning_starts:
             action = env.action_space.sample()
         else:
             action = agent.act(torch.as_tensor(obs, dtype=torch.float32, device=device)[None])[0].cpu().numpy()
 
-        # TRY NOT TO MODIFY: execute the game and log data.
+        # TRY NOT TO MODIFY: execute the game and store the transition
         next_obs, _, terminated, truncated, info = env.step(action)
         success = float(info["success"])
         r_task = success - 1.0  # FuRL: sparse reward in {-1, 0}; MetaWorld's dense reward is never used
         rb.add(obs, action, r_task, next_obs, terminated)  # done = terminated only: truncation bootstraps
-        ep_return += r_task
-        ep_len = env.unwrapped.curr_path_length
-        if success and ep_first_success is None:
-            ep_first_success = ep_len
-        if render is not None and episode % args.video_interval == 0:
+        ep_success.append(bool(success))
+        if render is not None and len(log) % args.video_interval == 0:
             frames.append(render())
         obs = next_obs
 
         if terminated or truncated:
-            row = {
-                "global_step": global_step + 1,
-                "episode": episode + 1,
-                "success": int(ep_first_success is not None),  # success at any step (authors' code)
-                "first_success_step": ep_first_success if ep_first_success is not None else "",
-                "episodic_return": round(ep_return, 4),
-                "wall_time": round(time.time() - start_time, 2),
-            }
-            log.write(row)
-            ras = running_average_success(log.successes, args.ras_window)[-1]
-            ttfs = time_to_first_success(log.successes)
-            print(f"global_step={global_step + 1}, episode={episode + 1}, success={row['success']}, ras={ras:.3f}")
-            writer.add_scalar("charts/episodic_success", row["success"], global_step + 1)
-            writer.add_scalar("charts/episodic_return", ep_return, global_step + 1)
-            writer.add_scalar("charts/ras", ras, global_step + 1)
-            if ttfs is not None:
-                writer.add_scalar("charts/ttfs", ttfs, global_step + 1)
-            if frames:
-                save_gif(frames, run_dir / "videos" / f"episode_{episode + 1}.gif")
-            episode, ep_return, ep_first_success, frames = episode + 1, 0.0, None, []
-            obs, _ = env.reset()
+            log_episode(writer, log, run_dir, args, ep_success, global_step + 1, progress.elapsed(), frames)
+            (obs, _), ep_success, frames = env.reset(), [], []
             if render is not None:
                 render.after_reset()
 
-        # ALGO LOGIC: training.
+        # ALGO LOGIC: training
         if global_step >= args.learning_starts:
-            idx = rb.sample_idx(args.batch_size)
-            losses = agent.update(rb.obs[idx], rb.actions[idx], rb.r_task[idx], rb.next_obs[idx], rb.dones[idx])
+            batch = rb.sample(args.batch_size)
+            losses = agent.update(batch["obs"], batch["actions"], batch["r_task"], batch["next_obs"], batch["dones"])
 
             if (global_step + 1) % args.log_every == 0:  # the only host syncs of the training loop
                 for name, value in losses.items():
                     writer.add_scalar(f"losses/{name}", value.item(), global_step + 1)
-        if (global_step + 1) % args.log_every == 0:
-            sps = int((global_step + 1) / (time.time() - start_time))
-            print("SPS:", sps)
-            writer.add_scalar("charts/SPS", sps, global_step + 1)
 
-    sps = args.total_timesteps / (time.time() - start_time)
-    summary = write_summary(run_dir, args, log, sps, {"run_dir": str(run_dir)})
+        # TRY NOT TO MODIFY: progress, checkpoints, preemption (at a step boundary)
+        if (global_step + 1) % args.log_every == 0:
+            sps = progress.mark(global_step + 1)
+            ras = records.running_average_success(log.successes, args.ras_window)[-1] if len(log) else 0.0
+            print(progress.line(global_step + 1, sps, success=f"{ras:.3f}"), flush=True)
+            writer.add_scalar("charts/SPS", sps, global_step + 1)
+        periodic = args.checkpoint_every > 0 and (terminated or truncated) and len(log) % args.checkpoint_every == 0
+        if periodic or stop.requested:
+            checkpoint(global_step + 1)
+            if stop.requested:
+                stop.exit(run_dir, log, writer, *([render] if render else []))
+
+    # TRY NOT TO MODIFY: the run's records
+    stop.restore()
+    if args.keep_checkpoint:
+        checkpoint(steps_done)
+    else:
+        (run_dir / resume.CHECKPOINT).unlink(missing_ok=True)
+        save_agent(steps_done)
+    if render is not None:
+        render.close()
+    wall_time, sps = progress.elapsed(), progress.rate(steps_done)
+    summary = records.write_summary(run_dir, args, log, sps, wall_time, {"run_dir": str(run_dir), **start})
     log.close()
     writer.close()
-    print(f"done: {run_dir} ras_at_budget={summary['ras_at_budget']} ttfs={summary['ttfs']} sps={sps:.1f}")
+    print(f"done: {run_dir} ras_at_budget={summary['ras_at_budget']} ttfs={summary['ttfs']} sps={sps:.1f} "
+          f"wall_time={records.hms(wall_time)}")  # fmt: skip
     return summary
 
 

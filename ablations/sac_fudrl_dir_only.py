@@ -3,7 +3,7 @@
 "Rewarding Change Beyond State: Directional VLM Rewards for Sample-Efficient Robot RL", Table III; the
 parent of ablations/. `diff sac_furl.py sac_fudrl.py` is the directional stream (Algorithm 1's blue lines).
 Run:   python sac_fudrl.py --task door-open --lam 80 --seed 0
-Docs:  README.md (settings, implementation details, outputs).
+Docs:  README.md (settings, implementation details, outputs). Plumbing (weights, files, records): fudrl_utils/.
 """
 # ABLATION: the directional heads see the change alone, x_t = norm(Delta s_t), not norm(s_t) (+) norm(Delta s_t)
 # ABLATION: (paper Table VII; best there at lambda = 30, the default here). Run:
@@ -12,17 +12,14 @@ import os
 
 os.environ.setdefault("MUJOCO_GL", "egl")  # headless rendering: must be set before mujoco is imported
 
-import csv
-import json
+import atexit
 import math
-import platform
 import random
-import subprocess
-import sys
 import time
-from dataclasses import asdict, dataclass
+import warnings
+from dataclasses import dataclass
 from pathlib import Path
-from typing import Optional
+from typing import Literal, Optional
 
 import numpy as np
 import torch
@@ -30,7 +27,7 @@ import torch.nn as nn
 import torch.nn.functional as F
 import tyro
 
-PROJECT_VERSION = "0.1.0"
+from fudrl_utils import PROJECT_VERSION, checks, positives_file, records, resume, weights
 
 # The six paper tasks: goal text l_g (FuRL code) and task-specific baseline text l_b (authors' code).
 TASK_TEXTS = {
@@ -41,6 +38,10 @@ TASK_TEXTS = {
     "push": ("push the puck to a goal", "puck on table not at goal"),
     "button-press-topdown": ("press a button from the top", "unpressed button"),
 }
+Task = Literal[
+    "drawer-open", "door-open", "window-open", "window-close", "push", "button-press-topdown",
+    "drawer-open-v3", "door-open-v3", "window-open-v3", "window-close-v3", "push-v3", "button-press-topdown-v3",
+]  # fmt: skip
 MAX_EPISODE_STEPS = 500  # MetaWorld's max_path_length: truncation, never termination
 
 
@@ -66,10 +67,18 @@ class Args:
     """episodes between two captured videos"""
     output_dir: str = "runs"
     """folder that receives one sub-folder per run"""
+    save_model: bool = True
+    """save the trained agent (policy, critics, reward heads) to `agent.pt` at the end and with each checkpoint"""
+    checkpoint_every: int = 50
+    """episodes between two checkpoints (`checkpoint.pt`, to resume a killed run); 0: none"""
+    keep_checkpoint: bool = False
+    """keep `checkpoint.pt` after the run ends (to extend it later with --resume and a larger budget)"""
+    resume: Optional[str] = None
+    """continue the run in this run folder from its checkpoint.pt (the budget may change, nothing else)"""
 
     # Algorithm specific arguments
-    task: str = "door-open"
-    """MetaWorld v3 task: drawer-open, door-open, window-open, window-close, push, button-press-topdown"""
+    task: Task = "door-open"
+    """MetaWorld v3 task"""
     total_timesteps: int = 500_000
     """total environment steps of the run (the paper's budget: 500k = 1,000 episodes)"""
     buffer_size: int = 500_000
@@ -92,10 +101,10 @@ class Args:
     """target entropy = -scale * act_dim (FuRL: -act_dim / 2)"""
     preload_positives: Optional[str] = None
     """a positives file (written by `sac_furl.py --save-positives`) whose episodes go into the replay buffer first"""
-    num_preload: int = 50
-    """how many successful episodes of the positives file to preload"""
+    num_preload: Optional[int] = None
+    """how many successful episodes of the positives file to preload (default: all it holds; the paper: 50)"""
     log_every: int = 1000
-    """steps between two loss / SPS log lines (each one syncs with the device)"""
+    """steps between two progress lines and loss logs (each one syncs with the device)"""
     ras_window: int = 150
     """window w (episodes) of the running average success RAS(e; w)"""
 
@@ -104,7 +113,9 @@ class Args:
     """VLM: `liv` (the paper's), `openclip:MODEL:PRETRAINED`, `random:tiny` or `random:RN50` (random weights)"""
     vlm_checkpoint: Optional[str] = None
     """local weights file (LIV's model.pt or an open_clip state dict), for machines without internet"""
-    render_quality: str = "default"
+    vlm_dtype: Literal["auto", "float32", "float16", "bfloat16"] = "auto"
+    """the image tower's autocast dtype; auto: float16 on CUDA, bfloat16 on a CPU with native bf16, else float32"""
+    render_quality: Literal["default", "fast"] = "default"
     """`default` (MetaWorld's MSAA, shadows, reflections: faithful) or `fast` (none of them: for CPUs)"""
     rho: float = 0.05
     """weight of the VLM reward: r = r_task + rho * (r_P + lam * r_D) (paper: 0.05)"""
@@ -124,6 +135,8 @@ class Args:
     """Eq. 5: a positive is ranked above the same episode's frame `lag_gap` steps earlier (FuRL code)"""
     ranking_buffer_size: int = 20_000
     """frames in each of the positive and negative ring buffers (FuRL code)"""
+    preload_rule: Literal["whole-episode", "first-success-run"] = "whole-episode"
+    """which frames of a preloaded episode are positives: all 500 (authors' code, the paper's tables) or FuRL's rule"""
     relay: bool = True
     """relay exploration (FuRL) until `relay_off_positives` positive frames are stored"""
     relay_off_positives: int = 2_500
@@ -134,65 +147,41 @@ class Args:
     """write every successful episode of this run to this positives file (rewritten after each one)"""
     stop_after_successes: Optional[int] = None
     """end the run after this many successful episodes (the paper's Stage 1 runs: 50)"""
+    overwrite: bool = False
+    """allow --save-positives to replace an existing file"""
 
 
-# TRY NOT TO MODIFY: argument checks, so that bad input fails in one line before any heavy work
-def fail(message: str):
-    sys.exit(f"error: {message}")
+ARG_RANGES = {  # every float must also be finite
+    "video_interval": "[1, inf)", "checkpoint_every": "[0, inf)", "total_timesteps": "[1, inf)",
+    "buffer_size": "[1, inf)", "gamma": "[0, 1]", "tau": "(0, 1]", "batch_size": "[1, inf)",
+    "learning_starts": "[0, inf)", "policy_lr": "(0, inf)", "q_lr": "(0, inf)", "alpha_lr": "(0, inf)",
+    "target_entropy_scale": "[0, inf)", "num_preload": "[1, inf)", "log_every": "[1, inf)", "ras_window": "[1, inf)",
+    "rho": "[0, inf)", "lam": "[0, inf)", "k": f"[1, {MAX_EPISODE_STEPS - 1}]", "rd_high_threshold": "[-1, 1]",
+    "head_lr": "(0, inf)", "l2_margin": "[0, inf)", "rank_margin": "[0, inf)", "lag_gap": f"[1, {MAX_EPISODE_STEPS - 1}]",
+    "ranking_buffer_size": "[1, inf)", "relay_off_positives": "[1, inf)", "relay_noise": "[0, inf)",
+    "stop_after_successes": "[1, inf)",
+}  # fmt: skip
 
 
-def resolve_task(task: str) -> str:
-    """Short name of a paper task; the full v3 name (`door-open-v3`) is accepted too."""
-    short = task[: -len("-v3")] if task.endswith("-v3") else task
-    if short not in TASK_TEXTS:
-        fail(f"unknown task {task!r}; choose one of: {', '.join(TASK_TEXTS)}")
-    return short
-
-
-def check_common_args(args) -> None:
-    args.task = resolve_task(args.task)
-    if args.total_timesteps <= 0:
-        fail(f"--total-timesteps must be positive, got {args.total_timesteps}")
-    if args.learning_starts < 0:
-        fail(f"--learning-starts must be >= 0, got {args.learning_starts}")
+def check_args(args: Args) -> None:
+    """Every bad input is one line here, before anything heavy runs or anything is written."""
+    args.task = checks.resolve_task(args.task, TASK_TEXTS)
+    checks.check_ranges(args, ARG_RANGES)
+    checks.check_exp_name(args.exp_name)
     if args.total_timesteps <= args.learning_starts:
-        fail(
-            f"--total-timesteps ({args.total_timesteps}) must exceed --learning-starts ({args.learning_starts}): "
-            "no update would ever run"
-        )
-    if args.batch_size <= 0 or args.buffer_size < args.batch_size:
-        fail(f"need 0 < --batch-size <= --buffer-size, got {args.batch_size} and {args.buffer_size}")
-    if args.num_preload <= 0:
-        fail(f"--num-preload must be positive, got {args.num_preload}")
-    if args.preload_positives is not None and not Path(args.preload_positives).is_file():
-        fail(f"--preload-positives: no such file {args.preload_positives!r}")
-    if args.ras_window <= 0 or args.log_every <= 0 or args.video_interval <= 0:
-        fail("--ras-window, --log-every and --video-interval must be positive")
+        checks.fail(f"--total-timesteps ({args.total_timesteps}) must exceed --learning-starts ({args.learning_starts}): "
+                    "no update would ever run")  # fmt: skip
+    if args.buffer_size < max(args.batch_size, MAX_EPISODE_STEPS + args.k):
+        checks.fail(f"--buffer-size {args.buffer_size} must hold a batch ({args.batch_size}) and an episode plus k")
+    checks.check_file(args.preload_positives, "--preload-positives")
+    checks.check_file(args.vlm_checkpoint, "--vlm-checkpoint")
+    weights.check_vlm_name(args.vlm, args.vlm_checkpoint)
+    if args.resume is None:
+        checks.check_writable_dir(args.output_dir, "--output-dir")
+        checks.check_new_file(args.save_positives, "--save-positives", args.overwrite)
 
 
-def check_vlm_args(args) -> None:
-    kind, _, rest = args.vlm.partition(":")
-    if not (args.vlm == "liv" or args.vlm in RANDOM_VLMS or (kind == "openclip" and rest)):
-        fail(f"unknown --vlm {args.vlm!r}; use liv, openclip:MODEL:PRETRAINED, random:tiny or random:RN50")
-    if args.vlm_checkpoint is not None and not Path(args.vlm_checkpoint).is_file():
-        fail(f"--vlm-checkpoint: no such file {args.vlm_checkpoint!r}")
-    if args.vlm_checkpoint is not None and kind == "random":
-        fail("--vlm random:* builds random weights and takes no --vlm-checkpoint")
-    if args.render_quality not in ("default", "fast"):
-        fail(f"--render-quality must be default or fast, got {args.render_quality!r}")
-    if args.rho < 0:
-        fail(f"--rho must be >= 0, got {args.rho}")
-    if args.lam < 0:
-        fail(f"--lam must be >= 0, got {args.lam}")
-    if args.k < 1:
-        fail(f"--k must be >= 1, got {args.k}")
-    if min(args.lag_gap, args.ranking_buffer_size, args.relay_off_positives) <= 0:
-        fail("--lag-gap, --ranking-buffer-size and --relay-off-positives must be positive")
-    if args.stop_after_successes is not None and args.stop_after_successes <= 0:
-        fail(f"--stop-after-successes must be positive, got {args.stop_after_successes}")
-
-
-# TRY NOT TO MODIFY: the environment
+# TRY NOT TO MODIFY: the environment and the image pipeline
 def make_env(task: str, seed: int):
     """MetaWorld v3 task with a fixed goal, as FuRL's `-goal-hidden` envs.
 
@@ -200,7 +189,6 @@ def make_env(task: str, seed: int):
     `reset(seed=...)`); the 3 goal dimensions of the 39-d observation are zeros. Episodes are truncated at
     500 steps and never terminate.
     """
-    import metaworld  # noqa: F401  (registers nothing we need; imported here so `--help` stays fast)
     from metaworld.env_dict import ALL_V3_ENVIRONMENTS_GOAL_HIDDEN
 
     env = ALL_V3_ENVIRONMENTS_GOAL_HIDDEN[f"{task}-v3-goal-hidden"](seed=seed)
@@ -226,6 +214,7 @@ class FrameRenderer:
         if quality == "fast":
             self.env.model.vis.quality.offsamples = 0  # read when the GL context is made
         self.renderer = mujoco.Renderer(self.env.model, self.size, self.size)
+        atexit.register(self.close)  # also when the run ends in an error: see close()
         if quality == "fast":
             self.renderer.scene.flags[mujoco.mjtRndFlag.mjRND_SHADOW] = 0
             self.renderer.scene.flags[mujoco.mjtRndFlag.mjRND_REFLECTION] = 0
@@ -239,196 +228,26 @@ class FrameRenderer:
     def after_reset(self) -> None:
         self.mujoco.mj_forward(self.env.model, self.env.data)  # else window-close shows a stale frame
 
-
-def save_gif(frames: list, path: Path) -> None:
-    from PIL import Image
-
-    path.parent.mkdir(parents=True, exist_ok=True)
-    images = [Image.fromarray(f) for f in frames]
-    images[0].save(path, save_all=True, append_images=images[1:], duration=40, loop=0)
+    def close(self) -> None:
+        """Free the GL context on every exit path: left to the interpreter's teardown, it raises EGL errors."""
+        self.renderer.close()
+        atexit.unregister(self.close)
 
 
-# TRY NOT TO MODIFY: the VLM (frozen image and text encoders), loaded into open_clip
-RANDOM_VLMS = ("random:tiny", "random:RN50")
-LIV_REPO, LIV_FILE = "jasonyma/LIV", "model.pt"
+def image_pipeline(args) -> dict:
+    """What a positives file records about its frames, so that only comparable embeddings are mixed."""
+    return {"camera": "corner2", "render_size": FrameRenderer.size, "crop": list(FrameRenderer.crop),
+            "flip": "vertical", "render_quality": args.render_quality}  # fmt: skip
 
 
-class VLM:
-    """s = phi_I(o) and g = phi_L(l): raw (unnormalised) embeddings as FuRL uses them, under no_grad."""
-
-    def __init__(self, model, tokenizer, vlm_id: str, device):
-        cfg = model.visual.preprocess_cfg if hasattr(model.visual, "preprocess_cfg") else {}
-        self.image_size = tuple(cfg.get("size", (224, 224)))
-        self.mean = torch.tensor(cfg.get("mean", (0.48145466, 0.4578275, 0.40821073)), device=device).view(1, 3, 1, 1)
-        self.std = torch.tensor(cfg.get("std", (0.26862954, 0.26130258, 0.27577711)), device=device).view(1, 3, 1, 1)
-        self.dtype = torch.float16 if device.type == "cuda" else torch.float32  # half precision on GPU
-        self.model = model.to(device=device, dtype=self.dtype).eval().requires_grad_(False)
-        self.tokenizer, self.id, self.device = tokenizer, vlm_id, device
-        self.dim = int(self.encode_texts(["a robot arm"]).shape[-1])
-
-    @torch.no_grad()
-    def encode_images(self, frames: np.ndarray) -> torch.Tensor:
-        """(N, 192, 192, 3) uint8 RGB frames -> (N, d) float32: CLIP's resize to 224 (bicubic), crop, mean/std."""
-        x = torch.as_tensor(frames, device=self.device).permute(0, 3, 1, 2).float() / 255
-        x = F.interpolate(x, size=self.image_size, mode="bicubic", align_corners=False, antialias=True).clamp(0, 1)
-        return self.model.encode_image(((x - self.mean) / self.std).to(self.dtype)).float()
-
-    @torch.no_grad()
-    def encode_texts(self, texts: list) -> torch.Tensor:
-        return self.model.encode_text(self.tokenizer(texts).to(self.device)).float()
-
-
-def tiny_clip():
-    """A small CLIP (ResNet image tower, 1-layer text transformer, 64-d embeddings) for tests and smoke runs."""
-    from open_clip.model import CLIP, CLIPTextCfg, CLIPVisionCfg
-
-    vision = CLIPVisionCfg(layers=(1, 1, 1, 1), width=8, image_size=224)
-    text = CLIPTextCfg(context_length=77, vocab_size=49408, width=64, heads=1, layers=1)
-    return CLIP(embed_dim=64, vision_cfg=vision, text_cfg=text, quick_gelu=True)
-
-
-def clip_state_dict(checkpoint: dict) -> dict:
-    """The CLIP weights of LIV's model.pt ({"liv": DataParallel state dict, CLIP under `module.model.`}) or of a
-    plain OpenAI-layout / open_clip state dict, with the wrapper prefixes and non-CLIP keys removed."""
-    sd = checkpoint.get("liv", checkpoint.get("state_dict", checkpoint))
-    sd = {k[len("module.") :] if k.startswith("module.") else k: v for k, v in sd.items()}
-    if any(k.startswith("model.") for k in sd):  # LIV wraps CLIP as `.model`; its other keys are not CLIP's
-        sd = {k[len("model.") :]: v for k, v in sd.items() if k.startswith("model.")}
-    for key in ("input_resolution", "context_length", "vocab_size"):  # metadata in OpenAI's JIT archives
-        sd.pop(key, None)
-    return sd
-
-
-def clip_from_openai_state_dict(sd: dict):
-    """Build open_clip's CLIP (QuickGELU, as OpenAI's) with the architecture read off an OpenAI-layout state dict,
-    and load the weights strictly. For LIV this is RN50: the same 489 keys as `RN50-quickgelu`."""
-    from open_clip.model import CLIP, CLIPTextCfg, CLIPVisionCfg
-
-    if "visual.proj" in sd:  # ViT image tower
-        width = sd["visual.conv1.weight"].shape[0]
-        layers = len({k.split(".")[3] for k in sd if k.startswith("visual.transformer.resblocks.")})
-        patch = sd["visual.conv1.weight"].shape[-1]
-        grid = round((sd["visual.positional_embedding"].shape[0] - 1) ** 0.5)
-        vision = CLIPVisionCfg(layers=layers, width=width, patch_size=patch, image_size=patch * grid)
-    else:  # ModifiedResNet image tower (RN50 and friends)
-        layers = tuple(len({k.split(".")[2] for k in sd if k.startswith(f"visual.layer{b}.")}) for b in (1, 2, 3, 4))
-        width = sd["visual.layer1.0.conv1.weight"].shape[0]
-        grid = round((sd["visual.attnpool.positional_embedding"].shape[0] - 1) ** 0.5)
-        vision = CLIPVisionCfg(layers=layers, width=width, image_size=grid * 32)
-    text_width = sd["ln_final.weight"].shape[0]
-    text = CLIPTextCfg(
-        context_length=sd["positional_embedding"].shape[0],
-        vocab_size=sd["token_embedding.weight"].shape[0],
-        width=text_width,
-        heads=text_width // 64,
-        layers=len({k.split(".")[2] for k in sd if k.startswith("transformer.resblocks.")}),
-    )
-    model = CLIP(embed_dim=sd["text_projection"].shape[1], vision_cfg=vision, text_cfg=text, quick_gelu=True)
-    model.load_state_dict(sd, strict=True)
-    return model
-
-
-def read_checkpoint(path: str) -> dict:
-    try:
-        checkpoint = torch.load(path, map_location="cpu", weights_only=True)
-    except Exception as e:
-        fail(f"--vlm-checkpoint: cannot read {path!r} as a torch checkpoint ({type(e).__name__})")
-    if not isinstance(checkpoint, dict):
-        fail(f"--vlm-checkpoint: {path!r} holds a {type(checkpoint).__name__}, not a state dict")
-    return checkpoint
-
-
-def load_clip_weights(path: str, build):
-    """`build(state_dict)` -> model with the weights loaded strictly; any mismatch is one clear error."""
-    sd = clip_state_dict(read_checkpoint(path))
-    try:
-        return build(sd)
-    except (KeyError, RuntimeError, ValueError) as e:
-        first = str(e).strip().splitlines()[0] if str(e).strip() else type(e).__name__
-        fail(f"--vlm-checkpoint: {path!r} does not hold the CLIP weights this --vlm needs ({type(e).__name__}: {first[:200]})")
-
-
-def hub_reachable(timeout: float = 3.0) -> bool:
-    """One quick TCP connect, so that an offline machine gets our message in seconds, not the hub's retries."""
-    import socket
-    from urllib.parse import urlparse
-
-    if os.environ.get("HF_HUB_OFFLINE", "0") not in ("0", "", "false", "False"):
-        return False
-    url = urlparse(os.environ.get("HF_ENDPOINT", "https://huggingface.co"))
-    try:
-        socket.create_connection((url.hostname, url.port or 443), timeout=timeout).close()
-        return True
-    except OSError:
-        return False
-
-
-def download_liv() -> str:
-    """LIV's model.pt through huggingface_hub's cache (downloaded once)."""
-    from huggingface_hub import hf_hub_download
-
-    try:
-        return hf_hub_download(LIV_REPO, LIV_FILE, local_files_only=True)
-    except Exception:
-        pass
-    no_weights = (
-        f"cannot get the LIV weights ({LIV_REPO}, {LIV_FILE}) from Hugging Face{{}}. Either download them on a machine "
-        f"with internet (`huggingface-cli download {LIV_REPO} {LIV_FILE}`), copy the file here and pass "
-        "--vlm-checkpoint PATH, or run an offline demo with --vlm random:tiny (random weights: meaningless reward)"
-    )
-    if not hub_reachable():
-        fail(no_weights.format(": the hub is not reachable from this machine"))
-    try:
-        return hf_hub_download(LIV_REPO, LIV_FILE)
-    except Exception as e:
-        fail(no_weights.format(f" ({type(e).__name__})"))
-
-
-def load_vlm(name: str, checkpoint: Optional[str], seed: int, device) -> VLM:
-    """`liv`, `openclip:MODEL:PRETRAINED`, `random:tiny` or `random:RN50`; `checkpoint` replaces any download."""
-    import open_clip
-
-    kind, _, rest = name.partition(":")
-    tokenizer = open_clip.tokenize  # CLIP's BPE tokenizer, as LIV's
-    if kind == "random":
-        with torch.random.fork_rng(devices=[]):  # the same seed gives the same random VLM in every run
-            torch.manual_seed(seed)
-            model = tiny_clip() if rest == "tiny" else open_clip.create_model("RN50-quickgelu", pretrained=None)
-        print("=" * 100)
-        print(f"WARNING: --vlm {name} has RANDOM WEIGHTS: the VLM reward is meaningless (tests, timing, demos only).")
-        print("=" * 100)
-    elif kind == "liv":
-        model = load_clip_weights(checkpoint or download_liv(), clip_from_openai_state_dict)
-    else:
-        model_name, _, pretrained = rest.partition(":")
-        if checkpoint is not None:
-            model = open_clip.create_model(model_name, pretrained=None)
-            load_clip_weights(checkpoint, lambda sd: model.load_state_dict(sd, strict=True))
-        else:
-            if not hub_reachable():
-                fail(
-                    f"cannot download open_clip weights {model_name}:{pretrained}: no network. Pass "
-                    "--vlm-checkpoint PATH (an open_clip state dict), or --vlm random:tiny for an offline demo"
-                )
-            model = open_clip.create_model(model_name, pretrained=pretrained or None)
-        tokenizer = open_clip.get_tokenizer(model_name)
-    return VLM(model, tokenizer, name, device)
-
-
-def expert_policy(task: str):
-    import metaworld.policies
-
-    return getattr(metaworld.policies, "Sawyer" + task.title().replace("-", "") + "V3Policy")()
-
-
-def goal_frame(env, render: "FrameRenderer", task: str) -> np.ndarray:
+def goal_frame(env, render: FrameRenderer, task: str) -> np.ndarray:
     """o_g: the first successful frame of MetaWorld's scripted expert in the training env itself (same seed).
 
     The expert reads the goal from the observation, so it gets the goal-visible observation; the agent never does.
     """
-    import warnings
+    import metaworld.policies
 
-    policy = expert_policy(task)
+    policy = getattr(metaworld.policies, "Sawyer" + task.title().replace("-", "") + "V3Policy")()
     obs, _ = env.reset()
     render.after_reset()
     for _ in range(MAX_EPISODE_STEPS):
@@ -440,38 +259,157 @@ def goal_frame(env, render: "FrameRenderer", task: str) -> np.ndarray:
         obs, _, _, _, info = env.step(action)
         if info["success"]:
             return render()
-    fail(f"the scripted expert of {task} did not succeed within {MAX_EPISODE_STEPS} steps: no goal image o_g")
+    checks.fail(f"the scripted expert of {task} did not succeed within {MAX_EPISODE_STEPS} steps: no goal image o_g")
 
 
-# ALGO LOGIC: SAC networks (CleanRL's, with the twin critics in one batched module as LeanRL)
-LOG_STD_MAX = 2
-LOG_STD_MIN = -5
+# TRY NOT TO MODIFY: the VLM, frozen: s = phi_I(o), g = phi_L(l) (weights: fudrl_utils/weights.py)
+class VLM:
+    """Raw (unnormalised) embeddings, as FuRL uses them, under no_grad; the image tower runs under autocast."""
+
+    def __init__(self, model, tokenizer, vlm_id: str, device, dtype: torch.dtype, resize: str = "bilinear"):
+        cfg = getattr(model.visual, "preprocess_cfg", {})
+        self.image_size = tuple(cfg.get("size", (224, 224)))
+        self.mean = torch.tensor(cfg.get("mean", (0.48145466, 0.4578275, 0.40821073)), device=device).view(1, 3, 1, 1)
+        self.std = torch.tensor(cfg.get("std", (0.26862954, 0.26130258, 0.27577711)), device=device).view(1, 3, 1, 1)
+        self.model = model.to(device).eval().requires_grad_(False)  # float32 weights; normalisation stays float32
+        self.tokenizer, self.id, self.device, self.dtype, self.resize = tokenizer, vlm_id, device, dtype, resize
+        self.fingerprint = weights.fingerprint(model)
+        self.dim = int(self.encode_texts(["a robot arm"]).shape[-1])
+
+    @torch.no_grad()
+    def encode_images(self, frames: np.ndarray) -> torch.Tensor:
+        """(N, 192, 192, 3) uint8 RGB frames -> (N, d) float32: resize to 224 (LIV: bilinear), mean/std, image tower."""
+        x = torch.as_tensor(frames, device=self.device).permute(0, 3, 1, 2).float() / 255
+        x = F.interpolate(x, size=self.image_size, mode=self.resize, align_corners=False, antialias=True).clamp(0, 1)
+        with torch.autocast(self.device.type, dtype=self.dtype, enabled=self.dtype != torch.float32):
+            return self.model.encode_image((x - self.mean) / self.std).float()
+
+    @torch.no_grad()
+    def encode_texts(self, texts: list) -> torch.Tensor:
+        return self.model.encode_text(self.tokenizer(texts).to(self.device)).float()  # float32: once per run
 
 
+def load_vlm(name: str, checkpoint: Optional[str], seed: int, device, dtype: str = "auto") -> VLM:
+    """`liv`, `openclip:MODEL:PRETRAINED`, `random:tiny` or `random:RN50`; `checkpoint` replaces any download."""
+    model, tokenizer, resize = weights.load_clip(name, checkpoint, seed)
+    if dtype == "auto":  # half precision where the hardware has it natively
+        dtype = "float16" if device.type == "cuda" else "bfloat16" if records.cpu_has_bf16() else "float32"
+    return VLM(model, tokenizer, name, device, getattr(torch, dtype), resize)
+
+
+# ALGO LOGIC: reward heads and their ranking losses (paper Sec. IV)
+def dense_init_(layer: nn.Linear) -> nn.Linear:
+    """Flax Dense's default init (FuRL's networks): LeCun-normal kernel (truncated at 2 sigma), zero bias."""
+    std = math.sqrt(1.0 / layer.in_features) / 0.87962566103423978  # the truncation's variance correction
+    nn.init.trunc_normal_(layer.weight, std=std, a=-2 * std, b=2 * std)
+    nn.init.zeros_(layer.bias)
+    return layer
+
+
+class Head(nn.Module):
+    """FuRL's projection head: Linear(d_in, 256) -> ReLU -> Linear(256, 64), no normalisation layers."""
+
+    def __init__(self, d_in: int):
+        super().__init__()
+        self.net = nn.Sequential(dense_init_(nn.Linear(d_in, 256)), nn.ReLU(), dense_init_(nn.Linear(256, 64)))
+
+    def forward(self, x):
+        return self.net(x)
+
+
+class RewardHeads(nn.Module):
+    """One stream: image head f_I and text head f_L; reward = cos(f_I(image side), f_L(text side))."""
+
+    def __init__(self, d_image: int, d_text: int):
+        super().__init__()
+        self.f_I, self.f_L = Head(d_image), Head(d_text)
+
+    def forward(self, x, text):
+        return F.cosine_similarity(self.f_I(x), self.f_L(text), dim=-1)
+
+
+def positional_loss_stage1(r_P, dist_to_goal, l2_margin: float, delta: float):
+    """Eq. 3 on a replay batch: every ordered pair (i, j) with ||s_i - s_g|| - ||s_j - s_g|| < -l2_margin is ranked,
+    relu(delta - (r_P(s_i) - r_P(s_j))), summed over j and averaged over i."""
+    mask = (dist_to_goal[:, None] - dist_to_goal[None, :]) < -l2_margin
+    hinge = F.relu(delta - (r_P[:, None] - r_P[None, :]))
+    return (mask * hinge).sum(1).mean()
+
+
+def positional_loss_stage2(r_pos, r_lag, r_neg, delta: float):
+    """Eq. 5: positives above negatives, and above their own episode's frame `lag_gap` steps earlier.
+
+    l_delta(s^p, s^n) = max(0, r_P(s^n) - r_P(s^p) + delta), averaged over the triples (p, p - gap, n); the
+    negative term is left out while no negative is stored (only right after preloading)."""
+    lag_term = F.relu(r_lag - r_pos + delta).mean()
+    neg_term = F.relu(r_neg - r_pos + delta).mean() if r_neg is not None else torch.zeros_like(lag_term)
+    return neg_term + lag_term
+
+
+def directional_input(s, delta):
+    """x_t = norm(s_t) (+) norm(Delta s_t) (Sec. IV-A); F.normalize keeps a zero change at zero, never NaN."""
+    return F.normalize(delta, dim=-1)  # ABLATION: direction only, no position (Table VII)
+
+
+def directional_loss_negative(r_D, s, s_k, s_g, d):
+    """Eq. 4: mean(r_D(s (+) norm(s - s_{t-k})) - r_D(s (+) norm(s_g - s))): at the same s, the goal-ward proxy must
+    outscore the observed (unsuccessful) change. Raw differences, no hinge (paper and authors' code)."""
+    both = torch.cat([directional_input(s, s - s_k), directional_input(s, s_g - s)])  # one call of the heads
+    observed, goalward = r_D(both, d).chunk(2)
+    return (observed - goalward).mean()
+
+
+def directional_loss_positive(r_D, s, s_k, d):
+    """Eq. 7: mean(r_D(s (+) norm(s_{t-k} - s)) - r_D(s (+) norm(s - s_{t-k}))): on a positive, the reverse of the
+    observed change must score lower than the change itself. Raw differences, no hinge."""
+    both = torch.cat([directional_input(s, s_k - s), directional_input(s, s - s_k)])  # one call of the heads
+    reverse, observed = r_D(both, d).chunk(2)
+    return (reverse - observed).mean()
+
+
+def head_losses(stage: int, pos_heads, dir_heads, batch: dict, positives, negatives, s_g, g, d, args):
+    """The ranking losses of the current stage, one per stream (L = L^P + L^D, Algorithm 1)."""
+    if stage == 1:  # Stage 1: the replay batch itself
+        loss_P = positional_loss_stage1(pos_heads(batch["s"], g), batch["dist_to_goal"], args.l2_margin, args.rank_margin)  # Eq. 3
+        loss_D = directional_loss_negative(dir_heads, batch["s"], batch["s_k"], s_g, d)  # Eq. 4
+        return loss_P, loss_D
+    pos = positives.sample(args.batch_size)  # anchors: valid positives only (in-episode index >= lag_gap)
+    neg = negatives.sample(args.batch_size) if len(negatives) > 0 else None
+    r_neg = pos_heads(neg["s"], g) if neg is not None else None
+    loss_P = positional_loss_stage2(pos_heads(pos["s"], g), pos_heads(pos["lag"], g), r_neg, args.rank_margin)  # Eq. 5
+    loss_D = directional_loss_positive(dir_heads, pos["s"], pos["s_k"], d)  # Eq. 7
+    if neg is not None:
+        loss_D = loss_D + directional_loss_negative(dir_heads, neg["s"], neg["s_k"], s_g, d)  # Eq. 4 on the negatives
+    return loss_P, loss_D
+
+
+def shaped_reward(r_task, r_P, r_D, rho: float, lam: float):
+    """Eq. 8: r_t = r_task + rho * (r_P(s_t) + lam * r_D(x_t))."""
+    return r_task + rho * (r_P + lam * r_D)
+
+
+# ALGO LOGIC: SAC (FuRL's: tanh-Gaussian actor with softplus std, twin critics batched as in LeanRL)
 class Actor(nn.Module):
-    """Tanh-Gaussian policy, 256-256 ReLU; MetaWorld actions already lie in [-1, 1]."""
+    """Tanh-Gaussian policy, 256-256 ReLU; std = softplus(layer) + 1e-3, no log-std bounds (FuRL code)."""
 
     def __init__(self, obs_dim: int, act_dim: int, hidden: int = 256):
         super().__init__()
-        self.fc1 = nn.Linear(obs_dim, hidden)
-        self.fc2 = nn.Linear(hidden, hidden)
-        self.fc_mean = nn.Linear(hidden, act_dim)
-        self.fc_logstd = nn.Linear(hidden, act_dim)
+        self.fc1 = dense_init_(nn.Linear(obs_dim, hidden))
+        self.fc2 = dense_init_(nn.Linear(hidden, hidden))
+        self.fc_mean = dense_init_(nn.Linear(hidden, act_dim))
+        self.fc_std = dense_init_(nn.Linear(hidden, act_dim))
 
     def forward(self, x):
         x = F.relu(self.fc2(F.relu(self.fc1(x))))
-        mean = self.fc_mean(x)
-        log_std = torch.tanh(self.fc_logstd(x))
-        log_std = LOG_STD_MIN + 0.5 * (LOG_STD_MAX - LOG_STD_MIN) * (log_std + 1)  # CleanRL's squashing
-        return mean, log_std
+        return self.fc_mean(x), F.softplus(self.fc_std(x)) + 1e-3  # starts near softplus(0) = 0.69
 
     def get_action(self, x):
-        mean, log_std = self(x)
-        normal = torch.distributions.Normal(mean, log_std.exp())
-        x_t = normal.rsample()
-        action = torch.tanh(x_t)
-        log_prob = normal.log_prob(x_t) - torch.log(1 - action.pow(2) + 1e-6)
-        return action, log_prob.sum(-1), torch.tanh(mean)
+        """(sampled action, its log-probability, the deterministic action tanh(mean))."""
+        mean, std = self(x)
+        u = torch.distributions.Normal(mean, std).rsample()
+        # log pi(a) = log N(u) - log|d tanh(u)/du|, with log(1 - tanh(u)^2) = 2 (log 2 - u - softplus(-2u)), exact
+        log_prob = torch.distributions.Normal(mean, std).log_prob(u) - 2 * (math.log(2) - u - F.softplus(-2 * u))
+        return torch.tanh(u), log_prob.sum(-1), torch.tanh(mean)
 
 
 class TwinQ(nn.Module):
@@ -483,9 +421,9 @@ class TwinQ(nn.Module):
         self.weights = nn.ParameterList()
         self.biases = nn.ParameterList()
         for d_in, d_out in zip(dims[:-1], dims[1:]):
-            bound = 1 / math.sqrt(d_in)  # nn.Linear's default init, per critic
-            self.weights.append(nn.Parameter(torch.empty(n, d_in, d_out).uniform_(-bound, bound)))
-            self.biases.append(nn.Parameter(torch.empty(n, 1, d_out).uniform_(-bound, bound)))
+            std = math.sqrt(1.0 / d_in) / 0.87962566103423978  # Flax Dense's LeCun-normal, per critic (dense_init_)
+            self.weights.append(nn.Parameter(nn.init.trunc_normal_(torch.empty(n, d_in, d_out), std=std, a=-2 * std, b=2 * std)))
+            self.biases.append(nn.Parameter(torch.zeros(n, 1, d_out)))
 
     def forward(self, obs, actions):
         x = torch.cat([obs, actions], -1).expand(len(self.weights[0]), -1, -1)
@@ -497,7 +435,8 @@ class TwinQ(nn.Module):
 
 
 class SAC:
-    """Soft actor-critic with FuRL's settings: twin critics, learned temperature, one step of each per call."""
+    """Soft actor-critic as FuRL's train_step: actor and temperature against the current critics, then the critics
+    against targets from the actor and temperature of before this step, then the Polyak update."""
 
     def __init__(self, obs_dim: int, act_dim: int, args, device):
         self.actor = Actor(obs_dim, act_dim).to(device)
@@ -518,40 +457,35 @@ class SAC:
 
     def update(self, obs, actions, rewards, next_obs, dones) -> dict:
         alpha = self.log_alpha.exp().detach()
-        with torch.no_grad():
+        with torch.no_grad():  # the critics' target, from the actor and alpha of before this step (FuRL)
             next_actions, next_log_pi, _ = self.actor.get_action(next_obs)
             min_q_next = self.qf_target(next_obs, next_actions).min(0).values - alpha * next_log_pi
             target_q = rewards + (1 - dones) * self.gamma * min_q_next  # done = terminated only
+
+        pi, log_pi, _ = self.actor.get_action(obs)
+        actor_loss = (alpha * log_pi - self.qf(obs, pi).min(0).values).mean()
+        alpha_loss = (-self.log_alpha.exp() * (log_pi.detach() + self.target_entropy)).mean()  # FuRL: -alpha (log pi + H)
+        self.actor_optimizer.zero_grad()
+        self.a_optimizer.zero_grad()
+        (actor_loss + alpha_loss).backward()  # the critics' gradients from this loss are cleared below
+        self.actor_optimizer.step()
+        self.a_optimizer.step()
+
         q = self.qf(obs, actions)
         qf_loss = (q - target_q).pow(2).mean(1).sum()  # qf1_loss + qf2_loss
         self.q_optimizer.zero_grad()
         qf_loss.backward()
         self.q_optimizer.step()
 
-        pi, log_pi, _ = self.actor.get_action(obs)
-        actor_loss = (alpha * log_pi - self.qf(obs, pi).min(0).values).mean()
-        self.actor_optimizer.zero_grad()
-        actor_loss.backward()
-        self.actor_optimizer.step()
-
-        alpha_loss = (-self.log_alpha.exp() * (log_pi.detach() + self.target_entropy)).mean()
-        self.a_optimizer.zero_grad()
-        alpha_loss.backward()
-        self.a_optimizer.step()
-
         with torch.no_grad():  # Polyak averaging of both target critics in one fused op
             torch._foreach_lerp_(list(self.qf_target.parameters()), list(self.qf.parameters()), self.tau)
-        return {
-            "qf_loss": qf_loss.detach(),
-            "qf_values": q.detach().mean(),
-            "actor_loss": actor_loss.detach(),
-            "alpha_loss": alpha_loss.detach(),
-            "alpha": alpha,
-        }
+        return {"qf_loss": qf_loss.detach(), "qf_values": q.detach().mean(), "actor_loss": actor_loss.detach(),
+                "alpha_loss": alpha_loss.detach(), "alpha": alpha}  # fmt: skip
 
 
+# ALGO LOGIC: buffers: replay (r_task only, never a shaped reward), and the positive / negative rings
 class ReplayBuffer:
-    """Transitions on the training device; `r_task` is stored, never a shaped reward."""
+    """Transitions on the training device; `sample` returns float32 tensors."""
 
     def __init__(self, size: int, obs_dim: int, act_dim: int, device):
         self.size, self.ptr, self.full, self.device = size, 0, False, device
@@ -578,121 +512,30 @@ class ReplayBuffer:
     def sample_idx(self, batch_size: int) -> torch.Tensor:
         return torch.randint(0, len(self), (batch_size,), device=self.device)
 
-
-# ALGO LOGIC: reward heads, their ranking losses and buffers
-class Head(nn.Module):
-    """FuRL's projection head: Linear(d_in, 256) -> ReLU -> Linear(256, 64), no normalisation layers."""
-
-    def __init__(self, d_in: int):
-        super().__init__()
-        self.net = nn.Sequential(nn.Linear(d_in, 256), nn.ReLU(), nn.Linear(256, 64))
-
-    def forward(self, x):
-        return self.net(x)
-
-
-class RewardHeads(nn.Module):
-    """One stream: image head f_I and text head f_L; reward = cos(f_I(image side), f_L(text side))."""
-
-    def __init__(self, d_image: int, d_text: int):
-        super().__init__()
-        self.f_I, self.f_L = Head(d_image), Head(d_text)
-
-    def forward(self, x, text):
-        return F.cosine_similarity(self.f_I(x), self.f_L(text), dim=-1)
-
-
-def positional_loss_stage1(r_P, dist_to_goal, l2_margin: float, delta: float):
-    """Eq. 3 on a replay batch: every ordered pair (i, j) with ||s_i - s_g|| - ||s_j - s_g|| < -l2_margin is ranked,
-    relu(delta - (r_P(s_i) - r_P(s_j))), summed over j and averaged over i."""
-    mask = (dist_to_goal[:, None] - dist_to_goal[None, :]) < -l2_margin
-    hinge = F.relu(delta - (r_P[:, None] - r_P[None, :]))
-    return (mask * hinge).sum(1).mean()
-
-
-def positional_loss_stage2(r_pos, r_lag, has_lag, r_neg, delta: float):
-    """Eq. 5: positives above negatives, and above their own episode's frame `lag_gap` steps earlier.
-
-    l_delta(s^p, s^n) = max(0, r_P(s^n) - r_P(s^p) + delta), averaged over the triples (p, p - gap, n); the lag term
-    over the positives that have a lag frame, the negative term left out while no negative is stored."""
-    lag_term = (F.relu(r_lag - r_pos + delta) * has_lag).sum() / has_lag.sum().clamp(min=1)
-    neg_term = F.relu(r_neg - r_pos + delta).mean() if r_neg is not None else torch.zeros_like(lag_term)
-    return neg_term + lag_term
-
-
-def directional_input(s, delta):
-    """x_t = norm(s_t) (+) norm(Delta s_t) (Sec. IV-A); F.normalize keeps a zero change at zero, never NaN."""
-    return F.normalize(delta, dim=-1)  # ABLATION: direction only, no position (Table VII)
-
-
-def directional_loss_negative(r_D, s, s_k, s_g, d):
-    """Eq. 4: mean(r_D(s (+) norm(s - s_{t-k})) - r_D(s (+) norm(s_g - s))): at the same s, the goal-ward proxy must
-    outscore the observed (unsuccessful) change. Raw differences, no hinge (paper and authors' code)."""
-    observed, goalward = r_D(torch.cat([directional_input(s, s - s_k), directional_input(s, s_g - s)]), d).chunk(2)
-    return (observed - goalward).mean()  # (one batched call of the heads for both terms)
-
-
-def directional_loss_positive(r_D, s, s_k, d):
-    """Eq. 7: mean(r_D(s (+) norm(s_{t-k} - s)) - r_D(s (+) norm(s - s_{t-k}))): on a positive, the reverse of the
-    observed change must score lower than the change itself. Raw differences, no hinge."""
-    reverse, observed = r_D(torch.cat([directional_input(s, s_k - s), directional_input(s, s - s_k)]), d).chunk(2)
-    return (reverse - observed).mean()
-
-
-def episode_positive_end(success: np.ndarray) -> Optional[int]:
-    """FuRL's episode-end rule. None: no successful step, every frame is a negative. Otherwise `end`: the frames of
-    transitions [0, end) (start, up to and through the run of successes that begins at the first success) are
-    positives and the rest of the episode is dropped."""
-    if not success.any():
-        return None
-    end = int(np.argmax(success))
-    while end < len(success) and success[end]:
-        end += 1
-    return end
-
-
-class RankingBuffer:
-    """A ring of frames for the Stage-2 ranking (FuRL: 20,000 positives and 20,000 negatives), on the device."""
-
-    def __init__(self, size: int, fields: dict, device):
-        self.size, self.ptr, self.count, self.device = size, 0, 0, device
-        self.data = {name: torch.zeros((size, *shape), dtype=dtype, device=device) for name, (shape, dtype) in fields.items()}
-
-    def __len__(self) -> int:
-        return min(self.count, self.size)
-
-    def add(self, **batch) -> None:
-        n = len(next(iter(batch.values())))
-        keep = min(n, self.size)  # of a batch longer than the ring, only its last `size` frames survive
-        idx = (self.ptr + n - keep + torch.arange(keep, device=self.device)) % self.size
-        for name, value in batch.items():
-            self.data[name][idx] = value[n - keep :].to(self.data[name].dtype)
-        self.ptr, self.count = (self.ptr + n) % self.size, self.count + n
-
     def sample(self, batch_size: int) -> dict:
-        idx = torch.randint(0, len(self), (batch_size,), device=self.device)
-        return {name: value[idx] for name, value in self.data.items()}
+        idx = self.sample_idx(batch_size)
+        names = ("obs", "actions", "r_task", "next_obs", "dones")
+        return {"idx": idx, **{name: getattr(self, name)[idx] for name in names}}
 
 
 class EmbeddingReplayBuffer(ReplayBuffer):
-    """The replay buffer plus, per transition, e(o_{t+1}) in float16 and ||e(o_{t+1}) - s_g|| taken at collection."""
+    """The replay buffer plus, per transition, s = e(o_{t+1}) in float16, ||s - s_g|| taken at collection, and
+    where s_{t-k} sits: a row of `emb`, or (-1 - j) for row j of the reset frames o_0 (an index, not a copy)."""
 
     def __init__(self, size: int, obs_dim: int, act_dim: int, emb_dim: int, device, k: int):
         super().__init__(size, obs_dim, act_dim, device)
         self.emb = torch.zeros(size, emb_dim, dtype=torch.float16, device=device)
         self.dist_to_goal = torch.zeros(size, device=device)
-        # s_{t-k} is found, not copied: a row of `emb`, or (-1 - j) for row j of the reset frames o_0
         self.k, self.emb_k_row = k, torch.zeros(size, dtype=torch.int32, device=device)
         self.reset_emb = torch.zeros(size // MAX_EPISODE_STEPS + 2, emb_dim, dtype=torch.float16, device=device)
         self.reset_ptr = 0
 
-    def add_frame(self, i: int, emb, dist_to_goal) -> None:
-        self.emb[i] = emb
-        self.dist_to_goal[i] = dist_to_goal
+    def add_frame(self, i: int, s, dist_to_goal, k_row: int) -> None:
+        self.emb[i], self.dist_to_goal[i], self.emb_k_row[i] = s, dist_to_goal, k_row
 
-    def add_reset(self, emb) -> int:
+    def add_reset(self, s_0) -> int:
         j, self.reset_ptr = self.reset_ptr, (self.reset_ptr + 1) % len(self.reset_emb)
-        self.reset_emb[j] = emb
+        self.reset_emb[j] = s_0
         return -1 - j
 
     def emb_k(self, idx):
@@ -707,10 +550,59 @@ class EmbeddingReplayBuffer(ReplayBuffer):
         # once the ring wraps, the k oldest rows may point at overwritten frames: they are not sampled
         return (self.ptr + self.k + torch.randint(0, self.size - self.k, (batch_size,), device=self.device)) % self.size
 
+    def sample(self, batch_size: int) -> dict:
+        batch = super().sample(batch_size)
+        idx = batch["idx"]
+        return {**batch, "s": self.emb[idx].float(), "s_k": self.emb_k(idx).float(), "dist_to_goal": self.dist_to_goal[idx]}
+
+
+class RankingBuffer:
+    """A ring of frames for the Stage-2 ranking (FuRL: 20,000 positives and 20,000 negatives), on the device.
+
+    With a `valid` field, `sample` draws only among the valid frames (FuRL: positives whose in-episode index is at
+    least the lag gap); `sample` returns float32."""
+
+    def __init__(self, size: int, fields: dict, device):
+        self.size, self.ptr, self.count, self.device = size, 0, 0, device
+        self.data = {name: torch.zeros((size, *shape), dtype=dtype, device=device) for name, (shape, dtype) in fields.items()}
+        self.valid_rows = torch.zeros(0, dtype=torch.long, device=device)
+
+    def __len__(self) -> int:
+        return min(self.count, self.size)
+
+    def num_valid(self) -> int:
+        return len(self.valid_rows) if "valid" in self.data else len(self)
+
+    def add(self, **batch) -> None:
+        n = len(next(iter(batch.values())))
+        keep = min(n, self.size)  # of a batch longer than the ring, only its last `size` frames survive
+        idx = (self.ptr + n - keep + torch.arange(keep, device=self.device)) % self.size
+        for name, value in batch.items():
+            self.data[name][idx] = value[n - keep :].to(self.data[name].dtype)
+        self.ptr, self.count = (self.ptr + n) % self.size, self.count + n
+        if "valid" in self.data:  # one host sync per episode end
+            self.valid_rows = self.data["valid"][: len(self)].nonzero().squeeze(1)
+
+    def sample(self, batch_size: int) -> dict:
+        if "valid" in self.data:
+            idx = self.valid_rows[torch.randint(0, len(self.valid_rows), (batch_size,), device=self.device)]
+        else:
+            idx = torch.randint(0, len(self), (batch_size,), device=self.device)
+        return {name: value[idx].float() for name, value in self.data.items() if name != "valid"}
+
+
+def ranking_buffers(args, emb_dim: int, device):
+    f16, d = torch.float16, (emb_dim,)
+    positives = RankingBuffer(
+        args.ranking_buffer_size, {"s": (d, f16), "lag": (d, f16), "s_k": (d, f16), "valid": ((), torch.bool)}, device
+    )
+    negatives = RankingBuffer(args.ranking_buffer_size, {"s": (d, f16), "s_k": (d, f16)}, device)
+    return positives, negatives
+
 
 class EpisodeFrames:
-    """Everything of the running episode that its end needs: frame embeddings (row 0 = reset frame o_0, row t+1 =
-    frame after step t), replay rows, successes, per-step rewards for the log, and the raw transitions."""
+    """The running episode: frame embeddings (row 0 = reset frame o_0, row t+1 = frame after step t), replay rows,
+    successes, the per-step rewards of the log, and the raw transitions (for --save-positives)."""
 
     def __init__(self, emb_dim: int, device):
         self.emb = torch.zeros(MAX_EPISODE_STEPS + 1, emb_dim, device=device)
@@ -718,15 +610,13 @@ class EpisodeFrames:
         self.r_D = torch.zeros(MAX_EPISODE_STEPS, device=device)
         self.reset(None)
 
-    def reset(self, reset_emb, reset_row: Optional[int] = None) -> None:
-        self.t, self.rows, self.success, self.transitions = 0, [], [], []
-        self.reset_row = reset_row
-        if reset_emb is not None:
-            self.emb[0] = reset_emb
+    def reset(self, s_0, reset_row: Optional[int] = None) -> None:
+        self.t, self.rows, self.success, self.transitions, self.reset_row = 0, [], [], [], reset_row
+        if s_0 is not None:
+            self.emb[0] = s_0
 
-    def add(self, row: int, emb, success: bool, r_P, transition=None) -> None:
-        self.emb[self.t + 1] = emb
-        self.r_P[self.t] = r_P
+    def add(self, row: int, s, success: bool, r_P, r_D, transition=None) -> None:
+        self.emb[self.t + 1], self.r_P[self.t], self.r_D[self.t] = s, r_P, r_D
         self.rows.append(row)
         self.success.append(success)
         if transition is not None:
@@ -738,235 +628,41 @@ class EpisodeFrames:
         return self.reset_row if j == 0 else self.rows[j - 1]
 
 
-def add_episode_to_ranking_buffers(
-    ep: EpisodeFrames, positives: RankingBuffer, negatives: RankingBuffer, lag_gap: int, k: int
-):
-    """Fill the ranking buffers at episode end (FuRL's rule); lag pairs come from the episode itself, not from
-    an index modulo the buffer size."""
+def store_frame(rb: EmbeddingReplayBuffer, ep: EpisodeFrames, i: int, s, s_g, k: int):
+    """Transition i's frame s = e(o_{t+1}): its embedding, ||s - s_g|| for Eq. 3, and the row of s_{t-k}, kept inside
+    the episode (o_0 for the first k steps). Returns s_{t-k}."""
+    j_k = max(0, ep.t + 1 - k)
+    rb.add_frame(i, s, torch.linalg.vector_norm(s - s_g), ep.frame_row(j_k))
+    return ep.emb[j_k]
+
+
+def episode_positive_end(success: np.ndarray) -> Optional[int]:
+    """FuRL's episode-end rule. None: no successful step, every frame is a negative. Otherwise `end`: the frames of
+    transitions [0, end) (start, up to and through the run of successes that begins at the first success) are
+    positives and the rest of the episode is dropped."""
+    if not success.any():
+        return None
+    end = int(np.argmax(success))
+    while end < len(success) and success[end]:
+        end += 1
+    return end
+
+
+def add_episode_to_ranking_buffers(ep: EpisodeFrames, positives, negatives, lag_gap: int, k: int, whole: bool = False):
+    """Fill the ranking buffers at episode end: FuRL's rule, or every frame a positive (`whole`: preloaded episodes,
+    as the authors' code). A positive is a valid anchor from in-episode index `lag_gap` on; its lag frame is the
+    same episode's frame `lag_gap` steps earlier (episode bookkeeping, not a modulus over the buffer)."""
     T = ep.t
-    end = episode_positive_end(np.asarray(ep.success, dtype=bool))
-    frames = ep.emb[1 : T + 1]  # frame of transition t sits in row t + 1
-    frames_k = ep.emb[(torch.arange(T, device=frames.device) + 1 - k).clamp(min=0)]  # s_{t-k}, inside the episode
+    end = T if whole else episode_positive_end(np.asarray(ep.success, dtype=bool))
+    s = ep.emb[1 : T + 1]  # the frame of transition t sits in row t + 1
+    s_k = ep.emb[(torch.arange(T, device=s.device) + 1 - k).clamp(min=0)]  # s_{t-k}, inside the episode
     if end is None:
-        negatives.add(emb=frames, emb_k=frames_k)
+        negatives.add(s=s, s_k=s_k)
         return
-    t = torch.arange(end, device=frames.device)
-    has_lag = t >= lag_gap
-    lag = frames[(t - lag_gap).clamp(min=0)]
-    positives.add(emb=frames[:end], lag=lag, has_lag=has_lag, emb_k=frames_k[:end])
+    t = torch.arange(end, device=s.device)
+    positives.add(s=s[:end], lag=s[(t - lag_gap).clamp(min=0)], s_k=s_k[:end], valid=t >= lag_gap)
 
 
-def ranking_buffers(args, emb_dim: int, device):
-    f16 = torch.float16
-    positives = RankingBuffer(
-        args.ranking_buffer_size,
-        {"emb": ((emb_dim,), f16), "lag": ((emb_dim,), f16), "has_lag": ((), torch.bool), "emb_k": ((emb_dim,), f16)},
-        device,
-    )
-    negatives = RankingBuffer(args.ranking_buffer_size, {"emb": ((emb_dim,), f16), "emb_k": ((emb_dim,), f16)}, device)
-    return positives, negatives
-
-
-# TRY NOT TO MODIFY: positives files (format in README.md, "Outputs")
-POSITIVES_FORMAT = "fudrl-positives/1"
-
-
-def load_positives(path: str, task: str, seed: int, num_episodes: int, vlm: Optional[str] = None) -> dict:
-    """Read the first `num_episodes` successful episodes of a positives file, after checking what it was made for.
-
-    A file made for another task, seed or VLM (when `vlm` is given) is an error, never a silent mix.
-    """
-    try:
-        with np.load(path, allow_pickle=False) as f:
-            data = {k: f[k] for k in f.files}  # each read of an npz member decompresses it again: read once
-        meta = json.loads(str(data["meta"]))
-    except Exception as e:  # a truncated or foreign file
-        fail(f"--preload-positives: {path!r} is not a positives file ({type(e).__name__}: {e})")
-    missing = {"obs", "actions", "next_obs", "success", "episode_ends"} - set(data)
-    if missing:
-        fail(f"--preload-positives: {path!r} lacks {sorted(missing)}")
-    if meta.get("format") != POSITIVES_FORMAT:
-        fail(f"--preload-positives: {path!r} has format {meta.get('format')!r}, expected {POSITIVES_FORMAT!r}")
-    for key, want in (("task", task), ("seed", seed)) + ((("vlm", vlm),) if vlm is not None else ()):
-        if meta.get(key) != want:
-            fail(f"--preload-positives: {path!r} was made for {key} {meta.get(key)!r}, this run has {key} {want!r}")
-    ends = data["episode_ends"]
-    starts = np.concatenate([[0], ends[:-1]])
-    if np.any(ends - starts != MAX_EPISODE_STEPS):  # MetaWorld episodes always run 500 steps
-        fail(f"--preload-positives: {path!r} holds episodes that are not {MAX_EPISODE_STEPS} steps long")
-    success = data["success"]
-    chosen = [e for e in range(len(ends)) if success[starts[e] : ends[e]].any()][:num_episodes]
-    if len(chosen) < num_episodes:
-        fail(f"--preload-positives: {path!r} holds {len(chosen)} successful episodes, --num-preload asks for {num_episodes}")
-    episodes = []
-    for e in chosen:
-        sl = slice(starts[e], ends[e])
-        ep = {k: data[k][sl] for k in ("obs", "actions", "next_obs", "success")}
-        if "emb" in data and vlm is not None:
-            ep["emb"], ep["reset_emb"] = data["emb"][sl], data["reset_emb"][e]
-        episodes.append(ep)
-    return {"meta": meta, "episodes": episodes}
-
-
-def check_preload_fits(preload: dict, buffer_size: int) -> None:
-    n = sum(len(ep["success"]) for ep in preload["episodes"])
-    if n > buffer_size:
-        fail(f"--preload-positives: {n} transitions do not fit in --buffer-size {buffer_size}")
-
-
-def check_positives_pipeline(meta: dict, args) -> None:
-    """The embeddings of a positives file are only comparable when its frames went through the same pipeline."""
-    image = meta.get("image", {})
-    for key, want in image_pipeline(args).items():
-        if key == "render_quality" and image.get(key) != want:
-            print(f"warning: positives file rendered with quality {image.get(key)!r}, this run uses {want!r}")
-        elif image.get(key) != want:
-            fail(f"--preload-positives: file made with image {key} {image.get(key)!r}, this run has {want!r}")
-
-
-def image_pipeline(args) -> dict:
-    return {
-        "camera": "corner2",
-        "render_size": FrameRenderer.size,
-        "crop": list(FrameRenderer.crop),
-        "flip": "vertical",
-        "render_quality": args.render_quality,
-    }
-
-
-class PositivesWriter:
-    """`--save-positives`: every successful episode of the run, the file rewritten atomically after each one."""
-
-    def __init__(self, path: str, meta: dict):
-        self.path, self.meta, self.episodes = Path(path), meta, []
-        self.path.parent.mkdir(parents=True, exist_ok=True)
-
-    def add(self, ep: EpisodeFrames) -> None:
-        obs, actions, next_obs, success = (np.asarray(x) for x in zip(*ep.transitions))
-        frames = ep.emb[: ep.t + 1].to(torch.float16).cpu().numpy()
-        self.episodes.append((obs, actions, next_obs, success.astype(bool), frames[1:], frames[0]))
-        cat = lambda k: np.concatenate([e[k] for e in self.episodes])  # noqa: E731
-        meta = dict(self.meta, num_episodes=len(self.episodes))
-        tmp = self.path.with_name(self.path.name + ".tmp")
-        with open(tmp, "wb") as f:
-            np.savez(
-                f,
-                meta=np.array(json.dumps(meta)),
-                obs=cat(0).astype(np.float32),
-                actions=cat(1).astype(np.float32),
-                next_obs=cat(2).astype(np.float32),
-                success=cat(3),
-                emb=cat(4),
-                reset_emb=np.stack([e[5] for e in self.episodes]),
-                episode_ends=np.cumsum([len(e[3]) for e in self.episodes]).astype(np.int64),
-            )
-        os.replace(tmp, self.path)
-
-
-def write_trace(path: Path, columns: dict) -> None:
-    """Per-step rewards of one episode (Fig. 6), as a small CSV."""
-    path.parent.mkdir(parents=True, exist_ok=True)
-    with open(path, "w", newline="") as f:
-        w = csv.writer(f)
-        w.writerow(["step", *columns])
-        for t, values in enumerate(zip(*columns.values())):
-            w.writerow([t + 1, *(round(float(v), 6) for v in values)])
-
-
-# TRY NOT TO MODIFY: metrics (paper Section V-C) and run records
-def running_average_success(successes: list, w: int) -> list:
-    """RAS(e; w) for every episode e: mean of z_i over the last w episodes, clipped at the first episode."""
-    z = np.asarray(successes, dtype=np.float64)
-    c = np.concatenate([[0.0], np.cumsum(z)])
-    e = np.arange(1, len(z) + 1)
-    lo = np.maximum(e - w, 0)
-    return list((c[e] - c[lo]) / (e - lo))
-
-
-def ras_at_budget(end_steps: list, successes: list, budget: int, w: int) -> Optional[float]:
-    """RAS at the episode whose end step is closest to the budget (the earlier one on a tie)."""
-    if not successes:
-        return None
-    e = int(np.argmin(np.abs(np.asarray(end_steps) - budget)))
-    return running_average_success(successes, w)[e]
-
-
-def time_to_first_success(successes: list) -> Optional[int]:
-    """TTFS: 1-based index of the first successful episode, or None."""
-    return next((i + 1 for i, z in enumerate(successes) if z), None)
-
-
-class EpisodeLog:
-    """`episodes.csv`, one row per finished episode, appended and flushed as it ends (a crash keeps every row)."""
-
-    def __init__(self, path: Path, fields: list):
-        self.fields = fields
-        self.file = open(path, "w", newline="")
-        self.writer = csv.DictWriter(self.file, fieldnames=fields)
-        self.writer.writeheader()
-        self.end_steps, self.successes = [], []
-
-    def write(self, row: dict) -> None:
-        self.writer.writerow(row)
-        self.file.flush()
-        self.end_steps.append(row["global_step"])
-        self.successes.append(int(row["success"]))
-
-    def close(self) -> None:
-        self.file.close()
-
-
-def package_versions() -> dict:
-    from importlib.metadata import PackageNotFoundError, version
-
-    out = {"python": platform.python_version(), "project": PROJECT_VERSION}
-    for pkg in ("metaworld", "mujoco", "gymnasium", "open_clip_torch", "numpy"):
-        try:
-            out[pkg] = version(pkg)
-        except PackageNotFoundError:
-            out[pkg] = None
-    out.update(torch=torch.__version__, cuda=torch.version.cuda)  # "+cu130" tells a CUDA build from a CPU one
-    return out
-
-
-def git_commit() -> Optional[str]:
-    """HEAD of the checkout the script lives in, with "-dirty" when it has uncommitted changes."""
-    try:
-        here = Path(__file__).resolve().parent
-        git = lambda *cmd: subprocess.run(["git", *cmd], cwd=here, capture_output=True, text=True, timeout=5).stdout  # noqa: E731
-        commit = git("rev-parse", "HEAD").strip()
-        return (commit + ("-dirty" if git("status", "--porcelain", "--untracked-files=no").strip() else "")) or None
-    except Exception:
-        return None
-
-
-def write_summary(run_dir: Path, args, log: EpisodeLog, sps: float, extra: dict) -> dict:
-    summary = {
-        "args": asdict(args),
-        "episodes": len(log.successes),
-        "ras_at_budget": ras_at_budget(log.end_steps, log.successes, args.total_timesteps, args.ras_window),
-        "ras_window": args.ras_window,
-        "ttfs": time_to_first_success(log.successes),
-        "sps": sps,
-        "versions": package_versions(),
-        "git_commit": git_commit(),
-        **extra,
-    }
-    (run_dir / "summary.json").write_text(json.dumps(summary, indent=2))
-    return summary
-
-
-def seed_everything(seed: int, torch_deterministic: bool) -> None:
-    random.seed(seed)
-    np.random.seed(seed)
-    torch.manual_seed(seed)
-    torch.backends.cudnn.deterministic = torch_deterministic
-
-
-EPISODE_FIELDS = [
-    "global_step", "episode", "success", "first_success_step", "episodic_return",
-    "r_P_mean", "r_D_mean", "r_D_high_count", "r_D_high_frac", "stage", "relay", "wall_time",
-]  # fmt: skip
 RELAY_FREQS = (50, 100, 150, 200)  # FuRL: relay block length drawn per episode
 
 
@@ -976,52 +672,119 @@ def relay_acts(t: int, relay_freq: int, episode: int) -> bool:
     return (t // relay_freq + episode) % 2 == 1
 
 
-def main(args: Args) -> dict:
-    check_common_args(args)
-    check_vlm_args(args)
-    preload = None
-    if args.preload_positives:  # read and check before any heavy work
-        preload = load_positives(args.preload_positives, args.task, args.seed, args.num_preload, vlm=args.vlm)
-        check_positives_pipeline(preload["meta"], args)
-        check_preload_fits(preload, args.buffer_size)
-    device = torch.device("cuda" if torch.cuda.is_available() and args.cuda else "cpu")
-    vlm = load_vlm(args.vlm, args.vlm_checkpoint, args.seed, device)  # no weights: one clear error, in seconds
-    if preload is not None and preload["meta"].get("emb_dim") != vlm.dim:
-        fail(f"--preload-positives: embeddings of dim {preload['meta'].get('emb_dim')}, --vlm {args.vlm} gives {vlm.dim}")
-    run_name = f"{args.task}__{args.exp_name}__{args.seed}__{int(time.time())}"
-    run_dir = Path(args.output_dir) / run_name
-    run_dir.mkdir(parents=True, exist_ok=True)
+# TRY NOT TO MODIFY: the loop's bookkeeping
+EPISODE_FIELDS = [
+    "global_step", "episode", "success", "first_success_step", "episodic_return",
+    "r_P_mean", "r_D_mean", "r_D_high_count", "r_D_high_frac", "stage", "relay", "wall_time",
+]  # fmt: skip
 
+
+def reset_episode(env, render: FrameRenderer, vlm: VLM, rb: EmbeddingReplayBuffer, ep: EpisodeFrames):
+    obs, _ = env.reset()
+    render.after_reset()
+    s_0 = vlm.encode_images(render()[None])[0]  # e(o_0), so that s_{t-k} exists for t < k
+    ep.reset(s_0, rb.add_reset(s_0))
+    return obs
+
+
+def preload_episodes(preload: dict, rb, ep, positives, negatives, s_g, args) -> None:
+    """The Stage-2 protocol: the positives file's episodes into the replay buffer and the positive ring."""
+    for e in preload["episodes"]:
+        emb = torch.as_tensor(e["emb"], device=rb.device).float()
+        s_0 = torch.as_tensor(e["reset_emb"], device=rb.device).float()
+        ep.reset(s_0, rb.add_reset(s_0))
+        for t in range(MAX_EPISODE_STEPS):
+            i = rb.add(e["obs"][t], e["actions"][t], float(e["success"][t]) - 1.0, e["next_obs"][t], False)
+            store_frame(rb, ep, i, emb[t], s_g[0], args.k)
+            ep.add(i, emb[t], bool(e["success"][t]), 0.0, 0.0)
+        add_episode_to_ranking_buffers(ep, positives, negatives, args.lag_gap, args.k, args.preload_rule == "whole-episode")
+    print(f"preloaded {len(preload['episodes'])} successful episodes of {preload['path']} ({len(rb)} transitions, "
+          f"{len(positives)} positive frames, {positives.num_valid()} valid anchors; rule {args.preload_rule})")  # fmt: skip
+
+
+def log_episode(writer, log, run_dir: Path, args, ep: EpisodeFrames, global_step: int, stage: int, relay_on: bool,
+                elapsed: float, frames: list) -> dict:  # fmt: skip
+    """One finished episode: its row of episodes.csv, its reward trace, the console line and the scalars."""
+    r_P, r_D = ep.r_P[: ep.t].cpu().numpy(), ep.r_D[: ep.t].cpu().numpy()  # one host sync per episode
+    success = np.asarray(ep.success, dtype=bool)
+    r_D_high = int((r_D > args.rd_high_threshold).sum())  # the directional diagnostic (Sec. V-F)
+    r_task_sum = float(success.sum() - ep.t)  # r_task = success - 1 per step
+    row = {
+        "global_step": global_step,
+        "episode": len(log) + 1,
+        "success": int(success.any()),  # success at any step (authors' code)
+        "first_success_step": int(np.argmax(success)) + 1 if success.any() else "",
+        "episodic_return": round(float(shaped_reward(r_task_sum, r_P.sum(), r_D.sum(), args.rho, args.lam)), 4),
+        "r_P_mean": round(float(r_P.mean()), 6),
+        "r_D_mean": round(float(r_D.mean()), 6),
+        "r_D_high_count": r_D_high,
+        "r_D_high_frac": round(r_D_high / len(r_D), 4),
+        "stage": stage,
+        "relay": int(relay_on),
+        "wall_time": round(elapsed, 2),
+    }
+    log.write(row)
+    kind = "success" if row["success"] else "failure"
+    records.write_trace(run_dir / "traces" / f"last_{kind}.csv", {"r_P": r_P, "r_D": r_D, "success": success})
+    ras = records.running_average_success(log.successes, args.ras_window)[-1]
+    print(f"episode={row['episode']}, global_step={global_step}, success={row['success']}, ras={ras:.3f}, "
+          f"r_P={row['r_P_mean']:.3f}, r_D={row['r_D_mean']:.3f}, high r_D={r_D_high}, stage={stage}, relay={row['relay']}")  # fmt: skip
+    writer.add_scalar("charts/episodic_success", row["success"], global_step)
+    for tag in ("episodic_return", "stage", "relay"):
+        writer.add_scalar(f"charts/{tag}", row[tag], global_step)
+    writer.add_scalar("charts/ras", ras, global_step)
+    ttfs = records.time_to_first_success(log.successes)
+    if ttfs is not None:
+        writer.add_scalar("charts/ttfs", ttfs, global_step)
+    for tag in ("r_P_mean", "r_D_mean", "r_D_high_count", "r_D_high_frac"):
+        writer.add_scalar(f"rewards/{tag}", row[tag], global_step)
+    if frames:
+        records.save_gif(frames, run_dir / "videos" / f"episode_{row['episode']}.gif")
+    return row
+
+
+def main(args: Args) -> dict:
+    # TRY NOT TO MODIFY: checks, then the run folder (a start that fails writes nothing)
+    ckpt = None
+    if args.resume is not None:
+        args, ckpt = resume.resume_args(args, Args(), Path(__file__).stem)
+    check_args(args)
+    preload = None
+    if args.preload_positives and ckpt is None:  # read and check before any heavy work
+        preload = positives_file.load(args.preload_positives, args.task, args.seed, args.num_preload, MAX_EPISODE_STEPS, args.vlm)
+        positives_file.check_pipeline(preload["meta"], image_pipeline(args))
+        positives_file.check_fits(preload, args.buffer_size)
+    device = records.pick_device(args.cuda)
+    vlm = load_vlm(args.vlm, args.vlm_checkpoint, args.seed, device, args.vlm_dtype)  # no weights: one line, in seconds
+    if preload is not None:
+        positives_file.check_vlm(preload["meta"], vlm.dim, vlm.fingerprint, args.vlm)
+    run_name = f"{args.task}__{args.exp_name}__{args.seed}__{int(time.time())}"
+    run_dir = Path(args.resume) if ckpt else checks.make_run_dir(args.output_dir, run_name)
+    start = records.start_block(run_dir, device, args.cuda, {"VLM": f"{args.vlm} ({vlm.dim}-d, image tower in {str(vlm.dtype).split('.')[-1]})"})
     if args.track:
         import wandb
 
-        wandb.init(
-            project=args.wandb_project_name,
-            entity=args.wandb_entity,
-            sync_tensorboard=True,
-            config=vars(args),
-            name=run_name,
-            save_code=True,
-        )
+        wandb.init(project=args.wandb_project_name, entity=args.wandb_entity, sync_tensorboard=True, config=vars(args),
+                   name=run_dir.name, save_code=True)  # fmt: skip
     from torch.utils.tensorboard import SummaryWriter
 
-    writer = SummaryWriter(str(run_dir))
-    writer.add_text(
-        "hyperparameters",
-        "|param|value|\n|-|-|\n%s" % ("\n".join([f"|{key}|{value}|" for key, value in vars(args).items()])),
-    )
+    start_step = ckpt["loop"]["global_step"] if ckpt else 0
+    writer = SummaryWriter(str(run_dir), purge_step=start_step + 1 if ckpt else None)  # no duplicate steps on resume
+    writer.add_text("hyperparameters", records.hyperparameters_text(args))
 
     # TRY NOT TO MODIFY: seeding
-    seed_everything(args.seed, args.torch_deterministic)
+    random.seed(args.seed)
+    np.random.seed(args.seed)
+    torch.manual_seed(args.seed)
+    torch.backends.cudnn.deterministic = args.torch_deterministic
 
     env = make_env(args.task, args.seed)
     obs_dim, act_dim = env.observation_space.shape[0], env.action_space.shape[0]
 
-    # ALGO LOGIC: Algorithm 1's Init: the heads, the agents, s_g = phi_I(o_g), g = phi_L(l_g)
+    # ALGO LOGIC: Algorithm 1's Init: the heads, the agents, s_g = phi_I(o_g), g = phi_L(l_g), d = g - b
     pos_heads = RewardHeads(vlm.dim, vlm.dim).to(device)  # f^P_I, f^P_L
     dir_heads = RewardHeads(vlm.dim, vlm.dim).to(device)  # ABLATION: f^D_I on norm(Delta s_t) alone (width d)
-    head_params = [*pos_heads.parameters(), *dir_heads.parameters()]
-    head_optimizer = torch.optim.Adam(head_params, lr=args.head_lr, fused=True)
+    head_optimizer = torch.optim.Adam([*pos_heads.parameters(), *dir_heads.parameters()], lr=args.head_lr, fused=True)
     agent = SAC(obs_dim, act_dim, args, device)  # the VLM agent: evaluated and logged
     relay_agent = SAC(obs_dim, act_dim, args, device) if args.relay else None  # learns from r_task only
     render = FrameRenderer(env, args.render_quality)  # after the optimizers: see FrameRenderer
@@ -1032,41 +795,53 @@ def main(args: Args) -> dict:
     rb = EmbeddingReplayBuffer(args.buffer_size, obs_dim, act_dim, vlm.dim, device, args.k)
     positives, negatives = ranking_buffers(args, vlm.dim, device)
     ep = EpisodeFrames(vlm.dim, device)
+    if preload is not None:
+        preload_episodes(preload, rb, ep, positives, negatives, s_g, args)
     saver = None
     if args.save_positives:
-        meta = {"format": POSITIVES_FORMAT, "task": args.task, "seed": args.seed, "vlm": args.vlm,
+        meta = {"task": args.task, "seed": args.seed, "vlm": args.vlm, "vlm_fingerprint": vlm.fingerprint,
                 "emb_dim": vlm.dim, "image": image_pipeline(args), "project_version": PROJECT_VERSION}  # fmt: skip
-        saver = PositivesWriter(args.save_positives, meta)
-    if preload is not None:
-        for e in preload["episodes"]:
-            emb = torch.as_tensor(e["emb"], device=device).float()
-            reset_emb = torch.as_tensor(e["reset_emb"], device=device).float()
-            ep.reset(reset_emb, rb.add_reset(reset_emb))
-            for t in range(len(e["success"])):
-                i = rb.add(e["obs"][t], e["actions"][t], float(e["success"][t]) - 1.0, e["next_obs"][t], False)
-                rb.add_frame(i, emb[t], torch.linalg.vector_norm(emb[t] - s_g[0]))
-                rb.emb_k_row[i] = ep.frame_row(max(0, t + 1 - args.k))
-                ep.add(i, emb[t], bool(e["success"][t]), 0.0)
-            add_episode_to_ranking_buffers(ep, positives, negatives, args.lag_gap, args.k)
-        print(f"preloaded {len(preload['episodes'])} successful episodes ({len(rb)} transitions, "
-              f"{len(positives)} positive frames) into the replay and positive buffers")  # fmt: skip
-    stage = 2 if len(positives) > 0 else 1  # Stage 2 from the first stored positive on, for good
+        saver = positives_file.Writer(args.save_positives, meta)
+    stage = 2 if positives.num_valid() > 0 else 1  # Stage 2 once a valid positive anchor exists, for good
     relay_on = args.relay and len(positives) < args.relay_off_positives
+    obs = reset_episode(env, render, vlm, rb, ep)
+    relay_freq, frames, elapsed = random.choice(RELAY_FREQS), [], 0.0
+
+    # TRY NOT TO MODIFY: resume, checkpoints and the agent file
+    nets = {"agent": agent, "relay_agent": relay_agent, "pos_heads": pos_heads, "dir_heads": dir_heads,
+            "head_optimizer": head_optimizer, "rb": rb, "positives": positives, "negatives": negatives, "ep": ep}  # fmt: skip
+    if ckpt is not None:  # the state of the step boundary the checkpoint was written at
+        loop = ckpt["loop"]
+        resume.restore(nets, ckpt["nets"])
+        resume.set_env_state(env, ckpt["env"])
+        elapsed, stage, relay_on, obs, relay_freq = (loop[k] for k in ("elapsed", "stage", "relay_on", "obs", "relay_freq"))
+        if saver is not None:
+            saver.episodes = loop["saved_episodes"]
+        resume.set_rng_state(ckpt["rng"])
+        print(f"resumed at step {start_step:,} (episode {loop['log_rows']})")
+    log = records.EpisodeLog(run_dir / "episodes.csv", EPISODE_FIELDS, keep_rows=ckpt["loop"]["log_rows"] if ckpt else None)
+    progress, stop = records.Progress(args.total_timesteps, start_step, elapsed), resume.Preemption()
     print(f"stage {stage}, relay {'on' if relay_on else 'off'}")
 
-    log = EpisodeLog(run_dir / "episodes.csv", EPISODE_FIELDS)
-    start_time = time.time()
-    episode, ep_return, ep_first_success, frames, run_successes = 0, 0.0, None, [], 0
-    relay_freq = random.choice(RELAY_FREQS)
+    def save_agent(global_step: int) -> None:
+        if args.save_model:
+            resume.save_agent(run_dir, Path(__file__).name, args, obs_dim, act_dim, global_step, vlm.dim,
+                              {"actor": agent.actor, "qf": agent.qf, "pos_heads": pos_heads, "dir_heads": dir_heads})  # fmt: skip
+
+    def checkpoint(global_step: int) -> None:
+        loop = {"global_step": global_step, "elapsed": progress.elapsed(), "stage": stage, "relay_on": relay_on, "obs": obs,
+                "relay_freq": relay_freq, "log_rows": len(log), "saved_episodes": saver.episodes if saver else None}  # fmt: skip
+        state = {"nets": resume.capture(nets), "env": resume.env_state(env), "loop": loop, "rng": resume.rng_state()}
+        seconds = resume.save_checkpoint(run_dir, Path(__file__).stem, args, state)
+        save_agent(global_step)
+        print(f"checkpoint at step {global_step:,} ({seconds:.1f} s)")
 
     # TRY NOT TO MODIFY: start the game
-    obs, _ = env.reset()
-    render.after_reset()
-    s_0 = vlm.encode_images(render()[None])[0]  # e(o_0)
-    ep.reset(s_0, rb.add_reset(s_0))
-    for global_step in range(args.total_timesteps):
+    steps_done = start_step
+    for global_step in range(start_step, args.total_timesteps):
+        steps_done = global_step + 1
         # ALGO LOGIC: put action logic here; relay exploration alternates the agents in blocks of relay_freq steps
-        use_relay = relay_on and relay_acts(ep.t, relay_freq, episode)
+        use_relay = relay_on and relay_acts(ep.t, relay_freq, len(log))
         if global_step < args.learning_starts:
             action = env.action_space.sample()
         elif use_relay:
@@ -1075,135 +850,91 @@ def main(args: Args) -> dict:
         else:
             action = agent.act(torch.as_tensor(obs, dtype=torch.float32, device=device)[None])[0].cpu().numpy()
 
-        # TRY NOT TO MODIFY: execute the game and log data.
+        # TRY NOT TO MODIFY: execute the game, encode the next frame, store the transition
         next_obs, _, terminated, truncated, info = env.step(action)
         success = float(info["success"])
         r_task = success - 1.0  # FuRL: sparse reward in {-1, 0}; MetaWorld's dense reward is never used
         i = rb.add(obs, action, r_task, next_obs, terminated)  # done = terminated only: truncation bootstraps
         frame = render()
-        s_next = vlm.encode_images(frame[None])[0]  # transition t carries s_{t+1} = e(o_{t+1})
-        rb.add_frame(i, s_next, torch.linalg.vector_norm(s_next - s_g[0]))
-        j_k = max(0, ep.t + 1 - args.k)  # frame index of s_{t-k}, kept inside the episode (o_0 for the first steps)
-        rb.emb_k_row[i] = ep.frame_row(j_k)
-        with torch.no_grad():
-            r_P_now = pos_heads(s_next[None], g)[0]  # for the log only: SAC recomputes its rewards
-            ep.r_D[ep.t] = dir_heads(directional_input(s_next, s_next - ep.emb[j_k])[None], d)[0]
-        ep.add(i, s_next, bool(success), r_P_now, (obs, action, next_obs, success) if saver else None)
-        ep_return += r_task
-        if success and ep_first_success is None:
-            ep_first_success = ep.t
-        if args.capture_video and episode % args.video_interval == 0:
+        s = vlm.encode_images(frame[None])[0]  # transition t carries s_{t+1} = e(o_{t+1})
+        s_k = store_frame(rb, ep, i, s, s_g[0], args.k)
+        with torch.no_grad():  # the rewards of the time, for the log only: SAC recomputes its rewards
+            r_P_now, r_D_now = pos_heads(s[None], g)[0], dir_heads(directional_input(s, s - s_k)[None], d)[0]
+        ep.add(i, s, bool(success), r_P_now, r_D_now, (obs, action, next_obs, success) if saver else None)
+        if args.capture_video and len(log) % args.video_interval == 0:
             frames.append(frame)
         obs = next_obs
 
         if terminated or truncated:
-            r_P = ep.r_P[: ep.t].cpu().numpy()  # one host sync per episode
-            r_D = ep.r_D[: ep.t].cpu().numpy()
-            r_D_high = int((r_D > args.rd_high_threshold).sum())  # the directional diagnostic (Sec. V-F)
-            row = {
-                "global_step": global_step + 1,
-                "episode": episode + 1,
-                "success": int(ep_first_success is not None),  # success at any step (authors' code)
-                "first_success_step": ep_first_success if ep_first_success is not None else "",
-                "episodic_return": round(ep_return + args.rho * float(r_P.sum() + args.lam * r_D.sum()), 4),
-                "r_P_mean": round(float(r_P.mean()), 6),
-                "r_D_mean": round(float(r_D.mean()), 6),
-                "r_D_high_count": r_D_high,
-                "r_D_high_frac": round(r_D_high / len(r_D), 4),
-                "stage": stage,
-                "relay": int(relay_on),
-                "wall_time": round(time.time() - start_time, 2),
-            }
-            log.write(row)
-            write_trace(run_dir / "traces" / f"last_{'success' if row['success'] else 'failure'}.csv",
-                        {"r_P": r_P, "r_D": r_D, "success": ep.success})  # fmt: skip
-            # ALGO LOGIC: the episode's frames go to the positive or negative buffer
+            # ALGO LOGIC: the episode's frames go to the positive or negative ring; Stage 2 and relay-off are for good
             add_episode_to_ranking_buffers(ep, positives, negatives, args.lag_gap, args.k)
+            stage = 2 if positives.num_valid() > 0 else 1
+            relay_on = relay_on and len(positives) < args.relay_off_positives
+
+            # TRY NOT TO MODIFY: record the episode, then start the next one
+            row = log_episode(writer, log, run_dir, args, ep, global_step + 1, stage, relay_on, progress.elapsed(), frames)
             if row["success"] and saver is not None:
-                saver.add(ep)
-            stage = 2 if len(positives) > 0 else 1
-            if relay_on and len(positives) >= args.relay_off_positives:
-                relay_on = False
-                print(f"relay exploration off for good: {len(positives)} positive frames stored")
-
-            ras = running_average_success(log.successes, args.ras_window)[-1]
-            ttfs = time_to_first_success(log.successes)
-            print(f"global_step={global_step + 1}, episode={episode + 1}, success={row['success']}, ras={ras:.3f}, "
-                  f"r_P={row['r_P_mean']:.3f}, r_D={row['r_D_mean']:.3f}, high r_D={r_D_high}, "
-                  f"stage={row['stage']}, relay={row['relay']}")  # fmt: skip
-            writer.add_scalar("charts/episodic_success", row["success"], global_step + 1)
-            writer.add_scalar("charts/episodic_return", row["episodic_return"], global_step + 1)
-            writer.add_scalar("charts/ras", ras, global_step + 1)
-            if ttfs is not None:
-                writer.add_scalar("charts/ttfs", ttfs, global_step + 1)
-            writer.add_scalar("charts/stage", row["stage"], global_step + 1)
-            writer.add_scalar("charts/relay", row["relay"], global_step + 1)
-            writer.add_scalar("rewards/r_P_mean", row["r_P_mean"], global_step + 1)
-            writer.add_scalar("rewards/r_D_mean", row["r_D_mean"], global_step + 1)
-            writer.add_scalar("rewards/r_D_high_count", r_D_high, global_step + 1)
-            writer.add_scalar("rewards/r_D_high_frac", row["r_D_high_frac"], global_step + 1)
-            if frames:
-                save_gif(frames, run_dir / "videos" / f"episode_{episode + 1}.gif")
-            run_successes += row["success"]
-            if args.stop_after_successes is not None and run_successes >= args.stop_after_successes:
-                print(f"stopping: {run_successes} successful episodes (--stop-after-successes)")
+                saver.add(ep.transitions, ep.emb[: ep.t + 1])
+            if args.stop_after_successes is not None and sum(log.successes) >= args.stop_after_successes:
+                print(f"stopping: {sum(log.successes)} successful episodes (--stop-after-successes)")
                 break
-            episode, ep_return, ep_first_success, frames = episode + 1, 0.0, None, []
-            relay_freq = random.choice(RELAY_FREQS)
-            obs, _ = env.reset()
-            render.after_reset()
-            s_0 = vlm.encode_images(render()[None])[0]
-            ep.reset(s_0, rb.add_reset(s_0))
+            obs, relay_freq, frames = reset_episode(env, render, vlm, rb, ep), random.choice(RELAY_FREQS), []
 
-        # ALGO LOGIC: training.
+        # ALGO LOGIC: training: one head update and one SAC update per env step
         if global_step >= args.learning_starts:
-            idx = rb.sample_idx(args.batch_size)
-            emb = rb.emb[idx].float()
-            emb_k = rb.emb_k(idx).float()  # s_{t-k}
-            # one head update per env step: the losses of the current stage
-            if stage == 1:  # Eq. 3 on the replay batch
-                head_loss_P = positional_loss_stage1(pos_heads(emb, g), rb.dist_to_goal[idx], args.l2_margin, args.rank_margin)
-                head_loss_D = directional_loss_negative(dir_heads, emb, emb_k, s_g, d)  # Eq. 4 on the same batch
-            else:  # Eq. 5 on (positive, its lag frame, negative) triples
-                p = positives.sample(args.batch_size)
-                n = negatives.sample(args.batch_size) if len(negatives) > 0 else None
-                r_neg = pos_heads(n["emb"].float(), g) if n is not None else None
-                head_loss_P = positional_loss_stage2(
-                    pos_heads(p["emb"].float(), g), pos_heads(p["lag"].float(), g), p["has_lag"], r_neg, args.rank_margin
-                )
-                head_loss_D = directional_loss_positive(dir_heads, p["emb"].float(), p["emb_k"].float(), d)  # Eq. 7
-                if n is not None:  # Eq. 4 on the negatives
-                    head_loss_D = head_loss_D + directional_loss_negative(dir_heads, n["emb"].float(), n["emb_k"].float(), s_g, d)
-            head_loss = head_loss_P + head_loss_D  # L = L^P + L^D
+            batch = rb.sample(args.batch_size)
+            with torch.no_grad():  # the SAC reward from the stored embeddings, with the heads before this step's update
+                r_P = pos_heads(batch["s"], g)
+                r_D = dir_heads(directional_input(batch["s"], batch["s"] - batch["s_k"]), d)  # Eq. 2
+                rewards = shaped_reward(batch["r_task"], r_P, r_D, args.rho, args.lam)
+            loss_P, loss_D = head_losses(stage, pos_heads, dir_heads, batch, positives, negatives, s_g, g, d, args)
             head_optimizer.zero_grad()
-            head_loss.backward()
+            (loss_P + loss_D).backward()  # L = L^P + L^D
             head_optimizer.step()
-
-            # the SAC reward, recomputed from the stored embeddings with the current heads
-            with torch.no_grad():
-                r_P = pos_heads(emb, g)
-                r_D = dir_heads(directional_input(emb, emb - emb_k), d)  # Eqs. 2 and 8
-                rewards = rb.r_task[idx] + args.rho * (r_P + args.lam * r_D)
-            losses = agent.update(rb.obs[idx], rb.actions[idx], rewards, rb.next_obs[idx], rb.dones[idx])
+            losses = agent.update(batch["obs"], batch["actions"], rewards, batch["next_obs"], batch["dones"])
             if relay_on:  # the relay agent: same batch, task reward only
-                relay_agent.update(rb.obs[idx], rb.actions[idx], rb.r_task[idx], rb.next_obs[idx], rb.dones[idx])
+                relay_agent.update(batch["obs"], batch["actions"], batch["r_task"], batch["next_obs"], batch["dones"])
 
             if (global_step + 1) % args.log_every == 0:  # the only host syncs of the training loop
-                losses.update({f"head_positional_stage{stage}": head_loss_P.detach(), "r_P_batch_mean": r_P.mean()})
-                losses.update({f"head_directional_stage{stage}": head_loss_D.detach(), "r_D_batch_mean": r_D.mean()})
+                losses.update({f"head_positional_stage{stage}": loss_P, f"head_directional_stage{stage}": loss_D})
                 for name, value in losses.items():
                     writer.add_scalar(f"losses/{name}", value.item(), global_step + 1)
-        if (global_step + 1) % args.log_every == 0:
-            sps = int((global_step + 1) / (time.time() - start_time))
-            print("SPS:", sps)
-            writer.add_scalar("charts/SPS", sps, global_step + 1)
+                writer.add_scalar("rewards/r_P_batch_mean", r_P.mean().item(), global_step + 1)
+                writer.add_scalar("rewards/r_D_batch_mean", r_D.mean().item(), global_step + 1)
 
-    sps = (global_step + 1) / (time.time() - start_time)
-    summary = write_summary(run_dir, args, log, sps, {"run_dir": str(run_dir), "vlm_dim": vlm.dim,
-                            "positive_frames": len(positives), "negative_frames": len(negatives)})  # fmt: skip
+        # TRY NOT TO MODIFY: progress, checkpoints, preemption (at a step boundary)
+        if (global_step + 1) % args.log_every == 0:
+            sps = progress.mark(global_step + 1)
+            ras = records.running_average_success(log.successes, args.ras_window)[-1] if len(log) else 0.0
+            print(progress.line(global_step + 1, sps, success=f"{ras:.3f}", stage=stage), flush=True)
+            writer.add_scalar("charts/SPS", sps, global_step + 1)
+        periodic = args.checkpoint_every > 0 and (terminated or truncated) and len(log) % args.checkpoint_every == 0
+        if periodic or stop.requested:
+            checkpoint(global_step + 1)
+            if stop.requested:
+                stop.exit(run_dir, log, writer, render)
+
+    # TRY NOT TO MODIFY: the run's records
+    stop.restore()
+    if args.keep_checkpoint:
+        checkpoint(steps_done)
+    else:
+        (run_dir / resume.CHECKPOINT).unlink(missing_ok=True)
+        save_agent(steps_done)
+    render.close()
+    wall_time, sps = progress.elapsed(), progress.rate(steps_done)
+    extra = {"run_dir": str(run_dir), **start, "vlm_dim": vlm.dim, "vlm_dtype": str(vlm.dtype).split(".")[-1],
+             "vlm_fingerprint": vlm.fingerprint, "positive_frames": len(positives), "negative_frames": len(negatives)}  # fmt: skip
+    if saver is not None:
+        extra.update(positives_saved=len(saver.episodes), positives_asked=args.stop_after_successes)
+        if args.stop_after_successes is not None and len(saver.episodes) < args.stop_after_successes:
+            print(f"warning: Stage 1 came short: {len(saver.episodes)} of the {args.stop_after_successes} successful "
+                  f"episodes asked for are in {args.save_positives} (the budget ran out first)")  # fmt: skip
+    summary = records.write_summary(run_dir, args, log, sps, wall_time, extra)
     log.close()
     writer.close()
-    print(f"done: {run_dir} ras_at_budget={summary['ras_at_budget']} ttfs={summary['ttfs']} sps={sps:.1f}")
+    print(f"done: {run_dir} ras_at_budget={summary['ras_at_budget']} ttfs={summary['ttfs']} sps={sps:.1f} "
+          f"wall_time={records.hms(wall_time)}")  # fmt: skip
     return summary
 
 

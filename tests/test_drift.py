@@ -13,26 +13,24 @@ MAIN_SCRIPTS = ["sac_baseline.py", "sac_furl.py", "sac_fudrl.py"]
 ABLATIONS = sorted((ROOT / "ablations").glob("*.py"))
 MARK = "# ABLATION"
 
-# Top-level definitions every script shares: env, SAC, replay buffer, positives reading, metrics, run records.
+# Top-level definitions every script shares: task texts, env, renderer, SAC and its init, the replay buffer.
 SHARED_BY_ALL = [
-    "PROJECT_VERSION", "TASK_TEXTS", "MAX_EPISODE_STEPS", "fail", "resolve_task", "check_common_args", "make_env",
-    "FrameRenderer", "save_gif", "LOG_STD_MAX", "LOG_STD_MIN", "Actor", "TwinQ", "SAC", "ReplayBuffer",
-    "POSITIVES_FORMAT", "load_positives", "running_average_success", "ras_at_budget", "time_to_first_success",
-    "EpisodeLog", "package_versions", "git_commit", "write_summary", "seed_everything",
+    "TASK_TEXTS", "Task", "MAX_EPISODE_STEPS", "make_env", "FrameRenderer", "dense_init_", "Actor", "TwinQ", "SAC",
+    "ReplayBuffer",
 ]  # fmt: skip
-# What sac_furl.py and sac_fudrl.py share: VLM loading, goal image, positional stream, ranking buffers, files.
+# What sac_furl.py and sac_fudrl.py share: image pipeline, VLM encode, goal image, positional stream, rings, relay.
 SHARED_BY_VLM_SCRIPTS = SHARED_BY_ALL + [
-    "RANDOM_VLMS", "LIV_REPO", "LIV_FILE", "VLM", "tiny_clip", "clip_state_dict", "clip_from_openai_state_dict",
-    "read_checkpoint", "hub_reachable", "download_liv", "load_vlm", "expert_policy", "goal_frame", "Head",
-    "RewardHeads", "positional_loss_stage1", "positional_loss_stage2", "episode_positive_end", "RankingBuffer",
-    "check_positives_pipeline", "image_pipeline", "PositivesWriter", "write_trace", "RELAY_FREQS", "relay_acts",
+    "image_pipeline", "goal_frame", "VLM", "load_vlm", "Head", "RewardHeads", "positional_loss_stage1",
+    "positional_loss_stage2", "RankingBuffer", "episode_positive_end", "RELAY_FREQS", "relay_acts",
 ]  # fmt: skip
 # Where sac_fudrl.py is allowed to differ from sac_furl.py: the directional stream and its bookkeeping.
 DIRECTIONAL = {
-    "Args", "check_vlm_args", "directional_input", "directional_loss_negative", "directional_loss_positive",
-    "EmbeddingReplayBuffer", "EpisodeFrames", "add_episode_to_ranking_buffers", "ranking_buffers",
-    "EPISODE_FIELDS", "main",
+    "Args", "ARG_RANGES", "check_args", "directional_input", "directional_loss_negative", "directional_loss_positive",
+    "head_losses", "shaped_reward", "EmbeddingReplayBuffer", "ranking_buffers", "EpisodeFrames", "store_frame",
+    "add_episode_to_ranking_buffers", "EPISODE_FIELDS", "reset_episode", "preload_episodes", "log_episode", "main",
 }  # fmt: skip
+# The one line pair where the baseline's arguments differ: the authors' SAC baseline keeps a 1,000,000 replay buffer.
+BASELINE_BUFFER = ("    buffer_size: int = 1_000_000", "    buffer_size: int = 500_000")
 
 
 def definitions(path: Path) -> dict:
@@ -67,11 +65,14 @@ def test_fudrl_shares_furl_code():
 
 
 def test_baseline_args_are_shared():
-    """The baseline's fields (SAC and run settings) appear verbatim in the VLM scripts' Args."""
+    """The baseline's fields (SAC and run settings) appear verbatim in the VLM scripts' Args, but for the buffer."""
     base = definitions(ROOT / "sac_baseline.py")["Args"].splitlines()
     for script in ("sac_furl.py", "sac_fudrl.py"):
-        other = definitions(ROOT / script)["Args"].splitlines()
-        assert other[: len(base)] == base, f"{script}'s Args do not start with sac_baseline.py's fields"
+        other = definitions(ROOT / script)["Args"].splitlines()[: len(base)]
+        differ = [(a, b) for a, b in zip(base, other) if a != b]
+        assert len(other) == len(base) and len(differ) == 2, f"{script}'s Args do not start with sac_baseline.py's fields"
+        (buffer, buffer_vlm), (doc, doc_vlm) = differ
+        assert (buffer, buffer_vlm) == BASELINE_BUFFER and "replay memory buffer size" in doc and "replay" in doc_vlm
 
 
 def test_furl_args_are_kept_by_fudrl():
@@ -103,7 +104,7 @@ def test_ablation_differs_only_in_marked_lines(path):
         unmarked = [line for line in new if MARK not in line]
         assert not unmarked, f"{path.name} has unmarked changed lines: {unmarked}"
     changed_lines = sum(len(new) for _, _, new in changes)
-    assert changed_lines <= 12, f"{path.name} changes {changed_lines} lines: an ablation should be a handful"
+    assert changed_lines <= 10, f"{path.name} changes {changed_lines} lines: an ablation should be a handful"
 
 
 def test_ablation_marks_match_the_paper():
@@ -116,9 +117,25 @@ def test_ablation_marks_match_the_paper():
     generic = added("sac_fudrl_generic_baseline.py")
     assert len(generic) == 1 and '"robot arm beside table"' in generic[0]
     no_pos = added("sac_fudrl_no_positional.py")
-    assert any("args.rho * (args.lam * r_D)" in line for line in no_pos)
+    assert any("return r_task + rho * (lam * r_D)" in line for line in no_pos)
     assert any('"robot arm beside table"' in line for line in no_pos)  # Table V uses the generic l_b
     dir_only = added("sac_fudrl_dir_only.py")
     assert any("return F.normalize(delta, dim=-1)" in line for line in dir_only)
     assert any("RewardHeads(vlm.dim, vlm.dim)" in line for line in dir_only)
     assert any("lam: float = 30.0" in line for line in dir_only)
+
+
+def test_ablations_find_the_shared_package():
+    """`python ablations/X.py` puts ablations/ on sys.path: a link there makes `fudrl_utils` importable, unchanged."""
+    link = ROOT / "ablations" / "fudrl_utils"
+    assert link.is_symlink() and link.resolve() == (ROOT / "fudrl_utils").resolve()
+
+
+@pytest.mark.parametrize("script", MAIN_SCRIPTS + [f"ablations/{p.name}" for p in ABLATIONS])
+def test_scripts_import_the_plumbing_in_one_line(script):
+    """Plumbing is imported, not copied: one `from fudrl_utils import ...` line, and none of its definitions."""
+    src = (ROOT / script).read_text()
+    imports = [line for line in src.splitlines() if line.startswith(("from fudrl_utils", "import fudrl_utils"))]
+    assert len(imports) == 1, imports
+    copied = {"fail", "clip_state_dict", "download_liv", "load_positives", "EpisodeLog", "write_summary", "git_commit"}
+    assert not copied & set(definitions(ROOT / script)), copied & set(definitions(ROOT / script))
