@@ -12,7 +12,6 @@ os.environ.setdefault("MUJOCO_GL", "egl")  # headless rendering: must be set bef
 import atexit
 import math
 import random
-import time
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Literal, Optional
@@ -360,19 +359,7 @@ def main(args: Args) -> dict:
         preload = positives_file.load(args.preload_positives, args.task, args.seed, args.num_preload, MAX_EPISODE_STEPS)
         positives_file.check_fits(preload, args.buffer_size)
     device = records.pick_device(args.cuda)
-    run_name = f"{args.task}__{args.exp_name}__{args.seed}__{int(time.time())}"
-    run_dir = Path(args.resume) if ckpt else checks.make_run_dir(args.output_dir, run_name)
-    start = records.start_block(run_dir, device, args.cuda)
-    if args.track:
-        import wandb
-
-        wandb.init(project=args.wandb_project_name, entity=args.wandb_entity, sync_tensorboard=True, config=vars(args),
-                   name=run_dir.name, save_code=True)  # fmt: skip
-    from torch.utils.tensorboard import SummaryWriter
-
-    start_step = ckpt["loop"]["global_step"] if ckpt else 0
-    writer = SummaryWriter(str(run_dir), purge_step=start_step + 1 if ckpt else None)  # no duplicate steps on resume
-    writer.add_text("hyperparameters", records.hyperparameters_text(args))
+    run_dir, writer, start = records.open_run(args, device, ckpt)
 
     # TRY NOT TO MODIFY: seeding
     random.seed(args.seed)
@@ -394,30 +381,16 @@ def main(args: Args) -> dict:
     obs, _ = env.reset()
     ep_success, frames, elapsed = [], [], 0.0
 
-    # TRY NOT TO MODIFY: resume, checkpoints and the agent file
-    nets = {"agent": agent, "rb": rb}
+    # TRY NOT TO MODIFY: checkpoints, resume
+    saves = resume.Checkpointer(run_dir, __file__, args, env, dims=(obs_dim, act_dim, None), nets={"agent": agent, "rb": rb},
+                                agent={"actor": agent.actor, "qf": agent.qf})  # fmt: skip
     if ckpt is not None:  # the state of the step boundary the checkpoint was written at
-        loop = ckpt["loop"]
-        resume.restore(nets, ckpt["nets"])
-        resume.set_env_state(env, ckpt["env"])
+        loop = saves.restore(ckpt)
         elapsed, obs, ep_success = loop["elapsed"], loop["obs"], loop["ep_success"]
-        resume.set_rng_state(ckpt["rng"])
-        print(f"resumed at step {start_step:,} (episode {loop['log_rows']})")
     log = records.EpisodeLog(run_dir / "episodes.csv", EPISODE_FIELDS, keep_rows=ckpt["loop"]["log_rows"] if ckpt else None)
+    start_step = ckpt["loop"]["global_step"] if ckpt else 0
     progress, stop = records.Progress(args.total_timesteps, start_step, elapsed), resume.Preemption()
-
-    def save_agent(global_step: int) -> None:
-        if args.save_model:
-            resume.save_agent(run_dir, Path(__file__).name, args, obs_dim, act_dim, global_step, None,
-                              {"actor": agent.actor, "qf": agent.qf})  # fmt: skip
-
-    def checkpoint(global_step: int) -> None:
-        loop = {"global_step": global_step, "elapsed": progress.elapsed(), "obs": obs, "ep_success": ep_success,
-                "log_rows": len(log)}  # fmt: skip
-        state = {"nets": resume.capture(nets), "env": resume.env_state(env), "loop": loop, "rng": resume.rng_state()}
-        seconds = resume.save_checkpoint(run_dir, Path(__file__).stem, args, state)
-        save_agent(global_step)
-        print(f"checkpoint at step {global_step:,} ({seconds:.1f} s)")
+    loop_state = lambda: {"elapsed": progress.elapsed(), "obs": obs, "ep_success": ep_success, "log_rows": len(log)}  # noqa: E731
 
     # TRY NOT TO MODIFY: start the game
     if render is not None:
@@ -464,21 +437,17 @@ def main(args: Args) -> dict:
             writer.add_scalar("charts/SPS", sps, global_step + 1)
         periodic = args.checkpoint_every > 0 and (terminated or truncated) and len(log) % args.checkpoint_every == 0
         if periodic or stop.requested:
-            checkpoint(global_step + 1)
+            saves.save(global_step + 1, loop_state())
             if stop.requested:
                 stop.exit(run_dir, log, writer, *([render] if render else []))
 
     # TRY NOT TO MODIFY: the run's records
     stop.restore()
-    if args.keep_checkpoint:
-        checkpoint(steps_done)
-    else:
-        (run_dir / resume.CHECKPOINT).unlink(missing_ok=True)
-        save_agent(steps_done)
+    saves.finish(steps_done, loop_state())
     if render is not None:
         render.close()
     wall_time, sps = progress.elapsed(), progress.rate(steps_done)
-    summary = records.write_summary(run_dir, args, log, sps, wall_time, {"run_dir": str(run_dir), **start})
+    summary = records.write_summary(run_dir, args, log, sps, wall_time, start)
     log.close()
     writer.close()
     print(f"done: {run_dir} ras_at_budget={summary['ras_at_budget']} ttfs={summary['ttfs']} sps={sps:.1f} "

@@ -15,7 +15,6 @@ os.environ.setdefault("MUJOCO_GL", "egl")  # headless rendering: must be set bef
 import atexit
 import math
 import random
-import time
 import warnings
 from dataclasses import dataclass
 from pathlib import Path
@@ -729,15 +728,11 @@ def log_episode(writer, log, run_dir: Path, args, ep: EpisodeFrames, global_step
     ras = records.running_average_success(log.successes, args.ras_window)[-1]
     print(f"episode={row['episode']}, global_step={global_step}, success={row['success']}, ras={ras:.3f}, "
           f"r_P={row['r_P_mean']:.3f}, r_D={row['r_D_mean']:.3f}, high r_D={r_D_high}, stage={stage}, relay={row['relay']}")  # fmt: skip
-    writer.add_scalar("charts/episodic_success", row["success"], global_step)
-    for tag in ("episodic_return", "stage", "relay"):
-        writer.add_scalar(f"charts/{tag}", row[tag], global_step)
-    writer.add_scalar("charts/ras", ras, global_step)
     ttfs = records.time_to_first_success(log.successes)
-    if ttfs is not None:
-        writer.add_scalar("charts/ttfs", ttfs, global_step)
-    for tag in ("r_P_mean", "r_D_mean", "r_D_high_count", "r_D_high_frac"):
-        writer.add_scalar(f"rewards/{tag}", row[tag], global_step)
+    charts = {"episodic_success": row["success"], "episodic_return": row["episodic_return"], "ras": ras, "stage": stage,
+              "relay": row["relay"], **({"ttfs": ttfs} if ttfs is not None else {})}  # fmt: skip
+    records.add_scalars(writer, "charts", charts, global_step)
+    records.add_scalars(writer, "rewards", {k: row[k] for k in ("r_P_mean", "r_D_mean", "r_D_high_count", "r_D_high_frac")}, global_step)
     if frames:
         records.save_gif(frames, run_dir / "videos" / f"episode_{row['episode']}.gif")
     return row
@@ -758,19 +753,8 @@ def main(args: Args) -> dict:
     vlm = load_vlm(args.vlm, args.vlm_checkpoint, args.seed, device, args.vlm_dtype)  # no weights: one line, in seconds
     if preload is not None:
         positives_file.check_vlm(preload["meta"], vlm.dim, vlm.fingerprint, args.vlm)
-    run_name = f"{args.task}__{args.exp_name}__{args.seed}__{int(time.time())}"
-    run_dir = Path(args.resume) if ckpt else checks.make_run_dir(args.output_dir, run_name)
-    start = records.start_block(run_dir, device, args.cuda, {"VLM": f"{args.vlm} ({vlm.dim}-d, image tower in {str(vlm.dtype).split('.')[-1]})"})
-    if args.track:
-        import wandb
-
-        wandb.init(project=args.wandb_project_name, entity=args.wandb_entity, sync_tensorboard=True, config=vars(args),
-                   name=run_dir.name, save_code=True)  # fmt: skip
-    from torch.utils.tensorboard import SummaryWriter
-
-    start_step = ckpt["loop"]["global_step"] if ckpt else 0
-    writer = SummaryWriter(str(run_dir), purge_step=start_step + 1 if ckpt else None)  # no duplicate steps on resume
-    writer.add_text("hyperparameters", records.hyperparameters_text(args))
+    vlm_line = f"{args.vlm} ({vlm.dim}-d, image tower in {str(vlm.dtype).split('.')[-1]})"
+    run_dir, writer, start = records.open_run(args, device, ckpt, {"VLM": vlm_line})
 
     # TRY NOT TO MODIFY: seeding
     random.seed(args.seed)
@@ -798,44 +782,32 @@ def main(args: Args) -> dict:
     ep = EpisodeFrames(vlm.dim, device)
     if preload is not None:
         preload_episodes(preload, rb, ep, positives, negatives, s_g, args)
-    saver = None
-    if args.save_positives:
-        meta = {"task": args.task, "seed": args.seed, "vlm": args.vlm, "vlm_fingerprint": vlm.fingerprint,
-                "emb_dim": vlm.dim, "image": image_pipeline(args), "project_version": PROJECT_VERSION}  # fmt: skip
-        saver = positives_file.Writer(args.save_positives, meta)
     stage = 2 if positives.num_valid() > 0 else 1  # Stage 2 once a valid positive anchor exists, for good
     relay_on = args.relay and len(positives) < args.relay_off_positives
     obs = reset_episode(env, render, vlm, rb, ep)
     relay_freq, frames, elapsed = random.choice(RELAY_FREQS), [], 0.0
 
-    # TRY NOT TO MODIFY: resume, checkpoints and the agent file
-    nets = {"agent": agent, "relay_agent": relay_agent, "pos_heads": pos_heads, "dir_heads": dir_heads,
-            "head_optimizer": head_optimizer, "rb": rb, "positives": positives, "negatives": negatives, "ep": ep}  # fmt: skip
+    # TRY NOT TO MODIFY: positives file, checkpoints, resume
+    saver = None
+    if args.save_positives:
+        meta = {"task": args.task, "seed": args.seed, "vlm": args.vlm, "vlm_fingerprint": vlm.fingerprint,
+                "emb_dim": vlm.dim, "image": image_pipeline(args), "project_version": PROJECT_VERSION}  # fmt: skip
+        saver = positives_file.Writer(args.save_positives, meta)
+    saves = resume.Checkpointer(run_dir, __file__, args, env, dims=(obs_dim, act_dim, vlm.dim),
+        nets={"agent": agent, "relay_agent": relay_agent, "pos_heads": pos_heads, "dir_heads": dir_heads,
+              "head_optimizer": head_optimizer, "rb": rb, "positives": positives, "negatives": negatives, "ep": ep},
+        agent={"actor": agent.actor, "qf": agent.qf, "pos_heads": pos_heads, "dir_heads": dir_heads})  # fmt: skip
     if ckpt is not None:  # the state of the step boundary the checkpoint was written at
-        loop = ckpt["loop"]
-        resume.restore(nets, ckpt["nets"])
-        resume.set_env_state(env, ckpt["env"])
+        loop = saves.restore(ckpt)
         elapsed, stage, relay_on, obs, relay_freq = (loop[k] for k in ("elapsed", "stage", "relay_on", "obs", "relay_freq"))
         if saver is not None:
             saver.episodes = loop["saved_episodes"]
-        resume.set_rng_state(ckpt["rng"])
-        print(f"resumed at step {start_step:,} (episode {loop['log_rows']})")
     log = records.EpisodeLog(run_dir / "episodes.csv", EPISODE_FIELDS, keep_rows=ckpt["loop"]["log_rows"] if ckpt else None)
+    start_step = ckpt["loop"]["global_step"] if ckpt else 0
     progress, stop = records.Progress(args.total_timesteps, start_step, elapsed), resume.Preemption()
+    loop_state = lambda: {"elapsed": progress.elapsed(), "stage": stage, "relay_on": relay_on, "obs": obs,  # noqa: E731
+                          "relay_freq": relay_freq, "log_rows": len(log), "saved_episodes": saver and saver.episodes}  # fmt: skip
     print(f"stage {stage}, relay {'on' if relay_on else 'off'}")
-
-    def save_agent(global_step: int) -> None:
-        if args.save_model:
-            resume.save_agent(run_dir, Path(__file__).name, args, obs_dim, act_dim, global_step, vlm.dim,
-                              {"actor": agent.actor, "qf": agent.qf, "pos_heads": pos_heads, "dir_heads": dir_heads})  # fmt: skip
-
-    def checkpoint(global_step: int) -> None:
-        loop = {"global_step": global_step, "elapsed": progress.elapsed(), "stage": stage, "relay_on": relay_on, "obs": obs,
-                "relay_freq": relay_freq, "log_rows": len(log), "saved_episodes": saver.episodes if saver else None}  # fmt: skip
-        state = {"nets": resume.capture(nets), "env": resume.env_state(env), "loop": loop, "rng": resume.rng_state()}
-        seconds = resume.save_checkpoint(run_dir, Path(__file__).stem, args, state)
-        save_agent(global_step)
-        print(f"checkpoint at step {global_step:,} ({seconds:.1f} s)")
 
     # TRY NOT TO MODIFY: start the game
     steps_done = start_step
@@ -911,21 +883,17 @@ def main(args: Args) -> dict:
             writer.add_scalar("charts/SPS", sps, global_step + 1)
         periodic = args.checkpoint_every > 0 and (terminated or truncated) and len(log) % args.checkpoint_every == 0
         if periodic or stop.requested:
-            checkpoint(global_step + 1)
+            saves.save(global_step + 1, loop_state())
             if stop.requested:
                 stop.exit(run_dir, log, writer, render)
 
     # TRY NOT TO MODIFY: the run's records
     stop.restore()
-    if args.keep_checkpoint:
-        checkpoint(steps_done)
-    else:
-        (run_dir / resume.CHECKPOINT).unlink(missing_ok=True)
-        save_agent(steps_done)
+    saves.finish(steps_done, loop_state())
     render.close()
     wall_time, sps = progress.elapsed(), progress.rate(steps_done)
-    extra = {"run_dir": str(run_dir), **start, "vlm_dim": vlm.dim, "vlm_dtype": str(vlm.dtype).split(".")[-1],
-             "vlm_fingerprint": vlm.fingerprint, "positive_frames": len(positives), "negative_frames": len(negatives)}  # fmt: skip
+    extra = {**start, "vlm_dim": vlm.dim, "vlm_dtype": str(vlm.dtype).split(".")[-1], "vlm_fingerprint": vlm.fingerprint,
+             "positive_frames": len(positives), "negative_frames": len(negatives)}  # fmt: skip
     if saver is not None:
         extra.update(positives_saved=len(saver.episodes), positives_asked=args.stop_after_successes)
         if args.stop_after_successes is not None and len(saver.episodes) < args.stop_after_successes:

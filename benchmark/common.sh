@@ -14,9 +14,13 @@
 #   --extra "ARGS" [EXTRA]   appended to every command (so it wins over the script's flags),
 #                            e.g. "--vlm random:tiny --render-quality fast"
 #   --python PATH  [PYTHON]  interpreter (default .venv/bin/python if it exists, else python)
-#   --skip-done              skip runs whose OUTPUT_DIR/{task}__{exp_name}__{seed}__*/summary.json exists
+#   --skip-done              skip runs whose OUTPUT_DIR/{task}__{exp_name}__{seed}__*/summary.json exists, and
+#                            resume interrupted ones: a run folder with checkpoint.pt and no summary.json (the
+#                            newest, if several) is continued with `--resume THAT_FOLDER`
 #   --slurm                  write a Slurm job array (one array task per command) and submit it with sbatch;
-#                            with --dry-run, print the job script instead
+#                            with --dry-run, print the job script instead. Each array task gets SIGTERM 5 minutes
+#                            before its time limit, passes it on to python (which writes a checkpoint and exits
+#                            143), requeues itself and, restarted, resumes its run folder
 #   --gpus-per-task N, --cpus N, --mem M, --time T, --partition P   Slurm resources (defaults 1, 4, 32G,
 #                            48:00:00, cluster default)
 set -euo pipefail
@@ -94,22 +98,48 @@ parse_args() {
 # The Stage-1 positives file of a task and seed.
 positives_file() { echo "$POSITIVES/${1}__${2}.npz"; }
 
+# resume_dir KEY: the run folder OUTPUT_DIR/KEY__{unix time} of an interrupted run (checkpoint.pt, no summary.json),
+# the newest if there are several; nothing if there is none. (The Slurm job script carries a copy.)
+resume_dir() {
+    local dir best="" best_time=-1 time
+    for dir in "$OUTPUT_DIR/${1}__"*/; do
+        dir="${dir%/}"
+        [[ -f "$dir/checkpoint.pt" && ! -f "$dir/summary.json" ]] || continue
+        time="${dir##*__}"
+        [[ "$time" =~ ^[0-9]+$ ]] || time=0
+        if ((time > best_time)); then best="$dir" best_time="$time"; fi
+    done
+    echo "$best"
+}
+
 # add_run SCRIPT TASK SEED EXP_NAME [FLAGS...]: queue one run.
 add_run() {
     local script="$1" task="$2" seed="$3" exp_name="$4"
     shift 4
-    if ((SKIP_DONE)) && compgen -G "$OUTPUT_DIR/${task}__${exp_name}__${seed}__*/summary.json" >/dev/null; then
-        echo "skip (done): $task $exp_name seed $seed" >&2
-        return
+    local key="${task}__${exp_name}__${seed}" resume=""
+    if ((SKIP_DONE)); then
+        if compgen -G "$OUTPUT_DIR/${key}__*/summary.json" >/dev/null; then
+            echo "skip (done): $task $exp_name seed $seed" >&2
+            return
+        fi
+        resume="$(resume_dir "$key")"
     fi
     local extra=()
     read -ra extra <<<"$EXTRA"
     local words=("$PYTHON" "$script" --task "$task" --seed "$seed" --exp-name "$exp_name"
         --total-timesteps "$BUDGET" --output-dir "$OUTPUT_DIR" "$@" "${extra[@]}")
+    if [[ -n "$resume" ]]; then
+        if ((SLURM)); then  # the array task looks for its checkpoint itself when it starts (slurm_script)
+            echo "resume: $task $exp_name seed $seed from $resume (or a newer one when its array task starts)" >&2
+        else
+            echo "resume: $task $exp_name seed $seed from $resume" >&2
+            words+=(--resume "$resume")
+        fi
+    fi
     local line arg prev=""
     printf -v line '%q ' "${words[@]}"
     COMMANDS+=("${line% }")
-    RUN_KEYS+=("${task}__${exp_name}__${seed}")
+    RUN_KEYS+=("$key")
     for arg in "$@"; do
         if [[ "$prev" == --preload-positives ]]; then PRELOADS+=("$arg"); fi
         prev="$arg"
@@ -135,8 +165,12 @@ check_preloads() {
     fi
 }
 
+# The Slurm job array, one array task per command. Slurm sends the batch shell SIGTERM 5 minutes before the time
+# limit (--signal=B:TERM@300); the shell passes it on to python, which writes a checkpoint and exits with 143; the
+# shell then requeues the task (--requeue). A restarted task (SLURM_RESTART_COUNT > 0), or any task of a
+# --skip-done submission, resumes the newest interrupted run folder of its run, looked up when the task starts.
 slurm_script() {
-    local n=${#COMMANDS[@]}
+    local n=${#COMMANDS[@]} cmd key
     echo "#!/bin/bash"
     echo "#SBATCH --job-name=fudrl-$BENCH_NAME"
     echo "#SBATCH --array=0-$((n - 1))"
@@ -147,15 +181,63 @@ slurm_script() {
     if ((GPUS_PER_TASK > 0)); then echo "#SBATCH --gpus-per-task=$GPUS_PER_TASK"; fi
     if [[ -n "$PARTITION" ]]; then echo "#SBATCH --partition=$PARTITION"; fi
     echo "#SBATCH --output=$OUTPUT_DIR/slurm/%x_%A_%a.out"
+    echo "#SBATCH --open-mode=append"
+    echo "#SBATCH --requeue"
+    echo "#SBATCH --signal=B:TERM@300"
     echo "set -euo pipefail"
     echo "cd $(printf '%q' "$REPO_ROOT")"
     echo 'export OMP_NUM_THREADS="${OMP_NUM_THREADS:-${SLURM_CPUS_PER_TASK:-1}}"  # torch threads = the cores this task got'
+    echo "OUTPUT_DIR=$(printf '%q' "$OUTPUT_DIR")"
+    echo "RESUME=$SKIP_DONE  # 1 (--skip-done): the first start resumes an interrupted run folder too"
     echo "COMMANDS=("
-    local cmd
     for cmd in "${COMMANDS[@]}"; do echo "    ${cmd@Q}"; done
     echo ")"
-    echo 'echo "${COMMANDS[$SLURM_ARRAY_TASK_ID]}"'
-    echo 'eval "${COMMANDS[$SLURM_ARRAY_TASK_ID]}"'
+    echo "KEYS=(  # {task}__{exp_name}__{seed} of each command: its run folders are OUTPUT_DIR/KEY__{unix time}"
+    for key in "${RUN_KEYS[@]}"; do echo "    ${key@Q}"; done
+    echo ")"
+    sed -n '/^# resume_dir KEY/,/^}/p' "$REPO_ROOT/benchmark/common.sh"  # the function below, as written
+    cat <<'EOF'
+
+# This array task's command, resumed from its newest interrupted run folder when it was restarted or when
+# RESUME is 1.
+i="$SLURM_ARRAY_TASK_ID"
+eval "cmd=(${COMMANDS[$i]})"
+if ((RESUME || ${SLURM_RESTART_COUNT:-0} > 0)); then
+    dir="$(resume_dir "${KEYS[$i]}")"
+    if [[ -n "$dir" ]]; then
+        echo "resume: ${KEYS[$i]} from $dir (restart ${SLURM_RESTART_COUNT:-0})"
+        cmd+=(--resume "$dir")
+    fi
+fi
+printf -v line '%q ' "${cmd[@]}"
+echo "${line% }"
+
+# python runs in the background, so that this shell can pass Slurm's SIGTERM on to it
+pid="" got_term=0 status=0
+trap 'got_term=1; echo "SIGTERM: passing it on to python (pid $pid)"; [[ -z "$pid" ]] || kill -TERM "$pid" || true' TERM
+"${cmd[@]}" &
+pid=$!
+wait "$pid" || status=$?
+while kill -0 "$pid" 2>/dev/null; do  # the trap ends `wait` early: wait on for python's own exit status
+    status=0
+    wait "$pid" || status=$?
+done
+
+# Preempted (python wrote its checkpoint and exited with 143 on the SIGTERM): requeue this array task. scancel
+# sends SIGTERM too, but a cancelled job is no longer RUNNING, and it stays cancelled.
+if ((got_term && status == 143)); then
+    job="${SLURM_ARRAY_JOB_ID:+${SLURM_ARRAY_JOB_ID}_${SLURM_ARRAY_TASK_ID}}"
+    job="${job:-${SLURM_JOB_ID:-}}"
+    state="$(squeue -h -j "$job" -o %T 2>/dev/null || true)"
+    if [[ -z "$state" || "$state" == RUNNING ]]; then
+        echo "requeue $job: it resumes from its checkpoint when it starts again"
+        scontrol requeue "$job"
+    else
+        echo "not requeued: job $job is $state"
+    fi
+fi
+exit "$status"
+EOF
 }
 
 run_all() {

@@ -481,8 +481,17 @@ def build_report(runs: dict, out: Path, budget: Optional[int], w: int, threshold
     return report
 
 
+class DefaultsHelpFormatter(argparse.ArgumentDefaultsHelpFormatter):
+    """--help shows each option's default, except where there is none (None, a flag's False) or the help says it."""
+
+    def _get_help_string(self, action):
+        if action.default in (None, False) or "default" in (action.help or ""):
+            return action.help
+        return super()._get_help_string(action)
+
+
 def main(argv=None) -> str:
-    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0], formatter_class=DefaultsHelpFormatter)
     parser.add_argument("--runs", type=Path, default=Path("runs"), help="folder searched for run folders")
     parser.add_argument("--out", type=Path, default=HERE / "out", help="folder for report.md and the figures")
     parser.add_argument("--budget", type=int, default=None,

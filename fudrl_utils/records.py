@@ -226,3 +226,28 @@ class Progress:
         tail = "".join(f" | {k} {v}" for k, v in extra.items())
         return (f"step {step:,}/{self.total:,} ({100 * step / self.total:.1f}%) | {sps:.1f} steps/s | "
                 f"elapsed {hms(self.elapsed())} | ETA {hms(eta) if eta != float('inf') else '?'}{tail}")  # fmt: skip
+
+
+def open_run(args, device: torch.device, ckpt: Optional[dict], extra: Optional[dict] = None):
+    """The run folder (made exclusively; the resumed run's own on --resume), the start block, wandb and TensorBoard
+    (continued without duplicate steps on resume). Returns (run_dir, writer, start info)."""
+    from fudrl_utils.checks import make_run_dir
+
+    run_name = f"{args.task}__{args.exp_name}__{args.seed}__{int(time.time())}"
+    run_dir = Path(args.resume) if ckpt else make_run_dir(args.output_dir, run_name)
+    info = start_block(run_dir, device, args.cuda, extra)
+    if args.track:
+        import wandb
+
+        wandb.init(project=args.wandb_project_name, entity=args.wandb_entity, sync_tensorboard=True, config=vars(args),
+                   name=run_dir.name, save_code=True)  # fmt: skip
+    from torch.utils.tensorboard import SummaryWriter
+
+    writer = SummaryWriter(str(run_dir), purge_step=ckpt["loop"]["global_step"] + 1 if ckpt else None)
+    writer.add_text("hyperparameters", hyperparameters_text(args))
+    return run_dir, writer, info
+
+
+def add_scalars(writer, prefix: str, values: dict, step: int) -> None:
+    for tag, value in values.items():
+        writer.add_scalar(f"{prefix}/{tag}", value, step)

@@ -190,7 +190,7 @@ def save_agent(run_dir: Path, script: str, args, obs_dim: int, act_dim: int, glo
 # Signals
 class Preemption:
     """SIGTERM (Slurm's preemption, `scancel`) and SIGINT (Ctrl-C) ask the loop to checkpoint at the next step
-    boundary and exit; a second signal exits at once."""
+    boundary and exit; a second signal exits at once (a second SIGTERM within 5 s is taken as the same one)."""
 
     EXIT = {signal.SIGTERM: 143, signal.SIGINT: 130}
 
@@ -199,10 +199,12 @@ class Preemption:
         self.previous = {s: signal.signal(s, self.handle) for s in self.EXIT}
 
     def handle(self, signum, frame) -> None:
+        if self.signum == signal.SIGTERM == signum and time.time() - self.first < 5:
+            return  # one preemption delivered twice (Slurm signals both the job shell and its steps)
         if self.signum is not None:
             print(f"\nsecond {signal.Signals(signum).name}: exiting now, without a checkpoint", flush=True)
             os._exit(self.EXIT.get(signum, 1))
-        self.signum = signum
+        self.signum, self.first = signum, time.time()
         print(f"\n{signal.Signals(signum).name}: writing a checkpoint at the next step boundary, then exiting "
               "(send it again to exit at once)", flush=True)  # fmt: skip
 
@@ -220,3 +222,41 @@ class Preemption:
     def restore(self) -> None:
         for s, handler in self.previous.items():
             signal.signal(s, handler)
+
+
+class Checkpointer:
+    """The run's checkpoint.pt and agent.pt: what to save, and the restore of a resumed run."""
+
+    def __init__(self, run_dir: Path, script_file: str, args, env, nets: dict, agent: dict, dims: tuple):
+        self.run_dir, self.script, self.args, self.env = Path(run_dir), Path(script_file), args, env
+        self.nets, self.agent, self.dims = nets, agent, dims  # dims: (obs_dim, act_dim, emb_dim or None)
+
+    def save(self, global_step: int, loop: dict) -> None:
+        """At a step boundary: every object of the loop, the env, the loop's counters and the RNG states."""
+        state = {"nets": capture(self.nets), "env": env_state(self.env), "loop": {**loop, "global_step": global_step},
+                 "rng": rng_state()}  # fmt: skip
+        seconds = save_checkpoint(self.run_dir, self.script.stem, self.args, state)
+        self.save_agent(global_step)
+        print(f"checkpoint at step {global_step:,} ({seconds:.1f} s)", flush=True)
+
+    def save_agent(self, global_step: int) -> None:
+        if self.args.save_model:
+            root, path = Path(__file__).resolve().parents[1], self.script.resolve()
+            script = path.relative_to(root).as_posix() if path.is_relative_to(root) else str(path)
+            save_agent(self.run_dir, script, self.args, self.dims[0], self.dims[1], global_step, self.dims[2], self.agent)
+
+    def restore(self, ckpt: dict) -> dict:
+        """Put a checkpoint's state back; the RNG states last, once everything that draws at start-up has drawn."""
+        restore(self.nets, ckpt["nets"])
+        set_env_state(self.env, ckpt["env"])
+        set_rng_state(ckpt["rng"])
+        print(f"resumed at step {ckpt['loop']['global_step']:,} (episode {ckpt['loop']['log_rows']})")
+        return ckpt["loop"]
+
+    def finish(self, global_step: int, loop: dict) -> None:
+        """At the end: keep a checkpoint to extend the run later (--keep-checkpoint), or remove it; save the agent."""
+        if self.args.keep_checkpoint:
+            self.save(global_step, loop)
+        else:
+            (self.run_dir / CHECKPOINT).unlink(missing_ok=True)
+            self.save_agent(global_step)

@@ -74,14 +74,16 @@ def test_ras_and_ttfs_hand_worked():
 
 
 def test_metrics_agree_with_the_training_scripts():
-    sac_baseline = pytest.importorskip("sac_baseline")
+    try:  # the scripts' metrics: in fudrl_utils/records.py, or (older layout) in each script
+        from fudrl_utils import records as scripts
+    except ImportError:
+        scripts = pytest.importorskip("sac_baseline")
     z = list(np.random.default_rng(0).integers(0, 2, 400))
     steps = [(i + 1) * EP_LEN for i in range(len(z))]
     for w, budget in [(150, 200_000), (7, 1234), (1, 500)]:
-        assert report.ras_at_budget(steps, z, budget, w) == pytest.approx(
-            sac_baseline.ras_at_budget(steps, z, budget, w))
-        assert np.allclose(report.running_average_success(z, w), sac_baseline.running_average_success(z, w))
-    assert report.time_to_first_success(z) == sac_baseline.time_to_first_success(z)
+        assert report.ras_at_budget(steps, z, budget, w) == pytest.approx(scripts.ras_at_budget(steps, z, budget, w))
+        assert np.allclose(report.running_average_success(z, w), scripts.running_average_success(z, w))
+    assert report.time_to_first_success(z) == scripts.time_to_first_success(z)
 
 
 @pytest.fixture(scope="module")
@@ -204,3 +206,13 @@ def test_paper_tables_copy_and_row_mapping():
 def test_no_runs_is_a_clear_error(tmp_path):
     with pytest.raises(SystemExit, match="no run folders"):
         report.main(["--runs", str(tmp_path), "--out", str(tmp_path / "out")])
+
+
+def test_help_shows_the_defaults():
+    out = subprocess.run([sys.executable, str(ROOT / "benchmark" / "report.py"), "--help"], capture_output=True,
+                         text=True, check=True).stdout
+    flat = " ".join(out.split("options:", 1)[1].split())  # the options' help, unwrapped
+    for option, default in [("--runs RUNS", "runs"), ("--window WINDOW", "150"), ("--threshold THRESHOLD", "0.5"),
+                            ("--fig6-exp FIG6_EXP", "fudrl_rho0.05_lam80"), ("--fig6-task FIG6_TASK", "door-open")]:
+        assert option in flat and f"(default: {default})" in flat.split(option, 1)[1].split(" --", 1)[0], option
+    assert "paper_tables.json)" in flat and "(default: None)" not in flat and "(default: False)" not in flat
