@@ -1,0 +1,173 @@
+"""tools/evaluate.py: roll out a saved agent's deterministic policy, report success, write eval.json and a GIF.
+
+The agent files here are built by hand in the documented format ("fudrl-agent/1"), so that the tool is tested
+independently of the scripts' own saving; the last test evaluates the agent.pt a real (tiny) run leaves.
+"""
+import json
+from dataclasses import asdict
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+import sac_baseline
+from conftest import load_script, only_run_dir, run_python, run_script
+
+EVALUATE = "tools/evaluate.py"
+EVAL_ENV = {"OMP_NUM_THREADS": "1", "MUJOCO_GL": "egl"}
+
+
+def agent_dict(actor_state=None, **update) -> dict:
+    torch.manual_seed(0)
+    actor, qf = sac_baseline.Actor(39, 4), sac_baseline.TwinQ(39, 4)
+    ckpt = {
+        "format": "fudrl-agent/1",
+        "script": "sac_baseline.py",
+        "args": {**asdict(sac_baseline.Args()), "task": "door-open", "seed": 0},
+        "obs_dim": 39,
+        "act_dim": 4,
+        "global_step": 1234,
+        "actor": actor.state_dict() if actor_state is None else actor_state,
+        "qf": qf.state_dict(),
+        "pos_heads": None,
+        "dir_heads": None,
+        "emb_dim": None,
+    }
+    ckpt.update(update)
+    return ckpt
+
+
+@pytest.fixture(scope="module")
+def run_dir(tmp_path_factory) -> Path:
+    d = tmp_path_factory.mktemp("evaluate") / "door-open__sac_baseline__0__1"
+    d.mkdir()
+    torch.save(agent_dict(), d / "agent.pt")
+    return d
+
+
+def evaluate(*args, timeout=120):
+    return run_python(EVALUATE, *args, timeout=timeout, env=EVAL_ENV)
+
+
+@pytest.fixture(scope="module")
+def gif_run(run_dir):
+    """One evaluation with --gif: (process, eval.json contents, GIF path)."""
+    gif = run_dir / "first.gif"
+    proc = evaluate(run_dir, "--episodes", 2, "--gif", gif, "--render-quality", "fast")
+    assert proc.returncode == 0, proc.stdout + proc.stderr
+    return proc, json.loads((run_dir / "eval.json").read_text()), gif
+
+
+def test_eval_json_and_output(gif_run):
+    proc, ev, _ = gif_run
+    assert "success_rate=" in proc.stdout
+    assert "episode=1, success=" in proc.stdout and "episode=2, success=" in proc.stdout
+    assert "Traceback" not in proc.stderr and "Exception ignored" not in proc.stderr, proc.stderr
+    assert ev["episodes"] == 2 and len(ev["results"]) == 2
+    assert (ev["seed"], ev["global_step"], ev["task"], ev["script"]) == (0, 1234, "door-open", "sac_baseline.py")
+    successes = [r["success"] for r in ev["results"]]
+    assert all(s in (0, 1) for s in successes)
+    assert 0.0 <= ev["success_rate"] <= 1.0
+    assert ev["success_rate"] == pytest.approx(np.mean(successes))
+    for r in ev["results"]:
+        assert r["length"] == 500  # truncated at 500, never terminated
+        assert (r["first_success_step"] is None) == (r["success"] == 0)
+    steps = [r["first_success_step"] for r in ev["results"] if r["success"]]
+    assert ev["mean_steps_to_success"] == (pytest.approx(np.mean(steps)) if steps else None)
+
+
+def test_gif_frames_are_the_vlm_view(gif_run):
+    from PIL import Image
+
+    _, _, gif = gif_run
+    with Image.open(gif) as im:
+        assert im.n_frames > 100  # the reset frame and every 2nd of 500 steps
+        assert im.size == (192, 192)
+        im.seek(im.n_frames // 2)
+        frame = np.asarray(im.convert("RGB"))
+    assert frame.shape == (192, 192, 3) and frame.std() > 5  # a picture, not a blank frame
+
+
+def test_deterministic(run_dir, gif_run):
+    """A second evaluation (without the GIF: rendering must not change the rollout either) gives the same results."""
+    _, first, _ = gif_run
+    proc = evaluate(run_dir, "--episodes", 2)
+    assert proc.returncode == 0, proc.stdout + proc.stderr
+    second = json.loads((run_dir / "eval.json").read_text())
+    assert second["results"] == first["results"]
+    assert second["success_rate"] == first["success_rate"]
+
+
+def test_rollout_counts_success_at_any_step():
+    """On a stub env whose success is 1 on steps 3-4 only (not sticky): success 1, first success step 3."""
+    ev = load_script(EVALUATE)
+
+    class StubEnv:
+        def reset(self):
+            self.t = 0
+            return np.zeros(39, np.float32), {}
+
+        def step(self, action):
+            assert action.shape == (4,) and np.all(np.abs(action) <= 1)
+            self.t += 1
+            return np.zeros(39, np.float32), 0.0, False, self.t >= 6, {"success": float(self.t in (3, 4))}
+
+    torch.manual_seed(0)
+    actor = sac_baseline.Actor(39, 4).eval()
+    result, frames = ev.rollout(StubEnv(), actor, torch.device("cpu"))
+    assert result == {"success": 1, "first_success_step": 3, "task_return": -4.0, "length": 6}
+    assert frames == []
+
+
+def bad_input_cases(tmp: Path) -> dict:
+    (tmp / "notes.txt").write_text("hello, not an agent\n")
+    torch.save([1, 2, 3], tmp / "list.pt")
+    torch.save({"format": "something-else/1"}, tmp / "foreign.pt")
+    torch.save(agent_dict(actor_state=sac_baseline.Actor(10, 4).state_dict()), tmp / "wrong_shape.pt")
+    torch.save(agent_dict(script="no_such_script.py"), tmp / "no_script.pt")
+    (tmp / "empty_run").mkdir()
+    return {
+        "missing path": tmp / "does_not_exist",
+        "run folder without agent.pt": tmp / "empty_run",
+        "text file": tmp / "notes.txt",
+        "not a dict": tmp / "list.pt",
+        "wrong format": tmp / "foreign.pt",
+        "wrong shape": tmp / "wrong_shape.pt",
+        "missing script": tmp / "no_script.pt",
+    }
+
+
+def test_bad_inputs_in_process(tmp_path, capsys):
+    """Each bad input: exit status 2 and one `error:` line (an uncaught exception would fail the test)."""
+    ev = load_script(EVALUATE)
+    for name, path in bad_input_cases(tmp_path).items():
+        assert ev.main([str(path), "--episodes", "1", "--device", "cpu"]) == 2, name
+        out, err = capsys.readouterr()
+        lines = err.strip().splitlines()
+        assert len(lines) == 1 and lines[0].startswith("error:"), (name, err)
+    assert not list(tmp_path.rglob("*eval.json"))
+
+
+@pytest.mark.parametrize("case", ["missing path", "text file", "wrong shape"])
+def test_bad_inputs_cli(tmp_path, case):
+    proc = evaluate(bad_input_cases(tmp_path)[case], "--episodes", 1)
+    assert proc.returncode == 2, proc.stdout + proc.stderr
+    lines = proc.stderr.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith("error:"), proc.stderr
+    assert "Traceback" not in proc.stderr
+
+
+def test_evaluates_agent_written_by_a_run(tmp_path):
+    out = tmp_path / "runs"
+    run_script("sac_baseline.py", "--task", "door-open", "--total-timesteps", 1100, "--learning-starts", 1000,
+               "--output-dir", out, timeout=120)
+    rd = only_run_dir(out)
+    if not (rd / "agent.pt").is_file():
+        pytest.skip("sac_baseline.py does not write RUN_DIR/agent.pt yet")
+    proc = evaluate(rd, "--episodes", 1)
+    assert proc.returncode == 0, proc.stdout + proc.stderr
+    ev = json.loads((rd / "eval.json").read_text())
+    assert ev["episodes"] == 1 and len(ev["results"]) == 1
+    assert ev["script"] == "sac_baseline.py" and ev["task"] == "door-open" and ev["seed"] == 0
+    assert ev["global_step"] == torch.load(rd / "agent.pt", weights_only=True)["global_step"]
