@@ -104,29 +104,6 @@ class Args:
     """window w (episodes) of the running average success RAS(e; w)"""
 
 
-ARG_RANGES = {  # every float must also be finite
-    "video_interval": "[1, inf)", "checkpoint_every": "[0, inf)", "total_timesteps": "[1, inf)",
-    "buffer_size": "[1, inf)", "gamma": "[0, 1]", "tau": "(0, 1]", "batch_size": "[1, inf)",
-    "learning_starts": "[0, inf)", "policy_lr": "(0, inf)", "q_lr": "(0, inf)", "alpha_lr": "(0, inf)",
-    "target_entropy_scale": "[0, inf)", "num_preload": "[1, inf)", "log_every": "[1, inf)", "ras_window": "[1, inf)",
-}  # fmt: skip
-
-
-def check_args(args: Args) -> None:
-    """Every bad input is one line here, before anything heavy runs or anything is written."""
-    args.task = checks.resolve_task(args.task, TASK_TEXTS)
-    checks.check_ranges(args, ARG_RANGES)
-    checks.check_exp_name(args.exp_name)
-    if args.total_timesteps <= args.learning_starts:
-        checks.fail(f"--total-timesteps ({args.total_timesteps}) must exceed --learning-starts ({args.learning_starts}): "
-                    "no update would ever run")  # fmt: skip
-    if args.buffer_size < args.batch_size:
-        checks.fail(f"--buffer-size {args.buffer_size} must hold a batch ({args.batch_size})")
-    checks.check_file(args.preload_positives, "--preload-positives")
-    if args.resume is None:
-        checks.check_writable_dir(args.output_dir, "--output-dir")
-
-
 # TRY NOT TO MODIFY: the environment and the image pipeline
 def make_env(task: str, seed: int):
     """MetaWorld v3 task with a fixed goal, as FuRL's `-goal-hidden` envs.
@@ -319,12 +296,36 @@ class ReplayBuffer:
         return {"idx": idx, **{name: getattr(self, name)[idx] for name in names}}
 
 
+# TRY NOT TO MODIFY: argument checks (fudrl_utils/checks.py)
+ARG_RANGES = {  # every float must also be finite
+    "video_interval": "[1, inf)", "checkpoint_every": "[0, inf)", "total_timesteps": "[1, inf)",
+    "buffer_size": "[1, inf)", "gamma": "[0, 1]", "tau": "(0, 1]", "batch_size": "[1, inf)",
+    "learning_starts": "[0, inf)", "policy_lr": "(0, inf)", "q_lr": "(0, inf)", "alpha_lr": "(0, inf)",
+    "target_entropy_scale": "[0, inf)", "num_preload": "[1, inf)", "log_every": "[1, inf)", "ras_window": "[1, inf)",
+}  # fmt: skip
+
+
+def check_args(args: Args) -> None:
+    """Every bad input is one line here, before anything heavy runs or anything is written."""
+    args.task = checks.resolve_task(args.task, TASK_TEXTS)
+    checks.check_ranges(args, ARG_RANGES)
+    checks.check_exp_name(args.exp_name)
+    if args.total_timesteps <= args.learning_starts:
+        checks.fail(f"--total-timesteps ({args.total_timesteps}) must exceed --learning-starts ({args.learning_starts}): "
+                    "no update would ever run")  # fmt: skip
+    if args.buffer_size < args.batch_size:
+        checks.fail(f"--buffer-size {args.buffer_size} must hold a batch ({args.batch_size})")
+    checks.check_file(args.preload_positives, "--preload-positives")
+    if args.resume is None:
+        checks.check_writable_dir(args.output_dir, "--output-dir")
+
+
 # TRY NOT TO MODIFY: the loop's bookkeeping
 EPISODE_FIELDS = ["global_step", "episode", "success", "first_success_step", "episodic_return", "wall_time"]
 
 
 def log_episode(writer, log, run_dir: Path, args, success: list, global_step: int, elapsed: float, frames: list) -> dict:
-    """One finished episode: its row of episodes.csv, the console line and the scalars."""
+    """One finished episode: its row of episodes.csv."""
     success = np.asarray(success, dtype=bool)
     row = {
         "global_step": global_step,
@@ -334,17 +335,7 @@ def log_episode(writer, log, run_dir: Path, args, success: list, global_step: in
         "episodic_return": float(success.sum() - len(success)),  # r_task = success - 1 per step
         "wall_time": round(elapsed, 2),
     }
-    log.write(row)
-    ras = records.running_average_success(log.successes, args.ras_window)[-1]
-    print(f"episode={row['episode']}, global_step={global_step}, success={row['success']}, ras={ras:.3f}")
-    writer.add_scalar("charts/episodic_success", row["success"], global_step)
-    writer.add_scalar("charts/episodic_return", row["episodic_return"], global_step)
-    writer.add_scalar("charts/ras", ras, global_step)
-    ttfs = records.time_to_first_success(log.successes)
-    if ttfs is not None:
-        writer.add_scalar("charts/ttfs", ttfs, global_step)
-    if frames:
-        records.save_gif(frames, run_dir / "videos" / f"episode_{row['episode']}.gif")
+    records.log_episode(writer, log, run_dir, row, args.ras_window, frames=frames)
     return row
 
 

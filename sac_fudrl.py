@@ -147,36 +147,6 @@ class Args:
     """allow --save-positives to replace an existing file"""
 
 
-ARG_RANGES = {  # every float must also be finite
-    "video_interval": "[1, inf)", "checkpoint_every": "[0, inf)", "total_timesteps": "[1, inf)",
-    "buffer_size": "[1, inf)", "gamma": "[0, 1]", "tau": "(0, 1]", "batch_size": "[1, inf)",
-    "learning_starts": "[0, inf)", "policy_lr": "(0, inf)", "q_lr": "(0, inf)", "alpha_lr": "(0, inf)",
-    "target_entropy_scale": "[0, inf)", "num_preload": "[1, inf)", "log_every": "[1, inf)", "ras_window": "[1, inf)",
-    "rho": "[0, inf)", "lam": "[0, inf)", "k": f"[1, {MAX_EPISODE_STEPS - 1}]", "rd_high_threshold": "[-1, 1]",
-    "head_lr": "(0, inf)", "l2_margin": "[0, inf)", "rank_margin": "[0, inf)", "lag_gap": f"[1, {MAX_EPISODE_STEPS - 1}]",
-    "ranking_buffer_size": "[1, inf)", "relay_off_positives": "[1, inf)", "relay_noise": "[0, inf)",
-    "stop_after_successes": "[1, inf)",
-}  # fmt: skip
-
-
-def check_args(args: Args) -> None:
-    """Every bad input is one line here, before anything heavy runs or anything is written."""
-    args.task = checks.resolve_task(args.task, TASK_TEXTS)
-    checks.check_ranges(args, ARG_RANGES)
-    checks.check_exp_name(args.exp_name)
-    if args.total_timesteps <= args.learning_starts:
-        checks.fail(f"--total-timesteps ({args.total_timesteps}) must exceed --learning-starts ({args.learning_starts}): "
-                    "no update would ever run")  # fmt: skip
-    if args.buffer_size < max(args.batch_size, MAX_EPISODE_STEPS + args.k):
-        checks.fail(f"--buffer-size {args.buffer_size} must hold a batch ({args.batch_size}) and an episode plus k")
-    checks.check_file(args.preload_positives, "--preload-positives")
-    checks.check_file(args.vlm_checkpoint, "--vlm-checkpoint")
-    weights.check_vlm_name(args.vlm, args.vlm_checkpoint)
-    if args.resume is None:
-        checks.check_writable_dir(args.output_dir, "--output-dir")
-        checks.check_new_file(args.save_positives, "--save-positives", args.overwrite)
-
-
 # TRY NOT TO MODIFY: the environment and the image pipeline
 def make_env(task: str, seed: int):
     """MetaWorld v3 task with a fixed goal, as FuRL's `-goal-hidden` envs.
@@ -668,6 +638,37 @@ def relay_acts(t: int, relay_freq: int, episode: int) -> bool:
     return (t // relay_freq + episode) % 2 == 1
 
 
+# TRY NOT TO MODIFY: argument checks (fudrl_utils/checks.py)
+ARG_RANGES = {  # every float must also be finite
+    "video_interval": "[1, inf)", "checkpoint_every": "[0, inf)", "total_timesteps": "[1, inf)",
+    "buffer_size": "[1, inf)", "gamma": "[0, 1]", "tau": "(0, 1]", "batch_size": "[1, inf)",
+    "learning_starts": "[0, inf)", "policy_lr": "(0, inf)", "q_lr": "(0, inf)", "alpha_lr": "(0, inf)",
+    "target_entropy_scale": "[0, inf)", "num_preload": "[1, inf)", "log_every": "[1, inf)", "ras_window": "[1, inf)",
+    "rho": "[0, inf)", "lam": "[0, inf)", "k": f"[1, {MAX_EPISODE_STEPS - 1}]", "rd_high_threshold": "[-1, 1]",
+    "head_lr": "(0, inf)", "l2_margin": "[0, inf)", "rank_margin": "[0, inf)", "lag_gap": f"[1, {MAX_EPISODE_STEPS - 1}]",
+    "ranking_buffer_size": "[1, inf)", "relay_off_positives": "[1, inf)", "relay_noise": "[0, inf)",
+    "stop_after_successes": "[1, inf)",
+}  # fmt: skip
+
+
+def check_args(args: Args) -> None:
+    """Every bad input is one line here, before anything heavy runs or anything is written."""
+    args.task = checks.resolve_task(args.task, TASK_TEXTS)
+    checks.check_ranges(args, ARG_RANGES)
+    checks.check_exp_name(args.exp_name)
+    if args.total_timesteps <= args.learning_starts:
+        checks.fail(f"--total-timesteps ({args.total_timesteps}) must exceed --learning-starts ({args.learning_starts}): "
+                    "no update would ever run")  # fmt: skip
+    if args.buffer_size < max(args.batch_size, MAX_EPISODE_STEPS + args.k):
+        checks.fail(f"--buffer-size {args.buffer_size} must hold a batch ({args.batch_size}) and an episode plus k")
+    checks.check_file(args.preload_positives, "--preload-positives")
+    checks.check_file(args.vlm_checkpoint, "--vlm-checkpoint")
+    weights.check_vlm_name(args.vlm, args.vlm_checkpoint)
+    if args.resume is None:
+        checks.check_writable_dir(args.output_dir, "--output-dir")
+        checks.check_new_file(args.save_positives, "--save-positives", args.overwrite)
+
+
 # TRY NOT TO MODIFY: the loop's bookkeeping
 EPISODE_FIELDS = [
     "global_step", "episode", "success", "first_success_step", "episodic_return",
@@ -700,17 +701,16 @@ def preload_episodes(preload: dict, rb, ep, positives, negatives, s_g, args) -> 
 
 def log_episode(writer, log, run_dir: Path, args, ep: EpisodeFrames, global_step: int, stage: int, relay_on: bool,
                 elapsed: float, frames: list) -> dict:  # fmt: skip
-    """One finished episode: its row of episodes.csv, its reward trace, the console line and the scalars."""
+    """One finished episode: its row of episodes.csv, with the directional diagnostic (Sec. V-F), and its trace."""
     r_P, r_D = ep.r_P[: ep.t].cpu().numpy(), ep.r_D[: ep.t].cpu().numpy()  # one host sync per episode
     success = np.asarray(ep.success, dtype=bool)
-    r_D_high = int((r_D > args.rd_high_threshold).sum())  # the directional diagnostic (Sec. V-F)
-    r_task_sum = float(success.sum() - ep.t)  # r_task = success - 1 per step
+    r_D_high = int((r_D > args.rd_high_threshold).sum())  # steps with high r_D
     row = {
         "global_step": global_step,
         "episode": len(log) + 1,
         "success": int(success.any()),  # success at any step (authors' code)
         "first_success_step": int(np.argmax(success)) + 1 if success.any() else "",
-        "episodic_return": round(float(shaped_reward(r_task_sum, r_P.sum(), r_D.sum(), args.rho, args.lam)), 4),
+        "episodic_return": round(float(shaped_reward(success.sum() - ep.t, r_P.sum(), r_D.sum(), args.rho, args.lam)), 4),
         "r_P_mean": round(float(r_P.mean()), 6),
         "r_D_mean": round(float(r_D.mean()), 6),
         "r_D_high_count": r_D_high,
@@ -719,19 +719,8 @@ def log_episode(writer, log, run_dir: Path, args, ep: EpisodeFrames, global_step
         "relay": int(relay_on),
         "wall_time": round(elapsed, 2),
     }
-    log.write(row)
-    kind = "success" if row["success"] else "failure"
-    records.write_trace(run_dir / "traces" / f"last_{kind}.csv", {"r_P": r_P, "r_D": r_D, "success": success})
-    ras = records.running_average_success(log.successes, args.ras_window)[-1]
-    print(f"episode={row['episode']}, global_step={global_step}, success={row['success']}, ras={ras:.3f}, "
-          f"r_P={row['r_P_mean']:.3f}, r_D={row['r_D_mean']:.3f}, high r_D={r_D_high}, stage={stage}, relay={row['relay']}")  # fmt: skip
-    ttfs = records.time_to_first_success(log.successes)
-    charts = {"episodic_success": row["success"], "episodic_return": row["episodic_return"], "ras": ras, "stage": stage,
-              "relay": row["relay"], **({"ttfs": ttfs} if ttfs is not None else {})}  # fmt: skip
-    records.add_scalars(writer, "charts", charts, global_step)
-    records.add_scalars(writer, "rewards", {k: row[k] for k in ("r_P_mean", "r_D_mean", "r_D_high_count", "r_D_high_frac")}, global_step)
-    if frames:
-        records.save_gif(frames, run_dir / "videos" / f"episode_{row['episode']}.gif")
+    records.log_episode(writer, log, run_dir, row, args.ras_window, {"r_P": r_P, "r_D": r_D, "success": success}, frames,
+                        charts=("stage", "relay"), rewards=("r_P_mean", "r_D_mean", "r_D_high_count", "r_D_high_frac"))  # fmt: skip
     return row
 
 

@@ -251,3 +251,24 @@ def open_run(args, device: torch.device, ckpt: Optional[dict], extra: Optional[d
 def add_scalars(writer, prefix: str, values: dict, step: int) -> None:
     for tag, value in values.items():
         writer.add_scalar(f"{prefix}/{tag}", value, step)
+
+
+def log_episode(writer, log: EpisodeLog, run_dir: Path, row: dict, ras_window: int, trace: Optional[dict] = None,
+                frames: Optional[list] = None, charts: tuple = (), rewards: tuple = ()) -> None:  # fmt: skip
+    """A finished episode everywhere it goes: its row of episodes.csv, its reward trace (Fig. 6), the console line,
+    the TensorBoard scalars (`charts/` and `rewards/`, the row's fields named in `charts` and `rewards`), the GIF."""
+    step = row["global_step"]
+    log.write(row)
+    if trace is not None:
+        write_trace(run_dir / "traces" / f"last_{'success' if row['success'] else 'failure'}.csv", trace)
+    ras = running_average_success(log.successes, ras_window)[-1]
+    ttfs = time_to_first_success(log.successes)
+    shown = {k: f"{row[k]:.3f}" if isinstance(row[k], float) else row[k] for k in (*rewards, *charts)}
+    print(f"episode={row['episode']}, global_step={step}, success={row['success']}, ras={ras:.3f}"
+          + "".join(f", {k}={v}" for k, v in shown.items()))  # fmt: skip
+    add_scalars(writer, "charts", {"episodic_success": row["success"], "episodic_return": row["episodic_return"],
+                                   "ras": ras, **({"ttfs": ttfs} if ttfs is not None else {})}, step)  # fmt: skip
+    add_scalars(writer, "charts", {k: row[k] for k in charts}, step)
+    add_scalars(writer, "rewards", {k: row[k] for k in rewards}, step)
+    if frames:
+        save_gif(frames, run_dir / "videos" / f"episode_{row['episode']}.gif")
