@@ -21,7 +21,10 @@ Any other exp name goes to an "Other settings" table.
 
 Metrics (Section V-C): RAS(e; w) = mean success over the last w episodes (clipped at the first), taken at the
 episode that ends closest to the budget, in percent, mean over seeds; TTFS = 1-based index of the first
-successful episode, mean ± std over the seeds that succeeded (std with ddof = 0).
+successful episode, mean ± std over the seeds that succeeded (std with ddof = 0). The budget is by default the
+paper's, which varies by task (Sec. V-C; the steps of the authors' analysis code: drawer-open 150k, door-open
+200k, window-open 100k, window-close 100k, push 497.5k, button-press-topdown 200k); `--budget run` takes each run's
+--total-timesteps, `--budget N` any number of steps.
 """
 import argparse
 import csv
@@ -35,7 +38,10 @@ import numpy as np
 
 HERE = Path(__file__).resolve().parent
 TASKS = ["drawer-open", "door-open", "window-open", "window-close", "push", "button-press-topdown"]
-DEFAULT_BUDGET = 500_000  # the paper's budget, used for runs without summary.json
+DEFAULT_BUDGET = 500_000  # the paper's training budget, used for runs without summary.json
+# RAS "at a fixed timestep budget, varying by task difficulty" (Sec. V-C): the steps of the authors' analysis code
+PAPER_BUDGETS = {"drawer-open": 150_000, "door-open": 200_000, "window-open": 100_000, "window-close": 100_000,
+                 "push": 497_500, "button-press-topdown": 200_000}  # fmt: skip
 
 # Our exp names -> the paper's rows: table id -> (title, key in paper_tables.json, {exp_name: paper row}).
 TABLES = {
@@ -107,9 +113,12 @@ class Run:
     successes: list  # z_i of each episode
     summary: Optional[dict]  # None while the run is unfinished (or crashed)
 
-    def budget(self, budget: Optional[int]) -> int:
-        if budget is not None:
-            return budget
+    def budget(self, budget) -> int:
+        """`budget`: a number of steps, "paper" (the task's RAS budget, Sec. V-C) or "run" (its --total-timesteps)."""
+        if budget == "paper":
+            return PAPER_BUDGETS.get(self.task, DEFAULT_BUDGET)
+        if budget not in (None, "run"):
+            return int(budget)
         return self.summary["args"]["total_timesteps"] if self.summary else DEFAULT_BUDGET
 
     def ras(self, budget: Optional[int], w: int) -> Optional[float]:
@@ -443,7 +452,9 @@ def build_report(runs: dict, out: Path, budget: Optional[int], w: int, threshold
     """report.md in out (and the figures unless figures=False); returns its text."""
     out.mkdir(parents=True, exist_ok=True)
     settings = by_setting(runs)
-    budget_text = f"{budget} steps" if budget is not None else "each run's --total-timesteps"
+    budget_text = {"paper": "the task's budget of the paper (" + ", ".join(f"{t} {b / 1000:g}k" for t, b in
+                   PAPER_BUDGETS.items()) + " steps)", None: "each run's --total-timesteps",
+                   "run": "each run's --total-timesteps"}.get(budget, f"{budget} steps")  # fmt: skip
     sections = [f"# FuD-RL reproduction: Section V\n\nRuns: {len(runs)}. RAS at the episode ending closest to "
                 f"{budget_text}, w = {w} episodes; mean over seeds. Best entry of each column in **bold**."
                 + (" Cells read `ours vs paper (ours - paper)`." if compare else "")]
@@ -481,6 +492,18 @@ def build_report(runs: dict, out: Path, budget: Optional[int], w: int, threshold
     return report
 
 
+def budget_arg(text: str):
+    if text in ("paper", "run"):
+        return text
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected paper, run or a number of steps, got {text!r}")
+    if value <= 0:
+        raise argparse.ArgumentTypeError(f"the budget must be positive, got {value}")
+    return value
+
+
 class DefaultsHelpFormatter(argparse.ArgumentDefaultsHelpFormatter):
     """--help shows each option's default, except where there is none (None, a flag's False) or the help says it."""
 
@@ -494,9 +517,11 @@ def main(argv=None) -> str:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0], formatter_class=DefaultsHelpFormatter)
     parser.add_argument("--runs", type=Path, default=Path("runs"), help="folder searched for run folders")
     parser.add_argument("--out", type=Path, default=HERE / "out", help="folder for report.md and the figures")
-    parser.add_argument("--budget", type=int, default=None,
-                        help=f"step budget of RAS (default: each run's --total-timesteps, {DEFAULT_BUDGET} "
-                             "for runs without summary.json)")
+    parser.add_argument("--budget", type=budget_arg, default="paper",
+                        help="step budget of RAS: `paper` (default: each task's budget of the paper's Sec. V-C, as the "
+                             "authors' analysis code: " + ", ".join(f"{t} {b:,}" for t, b in PAPER_BUDGETS.items())
+                             + f"), `run` (each run's --total-timesteps; {DEFAULT_BUDGET:,} without summary.json) "
+                             "or a number of steps")
     parser.add_argument("--window", type=int, default=150, help="RAS window w in episodes")
     parser.add_argument("--threshold", type=float, default=0.5, help="r_D above this counts as high (Fig. 6)")
     parser.add_argument("--compare", action="store_true",

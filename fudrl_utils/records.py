@@ -18,6 +18,11 @@ from fudrl_utils import PROJECT_VERSION
 
 
 # Metrics (paper Section V-C)
+# "RAS at a fixed timestep budget, varying by task difficulty": the per-task steps of the authors' analysis code
+PAPER_RAS_BUDGETS = {"drawer-open": 150_000, "door-open": 200_000, "window-open": 100_000, "window-close": 100_000,
+                     "push": 497_500, "button-press-topdown": 200_000}  # fmt: skip
+
+
 def running_average_success(successes: list, w: int) -> list:
     """RAS(e; w) for every episode e: mean of z_i over the last w episodes, clipped at the first episode."""
     z = np.asarray(successes, dtype=np.float64)
@@ -128,6 +133,9 @@ def write_summary(run_dir: Path, args, log: EpisodeLog, sps: float, wall_time: f
         "episodes": len(log.successes),
         "ras_at_budget": ras_at_budget(log.end_steps, log.successes, args.total_timesteps, args.ras_window),
         "ras_window": args.ras_window,
+        "paper_budget": PAPER_RAS_BUDGETS.get(args.task),
+        "ras_at_paper_budget": ras_at_budget(log.end_steps, log.successes, PAPER_RAS_BUDGETS[args.task], args.ras_window)
+        if args.task in PAPER_RAS_BUDGETS else None,
         "ttfs": time_to_first_success(log.successes),
         "sps": sps,
         "wall_time_s": round(wall_time, 1),

@@ -216,3 +216,22 @@ def test_help_shows_the_defaults():
                             ("--fig6-exp FIG6_EXP", "fudrl_rho0.05_lam80"), ("--fig6-task FIG6_TASK", "door-open")]:
         assert option in flat and f"(default: {default})" in flat.split(option, 1)[1].split(" --", 1)[0], option
     assert "paper_tables.json)" in flat and "(default: None)" not in flat and "(default: False)" not in flat
+
+
+def test_ras_budget_is_the_papers_per_task_budget(tmp_path):
+    """Sec. V-C: RAS at a budget that varies by task; window-open's is 100k steps = episode 200 of 500 steps."""
+    successes = [0] * 200 + [1] * 300  # 500 episodes, every one after episode 200 a success
+    run = report.Run(tmp_path, "x", "window-open", 0, 0, [500 * (i + 1) for i in range(500)], successes, None)
+    assert run.budget("paper") == 100_000
+    assert run.ras("paper", 150) == 0.0  # episodes 51-200: none succeeded
+    assert run.ras("run", 150) == 1.0  # the last 150 of 500 (no summary: 500k)
+    assert run.ras(150_000, 150) == pytest.approx(100 / 150)  # episodes 151-300: 100 successes
+    door = report.Run(tmp_path, "x", "push", 0, 0, [500 * (i + 1) for i in range(1000)], [0] * 1000, None)
+    assert door.budget("paper") == 497_500
+
+
+def test_summary_records_ras_at_the_papers_budget():
+    from fudrl_utils import records
+
+    assert records.PAPER_RAS_BUDGETS == {"drawer-open": 150_000, "door-open": 200_000, "window-open": 100_000,
+                                         "window-close": 100_000, "push": 497_500, "button-press-topdown": 200_000}
