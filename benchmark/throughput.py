@@ -14,11 +14,11 @@ what LIV costs) and `--render-quality fast` or `default`.
 How it measures. Each configuration runs in a fresh process (this file calls itself with `--one NAME`: one MuJoCo
 GL context per process). That process wraps the script's own functions and classes with timers, then calls the
 real `main(Args(...))` with total_timesteps = learning_starts + warmup + steps + 1 (+ steps on CUDA, below) and
-the scripts' defaults otherwise (batch 256, buffer 500k, log every 1000 steps). The timed window is the `steps`
-loop iterations (default 300 on the CPU, 1000 on CUDA) after S = learning_starts + warmup: from the entry of the
-loop's `env.step` of step S to that of step S + steps, so every part of an iteration (the next action's
-selection included) is counted once. Timers add up only inside
-the window, and exclusively: a timed call made inside another one counts for its own column only.
+the scripts' defaults otherwise (batch 256, log every 1000 steps, replay buffer 500k for the VLM scripts and 1M for
+the baseline). The timed window is the `steps` loop iterations (default 300 on the CPU, 1000 on CUDA) after
+S = learning_starts + warmup: from the entry of the loop's `env.step` of step S to that of step S + steps, so every
+part of an iteration (the next action's selection included) is counted once. Timers add up only inside the window,
+and exclusively: a timed call made inside another one counts for its own column only.
 Columns, in milliseconds per step:
 
   env     env.step and env.reset of the loop (the scripted expert's steps for the goal image are outside it)
@@ -26,18 +26,20 @@ Columns, in milliseconds per step:
   VLM     VLM.encode_images (resize, normalisation, image tower)
   act     SAC.act (the policy's forward pass; the action's copy to the host is in `other`)
   SAC     SAC.update of the agent and of the relay agent (`upd/step`: updates per step, 2 while relay is on)
-  heads   RewardHeads.forward and directional_input wherever they run (also the per-step r_P / r_D of the log),
-          plus the whole training block from the end of the replay buffer's sample_idx to the start of the
-          agent's SAC.update: head losses, backward, the head optimizer's step, the SAC reward recomputed
-          through the heads, and the replay gathers written inline there (rb.emb[idx], rb.obs[idx], ... as
-          the update's arguments). The buffer calls inside that block (emb_k, RankingBuffer.sample) are `buffer`
-  buffer  ReplayBuffer.add / sample_idx, EmbeddingReplayBuffer.add_frame / add_reset / emb_k / sample_idx,
-          RankingBuffer.add / sample, EpisodeFrames.add / reset / frame_row, add_episode_to_ranking_buffers
-  other   total minus all of the above: logging (CSV rows, traces, TensorBoard, prints), the arguments built
-          inline (e.g. the distance to s_g), the relay update's replay gathers, action noise, the Python loop
+  heads   RewardHeads.forward, directional_input, head_losses and shaped_reward wherever they run (also the
+          per-step r_P / r_D of the log), plus the whole training block from the end of the replay buffer's
+          sample to the start of the agent's SAC.update: the SAC reward recomputed through the heads, the head
+          losses, backward and the head optimizer's step. The buffer calls inside that block
+          (RankingBuffer.sample) are `buffer`
+  buffer  ReplayBuffer.add / sample, EmbeddingReplayBuffer.add_frame / add_reset / emb_k / sample (the replay
+          batch's gathers, s_{t-k} included), store_frame (the frame's embedding, its distance to s_g and the row
+          of s_{t-k}), RankingBuffer.add / sample, EpisodeFrames.add / reset / frame_row,
+          add_episode_to_ranking_buffers
+  other   total minus all of the above: logging (CSV rows, traces, TensorBoard, prints), the host-to-device copy
+          of the observation, action noise, the episode's reset bookkeeping around the timed calls, the Python loop
   learn%  (SAC + heads + buffer) / total
 
-For the baseline, which has no heads, its replay gathers count as `other`.
+For the baseline, which has no heads, the time between its replay sample and its update counts as `other`.
 
 On CUDA every timer calls torch.cuda.synchronize() when it starts and stops, so that queued kernels are charged to
 the call that launched them. That removes the overlap of host and device, so a second window of as many steps
@@ -49,11 +51,11 @@ Memory: `max RSS` of the run's process (resource.getrusage) and, on CUDA, torch.
 built on the meta device for 500,000 transitions of LIV's 1024-d embeddings, in 10^9 bytes (GiB in the JSON).
 
 Runs start from scratch (Stage 1, relay exploration on) unless `--preload`: then the VLM runs preload a synthetic
-positives file (6 successful episodes of random fp16 embeddings, 3,000 positive frames) and measure Stage 2 with
-relay off; the `stage` column says what was measured. Torch threads are left as the scripts leave them (set
-OMP_NUM_THREADS to change them; the header prints them and the machine's load average). An episode ends every
-500 steps, and its end (logging, ranking buffers, reset) is in the window as often as it
-falls there (`episode_ends` in the JSON).
+positives file (6 successful episodes of random fp16 embeddings: 3,000 positive frames under the scripts' default
+--preload-rule whole-episode, 2,940 of them valid anchors) and measure Stage 2 with relay off; the `stage` column
+says what was measured. Torch threads are left as the scripts leave them (set OMP_NUM_THREADS to change them; the
+header prints them and the machine's load average). An episode ends every 500 steps, and its end (logging, ranking
+buffers, reset) is in the window as often as it falls there (`episode_ends` in the JSON).
 """
 import argparse
 import functools
@@ -88,11 +90,12 @@ HOOKS = [  # (qualified name in the script, column); names a script lacks are sk
     ("SAC.act", "act"),
     ("SAC.update", "sac"),
     ("ReplayBuffer.add", "buffer"),
-    ("ReplayBuffer.sample_idx", "buffer"),
+    ("ReplayBuffer.sample", "buffer"),
     ("EmbeddingReplayBuffer.add_frame", "buffer"),
     ("EmbeddingReplayBuffer.add_reset", "buffer"),
     ("EmbeddingReplayBuffer.emb_k", "buffer"),
-    ("EmbeddingReplayBuffer.sample_idx", "buffer"),
+    ("EmbeddingReplayBuffer.sample", "buffer"),
+    ("store_frame", "buffer"),
     ("RankingBuffer.add", "buffer"),
     ("RankingBuffer.sample", "buffer"),
     ("EpisodeFrames.add", "buffer"),
@@ -101,7 +104,12 @@ HOOKS = [  # (qualified name in the script, column); names a script lacks are sk
     ("add_episode_to_ranking_buffers", "buffer"),
     ("RewardHeads.forward", "heads"),
     ("directional_input", "heads"),
+    ("head_losses", "heads"),
+    ("shaped_reward", "heads"),
 ]
+# The replay batch's sample: when the outermost one returns, the training block's head work begins (a span of
+# `heads` that the agent's SAC.update closes)
+SPAN_OPENERS = ("ReplayBuffer.sample", "EmbeddingReplayBuffer.sample")
 TARGETS = {"ratio": 0.85, "learn_share": 0.40, "replay_gb": 1.2, "gpu_sps": 250.0}
 
 
@@ -232,7 +240,7 @@ def instrument(module, prof: Profiler) -> dict:
         if owner is None or attr not in vars(owner):
             continue  # not in this script, or inherited (wrapped once, on the class that defines it)
         fn = vars(owner)[attr]
-        setattr(owner, attr, prof.timed(qualname, column, fn, opens_span=attr == "sample_idx"))
+        setattr(owner, attr, prof.timed(qualname, column, fn, opens_span=qualname in SPAN_OPENERS))
     prof.has_heads = hasattr(module, "RewardHeads")
 
     make_env = module.make_env
@@ -311,11 +319,11 @@ def run_one(opts) -> dict:
     steps, start = opts.steps, opts.learning_starts + opts.warmup
     prof = Profiler(start, steps, plain_window=cuda, sync=torch.cuda.synchronize if cuda else None)
     seen = instrument(module, prof)
-    stages = []  # the stage when the window opens and when it closes: 2 once a positive frame is stored
+    stages = []  # the stage when the window opens and when it closes: 2 once a valid positive anchor is stored
 
     def note_stage(k: int) -> None:
-        positives = seen["ranking"][0] if seen["ranking"] else []  # ranking_buffers() makes the positives first
-        stages.append(2 if len(positives) > 0 else 1)
+        positives = seen["ranking"][0] if seen["ranking"] else None  # ranking_buffers() makes the positives first
+        stages.append(2 if positives is not None and positives.num_valid() > 0 else 1)
 
     prof.on_window = note_stage
 

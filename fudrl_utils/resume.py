@@ -154,7 +154,12 @@ def _load(obj, state) -> None:
             current.load_state_dict(value)
         elif isinstance(current, torch.Tensor):
             with torch.no_grad():
-                current[: len(value)].copy_(value) if current.dim() else current.copy_(value)
+                if current.dim() and len(current) == getattr(obj, "size", None):  # a ring: its filled rows (as _state)
+                    current[: len(value)].copy_(value)
+                elif current.shape == value.shape:
+                    current.copy_(value)
+                else:  # a tensor whose length follows the contents (RankingBuffer.valid_rows)
+                    setattr(obj, key, value.to(current.device))
         elif isinstance(current, dict) and isinstance(value, dict):
             for k, v in value.items():
                 current[k][: len(v)].copy_(v)

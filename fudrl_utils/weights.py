@@ -113,7 +113,8 @@ def load_clip_weights(path: str, build):
     try:
         return build(sd)
     except Exception as e:  # a missing key, a wrong shape, or a layout open_clip cannot size (ZeroDivisionError)
-        first = str(e).strip().splitlines()[0] if str(e).strip() else type(e).__name__
+        lines = [line.strip() for line in str(e).strip().splitlines() if line.strip()] or [type(e).__name__]
+        first = next((line for line in lines if "size mismatch" in line or "Missing key" in line), lines[0])
         fail(f"--vlm-checkpoint: {path!r} does not hold the CLIP weights this --vlm needs ({type(e).__name__}: {first[:200]})")
 
 

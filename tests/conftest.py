@@ -101,3 +101,55 @@ def load_script(relative_path: str):
     module = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(module)
     return module
+
+
+# The image pipeline of a `--render-quality fast` run, as a positives file records it (the scripts' image_pipeline).
+FAST_IMAGE = {"camera": "corner2", "render_size": 256, "crop": [32, 224], "flip": "vertical", "render_quality": "fast"}
+
+
+def rewrite_npz(path, **arrays):
+    """Replace (or add) members of an `.npz` file in place: a positives file with hand-made embeddings, say."""
+    with np.load(path, allow_pickle=False) as f:
+        data = {k: f[k] for k in f.files}
+    data.update(arrays)
+    with open(path, "wb") as f:
+        np.savez(f, **data)
+    return Path(path)
+
+
+def index_embeddings(n_episodes: int, steps: int = 500, emb_dim: int = 8) -> tuple:
+    """(emb, reset_emb) that say where each frame came from: the frame of transition t of episode e is
+    (t, e, 0, ...), the reset frame of episode e is (-1, e, 0, ...). Integers below 2048 are exact in float16."""
+    emb = np.zeros((n_episodes * steps, emb_dim), np.float16)
+    emb[:, 0] = np.tile(np.arange(steps), n_episodes)
+    emb[:, 1] = np.repeat(np.arange(n_episodes), steps)
+    reset_emb = np.zeros((n_episodes, emb_dim), np.float16)
+    reset_emb[:, 0], reset_emb[:, 1] = -1, np.arange(n_episodes)
+    return emb, reset_emb
+
+
+class FakeRenderer:
+    """Stands in for a script's FrameRenderer (no GL context, so a script's main can run inside the test process):
+    a different seeded random 192x192 RGB frame at every call."""
+
+    size, crop = 256, (32, 224)  # what image_pipeline() reads off the class
+
+    def __init__(self, env, quality: str = "default", camera: str = "corner2"):
+        self.rng, self.calls = np.random.default_rng(0), 0
+
+    def __call__(self) -> np.ndarray:
+        self.calls += 1
+        return self.rng.integers(0, 256, (192, 192, 3), dtype=np.uint8)
+
+    def after_reset(self) -> None:
+        pass
+
+    def close(self) -> None:
+        pass
+
+
+def without_rendering(module, monkeypatch) -> None:
+    """Run `module.main` without MuJoCo rendering: FakeRenderer frames, and a random goal frame o_g in place of
+    the scripted expert's episode. Everything else (env, VLM, heads, SAC, buffers, records) is the script's own."""
+    monkeypatch.setattr(module, "FrameRenderer", FakeRenderer)
+    monkeypatch.setattr(module, "goal_frame", lambda env, render, task: render())

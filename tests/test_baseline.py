@@ -11,7 +11,10 @@ import pytest
 import torch
 
 import sac_baseline as sb
+import sac_fudrl
+import sac_furl
 from conftest import ROOT, only_run_dir, read_episodes, read_scalars, run_script, write_positives
+from fudrl_utils import positives_file
 
 
 def git_head():
@@ -59,30 +62,36 @@ def test_smoke_run_outputs(tmp_path):
     assert summary["git_commit"] == git_head()
 
 
-def test_preload_positives_run(tmp_path):
-    f = write_positives(tmp_path / "pos.npz", successes=(False, True))
+def test_preload_positives_run_takes_every_successful_episode_by_default(tmp_path):
+    f = write_positives(tmp_path / "pos.npz", successes=(False, True, True))  # 2 successful episodes of 500 steps
     out = tmp_path / "runs"
     proc = run_script(
         "sac_baseline.py",
-        *("--preload-positives", f, "--num-preload", 1, "--total-timesteps", 600, "--learning-starts", 100),
+        *("--preload-positives", f, "--total-timesteps", 600, "--learning-starts", 100),  # no --num-preload
         *("--batch-size", 32, "--output-dir", out),
     )
-    assert "preloaded 1 successful episodes (500 transitions)" in proc.stdout
+    assert f"preloaded 2 successful episodes of {f} (1000 transitions) into the replay buffer" in proc.stdout
     _, rows = read_episodes(only_run_dir(out))
     assert [int(r["global_step"]) for r in rows] == [500]
+    assert json.loads((only_run_dir(out) / "summary.json").read_text())["args"]["num_preload"] is None
+
+
+def load(path, task="door-open", seed=0, num=None, vlm=None):
+    return positives_file.load(str(path), task, seed, num, sb.MAX_EPISODE_STEPS, vlm)
 
 
 def test_load_positives_picks_successful_episodes(tmp_path):
     f = write_positives(tmp_path / "pos.npz", successes=(False, True, True))
     raw = np.load(f)
-    got = sb.load_positives(str(f), "door-open", 0, 1)
+    got = load(f, num=1)
     assert len(got["episodes"]) == 1
     ep = got["episodes"][0]  # episode 2 of the file: its rows 500..999
     assert np.array_equal(ep["obs"], raw["obs"][500:1000])
     assert np.array_equal(ep["next_obs"], raw["next_obs"][500:1000])
     assert np.array_equal(ep["actions"], raw["actions"][500:1000])
     assert ep["success"].sum() == 30 and "emb" not in ep  # the baseline needs only the state part
-    both = sb.load_positives(str(f), "door-open", 0, 2, vlm="random:tiny")["episodes"]
+    both = load(f, vlm="random:tiny")["episodes"]  # num None: every successful episode, episodes 2 and 3
+    assert len(both) == 2
     assert np.array_equal(both[1]["obs"], raw["obs"][1000:1500])
     assert np.array_equal(both[1]["emb"], raw["emb"][1000:1500])
     assert np.array_equal(both[1]["reset_emb"], raw["reset_emb"][2])
@@ -97,22 +106,37 @@ def test_load_positives_picks_successful_episodes(tmp_path):
         ("door-open", 0, None, 2, r"holds 1 successful episodes, --num-preload asks for 2"),
     ],
 )
-def test_load_positives_mismatch_is_an_error(tmp_path, task, seed, vlm, num, message):
+def test_load_positives_mismatch_is_an_error(tmp_path, task, seed, vlm, num, message, capsys):
     f = write_positives(tmp_path / "pos.npz", successes=(False, True))
     with pytest.raises(SystemExit, match=message) as e:
-        sb.load_positives(str(f), task, seed, num, vlm=vlm)
-    assert str(e.value.code).startswith("error: --preload-positives:")
+        load(f, task, seed, num, vlm)
+    assert e.value.code == 2 and str(e.value).startswith("--preload-positives:")
+    assert capsys.readouterr().err.splitlines() == [f"error: {e.value}"]
 
 
 def test_load_positives_bad_files(tmp_path):
     with pytest.raises(SystemExit, match="not a positives file"):
-        sb.load_positives(str(tmp_path / "missing.npz"), "door-open", 0, 1)
+        load(tmp_path / "missing.npz")
     (tmp_path / "junk.npz").write_bytes(b"not a zip")
     with pytest.raises(SystemExit, match="not a positives file"):
-        sb.load_positives(str(tmp_path / "junk.npz"), "door-open", 0, 1)
+        load(tmp_path / "junk.npz")
     f = write_positives(tmp_path / "other.npz", meta_update={"format": "other/9"})
     with pytest.raises(SystemExit, match="has format 'other/9'"):
-        sb.load_positives(str(f), "door-open", 0, 1)
+        load(f)
+
+
+def test_buffer_size_defaults():
+    """The authors' SAC baseline keeps 1,000,000 transitions; the VLM scripts 500,000 (FuRL)."""
+    assert sb.Args().buffer_size == 1_000_000
+    assert sac_furl.Args().buffer_size == sac_fudrl.Args().buffer_size == 500_000
+    assert sb.Args().num_preload is None and sac_fudrl.Args().num_preload is None  # all the file's episodes
+
+
+def test_help_shows_the_buffer_default(tmp_path):
+    proc = run_script("sac_baseline.py", "--help", timeout=60)
+    text = " ".join(proc.stdout.replace("\u2502", " ").split())  # without tyro's box and its line breaks
+    buffer_help = text.split("--buffer-size INT", 1)[1].split("--gamma", 1)[0]
+    assert "(default: 1000000)" in buffer_help, buffer_help
 
 
 def short_run(out, seed):
@@ -142,21 +166,32 @@ def test_same_seed_same_run(tmp_path):
 @pytest.mark.parametrize(
     "args, message",
     [
-        (["--task", "no-such-task"], "unknown task 'no-such-task'; choose one of: drawer-open"),
-        (["--total-timesteps", "0"], "--total-timesteps must be positive"),
+        (["--total-timesteps", "0"], "--total-timesteps must lie in [1, inf), got 0"),
         (["--total-timesteps", "500", "--learning-starts", "1000"], "must exceed --learning-starts"),
+        (["--gamma", "nan"], "--gamma must be a finite number, got nan"),
+        (["--batch-size", "512", "--buffer-size", "256"], "--buffer-size 256 must hold a batch (512)"),
         (["--preload-positives", "/nonexistent"], "no such file '/nonexistent'"),
+        (["--exp-name", "a/b"], "--exp-name 'a/b' must be a plain name"),
     ],
 )
 def test_bad_input_fails_fast_in_one_line(tmp_path, args, message):
     start = time.time()
     proc = run_script("sac_baseline.py", *args, "--output-dir", tmp_path / "runs", timeout=60, check=False)
-    assert proc.returncode != 0
+    assert proc.returncode == 2
     assert time.time() - start < 15
     lines = proc.stderr.strip().splitlines()
     assert len(lines) == 1 and lines[0].startswith("error:"), proc.stderr
     assert message in lines[0]
     assert not (tmp_path / "runs").exists(), "checked before anything is written"
+
+
+def test_unknown_task_is_refused_by_the_command_line(tmp_path):
+    proc = run_script("sac_baseline.py", "--task", "no-such-task", "--output-dir", tmp_path / "runs", timeout=60, check=False)
+    assert proc.returncode == 2
+    assert "invalid choice 'no-such-task'" in " ".join((proc.stdout + proc.stderr).replace("\u2502", " ").split())  # tyro
+    assert not (tmp_path / "runs").exists()
+    with pytest.raises(SystemExit, match="unknown task 'no-such-task'; choose one of: drawer-open"):
+        sb.check_args(sb.Args(task="no-such-task", output_dir=str(tmp_path / "runs")))  # a caller past the CLI
 
 
 def test_mismatched_positives_file_fails_in_one_line(tmp_path):

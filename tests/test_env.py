@@ -1,11 +1,13 @@
 """The environment of every script: fixed hidden goal, 500-step truncation, success at any step, the image."""
 import json
+import typing
 
 import numpy as np
 import pytest
 
 import sac_baseline as sb
 from conftest import run_python
+from fudrl_utils import checks
 
 TASKS = list(sb.TASK_TEXTS)
 
@@ -30,11 +32,16 @@ def snapshot(env):
     return [obs.tolist(), u._target_pos.tolist(), u._get_pos_objects().tolist()]
 
 
-def test_six_tasks_and_bad_name():
+def test_six_tasks_and_bad_name(tmp_path):
     assert TASKS == ["drawer-open", "door-open", "window-open", "window-close", "push", "button-press-topdown"]
-    assert sb.resolve_task("door-open-v3") == "door-open"
-    with pytest.raises(SystemExit, match="unknown task 'door-close'.*drawer-open, door-open"):
-        sb.resolve_task("door-close")
+    assert list(typing.get_args(sb.Task)) == TASKS + [f"{task}-v3" for task in TASKS]  # the command line's choices
+    assert checks.resolve_task("door-open-v3", sb.TASK_TEXTS) == "door-open"
+    args = sb.Args(task="door-open-v3", output_dir=str(tmp_path))
+    sb.check_args(args)
+    assert args.task == "door-open"  # the run, its folder and its records use the short name
+    with pytest.raises(SystemExit, match="unknown task 'door-close'.*drawer-open, door-open") as exc:
+        checks.resolve_task("door-close", sb.TASK_TEXTS)
+    assert exc.value.code == 2
 
 
 @pytest.mark.parametrize("task", TASKS)

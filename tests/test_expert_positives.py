@@ -1,9 +1,13 @@
-"""tools/expert_positives.py: a positives file from the scripted expert, through sac_furl.py's own writer, that
-the training scripts preload (Stage 2 from the first update)."""
+"""tools/expert_positives.py: a positives file from the scripted expert, through sac_furl.py's environment, renderer
+and VLM and fudrl_utils' writer, that the training scripts preload (Stage 2 from the first update)."""
+import json
+
 import numpy as np
+import pytest
 
 import sac_fudrl
-from conftest import only_run_dir, read_episodes, run_script
+from conftest import load_script, only_run_dir, read_episodes, run_script
+from fudrl_utils import positives_file, weights
 
 
 def test_expert_file_loads_and_starts_stage2(tmp_path):
@@ -11,18 +15,51 @@ def test_expert_file_loads_and_starts_stage2(tmp_path):
     proc = run_script("tools/expert_positives.py", "--task", "door-open", "--seed", 0, "--vlm", "random:tiny",
                       "--render-quality", "fast", "--episodes", 2, "--out", out, timeout=240)  # fmt: skip
     assert "RANDOM WEIGHTS" in proc.stdout
-    loaded = sac_fudrl.load_positives(str(out), "door-open", 0, 2, vlm="random:tiny")
-    assert loaded["meta"]["source"] == "scripted expert" and loaded["meta"]["emb_dim"] == 64
+    loaded = positives_file.load(str(out), "door-open", 0, None, 500, "random:tiny")
+    meta = loaded["meta"]
+    assert meta["source"] == "scripted expert" and meta["emb_dim"] == 64 and meta["format"] == "fudrl-positives/1"
+    assert meta["image"] == sac_fudrl.image_pipeline(sac_fudrl.Args(render_quality="fast"))
+    # the weights' fingerprint: random:tiny with seed 0, as the training run will build it
+    assert meta["vlm_fingerprint"] == weights.fingerprint(weights.load_clip("random:tiny", None, 0)[0])
+    assert len(loaded["episodes"]) == 2
     for ep in loaded["episodes"]:
         assert len(ep["obs"]) == 500 and ep["success"].any()  # a full MetaWorld episode with a success in it
         assert np.all(ep["obs"][:, -3:] == 0)  # the file keeps the agent's (goal-hidden) observation
         np.testing.assert_array_equal(ep["obs"][1:], ep["next_obs"][:-1])  # consecutive transitions of one episode
+        assert np.abs(ep["actions"]).max() <= 1.0
+        assert ep["emb"].shape == (500, 64) and ep["reset_emb"].shape == (64,) and np.isfinite(ep["emb"]).all()
+        assert len({row.tobytes() for row in ep["emb"]}) > 1  # frames after different steps, not one frame repeated
 
     runs = tmp_path / "runs"
     proc = run_script("sac_fudrl.py", "--vlm", "random:tiny", "--render-quality", "fast", "--preload-positives", out,
-                      "--num-preload", 2, "--total-timesteps", 600, "--learning-starts", 500, "--batch-size", 32,
-                      "--output-dir", runs, timeout=240)  # fmt: skip
-    assert "preloaded 2 successful episodes (1000 transitions" in proc.stdout
-    assert "stage 2" in proc.stdout
-    _, rows = read_episodes(only_run_dir(runs))
+                      "--total-timesteps", 600, "--learning-starts", 500, "--batch-size", 32, "--output-dir", runs,
+                      timeout=240)  # fmt: skip
+    # every successful episode (no --num-preload), every frame a positive (whole-episode), 2 x 490 valid anchors
+    assert f"preloaded 2 successful episodes of {out} (1000 transitions, 1000 positive frames, 980 valid anchors" in proc.stdout
+    assert "records no VLM weights fingerprint" not in proc.stdout  # the tool wrote it; the run checked it
+    assert "stage 2, relay on" in proc.stdout  # 1,000 positive frames: below the 2,500 that switch relay off
+    run_dir = only_run_dir(runs)
+    _, rows = read_episodes(run_dir)
     assert rows and all(r["stage"] == "2" for r in rows)
+    summary = json.loads((run_dir / "summary.json").read_text())
+    assert len(rows) == 1 and summary["positive_frames"] + summary["negative_frames"] >= 1000 + 1  # + episode 1's
+
+
+def test_bad_arguments_are_one_line_before_any_work(tmp_path, capsys):
+    tool = load_script("tools/expert_positives.py")
+    existing = tmp_path / "expert.npz"
+    existing.write_bytes(b"keep me")
+    for changes, message in [
+        ({"task": "door-close"}, "unknown task 'door-close'"),
+        ({"episodes": 0}, "--episodes must be at least 1"),
+        ({"noise": float("nan")}, "--noise a finite number >= 0"),
+        ({"vlm": "foo"}, "unknown --vlm 'foo'"),
+        ({"vlm": "liv", "vlm_checkpoint": str(tmp_path / "missing.pt")}, "--vlm-checkpoint: no such file"),
+        ({"out": str(existing)}, "exists; pass --overwrite"),
+    ]:
+        args = tool.Args(**{"vlm": "random:tiny", "out": str(tmp_path / "new.npz"), **changes})
+        with pytest.raises(SystemExit, match=message) as exc:
+            tool.main(args)
+        assert exc.value.code == 2
+        assert capsys.readouterr().err.splitlines() == [f"error: {exc.value}"]
+    assert existing.read_bytes() == b"keep me" and not (tmp_path / "new.npz").exists()

@@ -1,29 +1,28 @@
-"""sac_fudrl.py's directional stream and its ablations on small hand-built tensors: x_t, Eq. 4, Eq. 7, the reward.
+"""sac_fudrl.py's directional stream and its ablations on small hand-built tensors: x_t, Eq. 4, Eq. 7, the losses of
+each stage, the reward; and main's wiring (texts, head widths, the reward of before the heads' update), run for real
+with the rendering faked.
 
 Every expected value is worked out by hand in the comment next to it, from the paper's equations. The fake
 directional reward `first_of_change` returns the first component of norm(Delta s), the part of x_t right after
 norm(s_t), so the losses can be worked out on paper.
 """
-import inspect
+import copy
 import math
+from types import SimpleNamespace
 
 import pytest
 import torch
+import torch.nn.functional as F
 
 import sac_fudrl as sd
-from conftest import load_script
+from conftest import load_script, without_rendering
 
 D = 2  # embedding size of the hand-built examples
-
-
+CPU = torch.device("cpu")
 
 dir_only = load_script("ablations/sac_fudrl_dir_only.py")
 no_positional = load_script("ablations/sac_fudrl_no_positional.py")
 generic_baseline = load_script("ablations/sac_fudrl_generic_baseline.py")
-
-
-def one_line(source: str) -> str:
-    return " ".join(source.split())
 
 
 def assert_close(actual: torch.Tensor, expected: list):
@@ -157,18 +156,6 @@ def hand_set_heads(module, d_image: int, d_text: int, image_start: int):
     return heads
 
 
-def test_head_widths_in_main():
-    assert "dir_heads = RewardHeads(2 * vlm.dim, vlm.dim)" in one_line(inspect.getsource(sd.main))
-    assert "dir_heads = RewardHeads(vlm.dim, vlm.dim)" in one_line(inspect.getsource(dir_only.main))
-    assert "d = g - vlm.encode_texts([baseline_text])" in one_line(inspect.getsource(sd.main))  # Eq. 1
-
-
-def test_generic_baseline_text():
-    for module in (generic_baseline, no_positional):
-        assert 'baseline_text = "robot arm beside table"' in inspect.getsource(module.main)
-    assert 'baseline_text = "robot arm beside table"' not in inspect.getsource(sd.main)
-
-
 # ---------------------------------------------------------------------------------------------------------------
 # The shaped reward: r = r_task + rho * (r_P + lam * r_D); no_positional: r = r_task + rho * lam * r_D.
 
@@ -184,16 +171,6 @@ RHO, LAM = 0.05, 80.0
 # no positional: r = -1 + 0.05 * 80 * 0.8 = -1 + 3.2 = 2.2
 
 
-def test_shaped_reward_lines_in_main():
-    src = one_line(inspect.getsource(sd.main))
-    assert "rewards = rb.r_task[idx] + args.rho * (r_P + args.lam * r_D)" in src
-    assert "r_D = dir_heads(directional_input(emb, emb - emb_k), d)" in src
-    assert "emb_k = rb.emb_k(idx).float()" in src
-    src = one_line(inspect.getsource(no_positional.main))
-    assert "rewards = rb.r_task[idx] + args.rho * (args.lam * r_D)" in src
-    assert "args.rho * (r_P + args.lam * r_D)" not in src
-
-
 def test_shaped_reward_by_hand():
     pos_heads = hand_set_heads(sd, D, D, image_start=0)
     dir_heads = hand_set_heads(sd, 2 * D, D, image_start=D)  # reads the norm(Delta s) half of x_t
@@ -201,15 +178,17 @@ def test_shaped_reward_by_hand():
         r_P = pos_heads(EMB, G)
         r_D = dir_heads(sd.directional_input(EMB, EMB - EMB_K), TEXT_CHANGE)
         assert (r_P.item(), r_D.item()) == pytest.approx((0.96, 0.8), abs=1e-6)
-        rewards = R_TASK + RHO * (r_P + LAM * r_D)
+        rewards = sd.shaped_reward(R_TASK, r_P, r_D, RHO, LAM)
     assert rewards.item() == pytest.approx(2.248, abs=1e-5)
+    for module in (dir_only, generic_baseline):  # the same reward in these ablations
+        assert module.shaped_reward(R_TASK, r_P, r_D, RHO, LAM).item() == pytest.approx(2.248, abs=1e-5)
 
 
 def test_no_positional_reward_by_hand():
     dir_heads = hand_set_heads(no_positional, 2 * D, D, image_start=D)
     with torch.no_grad():
         r_D = dir_heads(no_positional.directional_input(EMB, EMB - EMB_K), TEXT_CHANGE)
-        rewards = R_TASK + RHO * (LAM * r_D)
+        rewards = no_positional.shaped_reward(R_TASK, torch.tensor([0.96]), r_D, RHO, LAM)  # r_P is left out
     assert rewards.item() == pytest.approx(2.2, abs=1e-5)
 
 
@@ -220,16 +199,157 @@ def test_dir_only_reward_by_hand():
     assert r_D.item() == pytest.approx(0.8, abs=1e-6)
 
 
+def test_episode_return_of_sums():
+    # an episode's row: r_task summed (-480: 20 successful steps of 500), r_P and r_D summed (100 and 2)
+    # -480 + 0.05 * (100 + 80 * 2) = -480 + 13 = -467; without r_P: -480 + 0.05 * 160 = -472
+    assert sd.shaped_reward(-480.0, 100.0, 2.0, 0.05, 80.0) == pytest.approx(-467.0)
+    assert no_positional.shaped_reward(-480.0, 100.0, 2.0, 0.05, 80.0) == pytest.approx(-472.0)
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# head_losses: L^P + L^D of each stage (Algorithm 1)
+
+
+def first_component(x, text):
+    """A fake r_P(s, g): the first component of s."""
+    return x[:, 0]
+
+
+HEAD_ARGS = SimpleNamespace(batch_size=8, rank_margin=0.25, l2_margin=0.2)
+
+
+def test_head_losses_stage1_on_the_replay_batch():
+    # The Eq. 4 example's S, S_K, S_G; r_P = first component = (1, 0). dist (0.5, 0.1): pair (1, 0) is ranked
+    # (0.1 - 0.5 = -0.4 < -0.2): relu(0.25 - (0 - 1)) = 1.25 in row 1, so Eq. 3 = 1.25 / 2 = 0.625; L^D = Eq. 4
+    batch = {"s": S, "s_k": S_K, "dist_to_goal": torch.tensor([0.5, 0.1])}
+    loss_P, loss_D = sd.head_losses(1, first_component, first_of_change, batch, None, None, S_G, None, TEXT_D, HEAD_ARGS)
+    assert (loss_P.item(), loss_D.item()) == pytest.approx((0.625, EQ4), abs=1e-6)
+
+
+def test_head_losses_stage2_on_the_rings():
+    torch.manual_seed(0)
+    positives, negatives = sd.ranking_buffers(SimpleNamespace(ranking_buffer_size=10), D, CPU)
+    # One valid anchor s = (1, 0) with lag frame (0.875, 0) and s_{t-k} = 0, and a positive that is no anchor (it
+    # would give other values). All values exact in float16, the rings' dtype.
+    positives.add(s=torch.tensor([[1.0, 0.0], [0.25, 0.0]]), lag=torch.tensor([[0.875, 0.0], [0.0, 0.0]]),
+                  s_k=torch.tensor([[0.0, 0.0], [0.0, 1.0]]), valid=torch.tensor([True, False]))  # fmt: skip
+    # no negative yet: Eq. 5's lag term relu(0.875 - 1 + 0.25) = 0.125;
+    # Eq. 7: reverse norm(0 - (1, 0)) -> -1, observed (1, 0) -> 1: -1 - 1 = -2
+    loss_P, loss_D = sd.head_losses(2, first_component, first_of_change, None, positives, negatives, S_G, None, TEXT_D, HEAD_ARGS)
+    assert (loss_P.item(), loss_D.item()) == pytest.approx((0.125, -2.0), abs=1e-6)
+    negatives.add(s=torch.tensor([[1.0, 1.0]]), s_k=torch.tensor([[1.0, 0.0]]))
+    # + Eq. 5's negative term relu(1 - 1 + 0.25) = 0.25: L^P = 0.375
+    # + Eq. 4 on the negative: observed (0, 1) -> 0; goal-ward s_g - s = (-1, 2) -> -1/sqrt(5): 0 + 1/sqrt(5)
+    loss_P, loss_D = sd.head_losses(2, first_component, first_of_change, None, positives, negatives, S_G, None, TEXT_D, HEAD_ARGS)
+    assert (loss_P.item(), loss_D.item()) == pytest.approx((0.375, -2 + 1 / math.sqrt(5)), abs=1e-6)
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# main, run for real with the rendering faked: the texts, the heads' widths, and the SAC reward from the heads of
+# before this step's head update (head_lr 0.05 and l2_margin 0, so that a head step changes the rewards visibly)
+
+GOAL, TASK_BASELINE, GENERIC = "open a door with a revolving joint", "closed door with a revolving joint", "robot arm beside table"
+
+
+def full_input(s, s_k):
+    return torch.cat([F.normalize(s, dim=-1), F.normalize(s - s_k, dim=-1)], dim=-1)  # norm(s) (+) norm(Delta s)
+
+
+def change_only(s, s_k):
+    return F.normalize(s - s_k, dim=-1)
+
+
+VARIANTS = {  # module, the directional heads' input, r_P in the reward, the baseline text l_b
+    "fudrl": (sd, full_input, True, TASK_BASELINE),
+    "dir_only": (dir_only, change_only, True, TASK_BASELINE),
+    "no_positional": (no_positional, full_input, False, GENERIC),
+    "generic_baseline": (generic_baseline, full_input, True, GENERIC),
+}
+
+
+def run_recorded(module, x_of, with_r_P: bool, monkeypatch, tmp_path, rho=0.7, lam=2.0) -> tuple:
+    without_rendering(module, monkeypatch)
+    seen, calls, texts = {}, [], []
+    sample, head_losses, update, encode_texts = (module.EmbeddingReplayBuffer.sample, module.head_losses,
+                                                 module.SAC.update, module.VLM.encode_texts)  # fmt: skip
+
+    def recording_encode_texts(vlm, batch_texts):
+        out = encode_texts(vlm, batch_texts)
+        texts.append((list(batch_texts), out.clone()))
+        return out
+
+    def recording_sample(rb, batch_size):
+        seen["batch"] = sample(rb, batch_size)
+        return seen["batch"]
+
+    def recording_head_losses(stage, pos_heads, dir_heads, batch, positives, negatives, s_g, g, d, args):
+        seen.update(before=copy.deepcopy((pos_heads, dir_heads)), heads=(pos_heads, dir_heads), g=g, d=d)
+        return head_losses(stage, pos_heads, dir_heads, batch, positives, negatives, s_g, g, d, args)
+
+    def reward(heads, batch):
+        pos_heads, dir_heads = heads
+        r_D = dir_heads(x_of(batch["s"], batch["s_k"]), seen["d"])
+        return batch["r_task"] + rho * ((pos_heads(batch["s"], seen["g"]) if with_r_P else 0) + lam * r_D)
+
+    def recording_update(agent, obs, actions, rewards, next_obs, dones):
+        batch = seen["batch"]
+        with torch.no_grad():
+            before, after = reward(seen["before"], batch), reward(seen["heads"], batch)
+        calls.append({"relay": rewards is batch["r_task"], "rewards": rewards.clone(), "before": before, "after": after})
+        return update(agent, obs, actions, rewards, next_obs, dones)
+
+    monkeypatch.setattr(module.VLM, "encode_texts", recording_encode_texts)
+    monkeypatch.setattr(module.EmbeddingReplayBuffer, "sample", recording_sample)
+    monkeypatch.setattr(module, "head_losses", recording_head_losses)
+    monkeypatch.setattr(module.SAC, "update", recording_update)
+    args = module.Args(vlm="random:tiny", render_quality="fast", output_dir=str(tmp_path / "runs"), total_timesteps=14,
+                       learning_starts=10, batch_size=16, buffer_size=1000, rho=rho, lam=lam, head_lr=0.05,
+                       l2_margin=0.0, save_model=False)  # fmt: skip
+    module.main(args)
+    return seen, calls, texts
+
+
+@pytest.mark.parametrize("variant", list(VARIANTS))
+def test_main_wiring(variant, monkeypatch, tmp_path):
+    module, x_of, with_r_P, baseline_text = VARIANTS[variant]
+    seen, calls, texts = run_recorded(module, x_of, with_r_P, monkeypatch, tmp_path)
+    # the texts: l_g then l_b (after the VLM's own probe of its dimension); Eq. 1: d = g - b
+    assert [t for t, _ in texts[-2:]] == [[GOAL], [baseline_text]]
+    (_, g), (_, b) = texts[-2:]
+    assert torch.equal(seen["g"], g) and torch.equal(seen["d"], g - b)
+    # the heads' widths: f^P_I and f^L on 64-d embeddings; f^D_I on x_t, 2 x 64 wide (64 for the direction alone)
+    pos_heads, dir_heads = seen["heads"]
+    assert (pos_heads.f_I.net[0].in_features, pos_heads.f_L.net[0].in_features) == (64, 64)
+    assert dir_heads.f_I.net[0].in_features == (64 if x_of is change_only else 128) and dir_heads.f_L.net[0].in_features == 64
+    # steps 10-13: the agent (shaped rewards from the heads of before their update), then the relay agent (r_task)
+    assert [c["relay"] for c in calls] == [False, True] * 4
+    for c in calls[::2]:
+        torch.testing.assert_close(c["rewards"], c["before"], rtol=0, atol=1e-5)
+        assert (c["rewards"] - c["after"]).abs().max().item() > 1e-4
+
+
 # ---------------------------------------------------------------------------------------------------------------
 # Argument checks of the directional stream (in process; the command line is covered by test_vlm_smoke.py).
 
 
 @pytest.mark.parametrize(
-    "flag, value, message", [("k", 0, "--k must be >= 1"), ("lam", -1.0, "--lam must be >= 0")], ids=["k=0", "lam=-1"]
-)
-def test_bad_directional_args_fail_before_any_work(flag, value, message, tmp_path):
+    "flag, value, message",
+    [("k", 0, r"--k must lie in \[1, 499\], got 0"), ("lam", -1.0, r"--lam must lie in \[0, inf\), got -1.0"),
+     ("k", 500, r"--k must lie in \[1, 499\], got 500"), ("rd_high_threshold", 1.5, r"--rd-high-threshold must lie in \[-1, 1\]"),
+     ("lam", float("nan"), "--lam must be a finite number, got nan")],
+    ids=["k=0", "lam=-1", "k=500", "threshold=1.5", "lam=nan"],
+)  # fmt: skip
+def test_bad_directional_args_fail_before_any_work(flag, value, message, tmp_path, capsys):
     args = sd.Args(vlm="random:tiny", output_dir=str(tmp_path / "runs"), **{flag: value})
     with pytest.raises(SystemExit, match=message) as exc:
         sd.main(args)
-    assert "\n" not in str(exc.value.code)
+    assert exc.value.code == 2
+    assert capsys.readouterr().err.splitlines() == [f"error: {exc.value}"]
     assert not (tmp_path / "runs").exists()  # nothing written
+
+
+def test_buffer_must_hold_an_episode_plus_k(tmp_path):
+    # 500 steps + k = 5 (the s_{t-k} of an episode's first rows must survive in the ring): 505
+    sd.check_args(sd.Args(vlm="random:tiny", buffer_size=505, output_dir=str(tmp_path)))
+    with pytest.raises(SystemExit, match="--buffer-size 504 must hold a batch .* and an episode plus k"):
+        sd.check_args(sd.Args(vlm="random:tiny", buffer_size=504, output_dir=str(tmp_path)))

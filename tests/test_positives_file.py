@@ -1,5 +1,5 @@
-"""Positives files ("fudrl-positives/1"): written by `PositivesWriter`, read by `load_positives`, and refused when
-they were made for another task, seed, VLM, embedding size or image pipeline."""
+"""Positives files ("fudrl-positives/1"): written by `fudrl_utils.positives_file.Writer`, read by `load`, and refused
+when they were made for another task, seed, VLM, embedding size, VLM weights or image pipeline."""
 import json
 from types import SimpleNamespace
 
@@ -7,36 +7,38 @@ import numpy as np
 import pytest
 import torch
 
+import sac_fudrl as sd
 import sac_furl as sf
-from conftest import run_script, write_positives
+from conftest import FAST_IMAGE, run_script, write_positives
+from fudrl_utils import PROJECT_VERSION, positives_file
 
 DIM = 4
-CPU = torch.device("cpu")
-FAST_PIPELINE = {"camera": "corner2", "render_size": 256, "crop": [32, 224], "flip": "vertical", "render_quality": "fast"}
+STEPS = 500  # MetaWorld's episode length, which `load` checks
 
 
 def meta(**changes):
-    m = {"format": "fudrl-positives/1", "task": "door-open", "seed": 0, "vlm": "random:tiny", "emb_dim": DIM,
-         "image": dict(FAST_PIPELINE), "project_version": sf.PROJECT_VERSION}  # fmt: skip
+    m = {"task": "door-open", "seed": 0, "vlm": "random:tiny", "vlm_fingerprint": "0123456789abcdef", "emb_dim": DIM,
+         "image": dict(FAST_IMAGE), "project_version": PROJECT_VERSION}  # fmt: skip
     m.update(changes)
     return m
 
 
+def load(path, task="door-open", seed=0, num=None, vlm="random:tiny"):
+    return positives_file.load(str(path), task, seed, num, STEPS, vlm)
+
+
 def hand_episode(rng, steps: int, first_success: int):
-    """An EpisodeFrames of `steps` transitions, successful from `first_success` on, and the arrays it was built from.
-    Embeddings are multiples of 1/8 in [-8, 8): exact in float16, so the file must give them back exactly."""
-    frames = rng.integers(-64, 64, (steps + 1, DIM)) / 8.0
+    """The (transitions, frames) a run hands to Writer.add for one episode successful from `first_success` on, and
+    the arrays they were built from. Embeddings are multiples of 1/8 in [-8, 8): exact in float16, so the file must
+    give them back exactly."""
+    frames = rng.integers(-64, 64, (steps + 1, DIM)) / 8.0  # row 0: the reset frame o_0
     obs = rng.uniform(-1, 1, (steps, 39)).astype(np.float32)
     next_obs = rng.uniform(-1, 1, (steps, 39)).astype(np.float32)
     actions = rng.uniform(-1, 1, (steps, 4)).astype(np.float32)
     success = np.arange(steps) >= first_success
-    ep = sf.EpisodeFrames(DIM, CPU)
-    ep.reset(torch.tensor(frames[0], dtype=torch.float32))
-    for t in range(steps):
-        transition = (obs[t], actions[t], next_obs[t], float(success[t]))
-        ep.add(t, torch.tensor(frames[t + 1], dtype=torch.float32), bool(success[t]), 0.0, transition)
+    transitions = [(obs[t], actions[t], next_obs[t], float(success[t])) for t in range(steps)]
     arrays = {"obs": obs, "actions": actions, "next_obs": next_obs, "success": success, "emb": frames[1:], "reset_emb": frames[0]}
-    return ep, arrays
+    return transitions, torch.tensor(frames, dtype=torch.float32), arrays
 
 
 @pytest.fixture
@@ -44,24 +46,24 @@ def written(tmp_path):
     """A file with two successful 500-step episodes (successes from steps 12 and 3 on), as `--save-positives` writes it."""
     rng = np.random.default_rng(0)
     path = tmp_path / "pos.npz"
-    writer = sf.PositivesWriter(str(path), meta())
+    writer = positives_file.Writer(str(path), meta())
     episodes = []
-    for steps, first_success in ((500, 12), (500, 3)):
-        ep, arrays = hand_episode(rng, steps, first_success)
-        writer.add(ep)
+    for first_success in (12, 3):
+        transitions, frames, arrays = hand_episode(rng, STEPS, first_success)
+        writer.add(transitions, frames)
         episodes.append(arrays)
     return path, episodes
 
 
 def test_round_trip(written):
     path, episodes = written
-    loaded = sf.load_positives(str(path), "door-open", 0, 2, vlm="random:tiny")
-    assert loaded["meta"] == dict(meta(), num_episodes=2)
-    assert len(loaded["episodes"]) == 2
+    loaded = load(path, num=2)
+    assert loaded["meta"] == dict(meta(), format="fudrl-positives/1", num_episodes=2)
+    assert loaded["path"] == str(path) and len(loaded["episodes"]) == 2
     for got, want in zip(loaded["episodes"], episodes):
         for key in ("obs", "actions", "next_obs", "success"):
             np.testing.assert_array_equal(got[key], want[key], err_msg=key)
-        assert got["emb"].dtype == np.float16
+        assert got["success"].dtype == bool and got["emb"].dtype == np.float16
         np.testing.assert_array_equal(got["emb"].astype(np.float64), want["emb"])
         np.testing.assert_array_equal(got["reset_emb"].astype(np.float64), want["reset_emb"])
 
@@ -72,31 +74,49 @@ def test_file_layout(written):
     assert sorted(data.files) == sorted(["meta", "obs", "actions", "next_obs", "success", "emb", "reset_emb", "episode_ends"])
     assert data["episode_ends"].tolist() == [500, 1000]  # cumulative ends of the two 500-step episodes
     assert data["obs"].shape == (1000, 39) and data["emb"].shape == (1000, DIM) and data["reset_emb"].shape == (2, DIM)
-    assert data["success"].dtype == bool and data["emb"].dtype == np.float16
-    assert json.loads(str(data["meta"]))["num_episodes"] == 2
+    assert data["success"].dtype == bool and data["emb"].dtype == np.float16 and data["obs"].dtype == np.float32
+    file_meta = json.loads(str(data["meta"]))
+    assert file_meta["num_episodes"] == 2 and file_meta["format"] == positives_file.FORMAT == "fudrl-positives/1"
     assert not path.with_name(path.name + ".tmp").exists()  # written atomically through a temporary file
 
 
-def test_first_episodes_only_and_too_few_is_an_error(written):
-    path, episodes = written
-    one = sf.load_positives(str(path), "door-open", 0, 1, vlm="random:tiny")["episodes"]
-    assert len(one) == 1 and len(one[0]["obs"]) == 500
-    with pytest.raises(SystemExit, match="holds 2 successful episodes, --num-preload asks for 3"):
-        sf.load_positives(str(path), "door-open", 0, 3, vlm="random:tiny")
+def test_the_file_is_rewritten_after_each_episode(tmp_path):
+    rng = np.random.default_rng(2)
+    path = tmp_path / "pos.npz"
+    writer = positives_file.Writer(str(path), meta())
+    assert not path.exists()  # nothing until the first successful episode
+    writer.add(*hand_episode(rng, STEPS, 7)[:2])
+    assert np.load(path)["episode_ends"].tolist() == [500]
+    writer.add(*hand_episode(rng, STEPS, 9)[:2])
+    assert np.load(path)["episode_ends"].tolist() == [500, 1000]
+
+
+def test_first_episodes_only_all_by_default_and_too_few_is_an_error(written, capsys):
+    path, _ = written
+    one = load(path, num=1)["episodes"]
+    assert len(one) == 1 and len(one[0]["obs"]) == 500 and one[0]["success"][12] and not one[0]["success"][11]
+    assert len(load(path, num=None)["episodes"]) == 2  # --num-preload left unset: every successful episode
+    with pytest.raises(SystemExit, match="holds 2 successful episodes, --num-preload asks for 3") as exc:
+        load(path, num=3)
+    assert exc.value.code == 2
+    assert capsys.readouterr().err.startswith("error: --preload-positives: ")
 
 
 def test_without_a_vlm_only_the_state_part_is_read(written):
     path, _ = written
-    ep = sf.load_positives(str(path), "door-open", 0, 1)["episodes"][0]  # the baseline's way
+    ep = load(path, num=1, vlm=None)["episodes"][0]  # the baseline's way
     assert set(ep) == {"obs", "actions", "next_obs", "success"}
 
 
 def test_failed_episodes_in_a_file_are_skipped(tmp_path):
     # conftest's file: episode 0 failed, episode 1 successful at its steps 80-109 (500 steps each).
     path = write_positives(tmp_path / "pos.npz", successes=(False, True), emb_dim=DIM)
-    (ep,) = sf.load_positives(str(path), "door-open", 0, 1, vlm="random:tiny")["episodes"]
-    assert ep["success"].sum() == 30 and ep["success"][80] and not ep["success"][79]
-    np.testing.assert_array_equal(ep["obs"], np.load(path)["obs"][500:1000])
+    (ep,) = load(path)["episodes"]
+    assert ep["success"].sum() == 30 and ep["success"][80] and not ep["success"][79] and not ep["success"][110]
+    raw = np.load(path)
+    np.testing.assert_array_equal(ep["obs"], raw["obs"][500:1000])
+    np.testing.assert_array_equal(ep["emb"], raw["emb"][500:1000])
+    np.testing.assert_array_equal(ep["reset_emb"], raw["reset_emb"][1])
 
 
 @pytest.mark.parametrize(
@@ -107,69 +127,107 @@ def test_failed_episodes_in_a_file_are_skipped(tmp_path):
         (("door-open", 0, "liv"), "made for vlm 'random:tiny', this run has vlm 'liv'"),
     ],
 )
-def test_mismatched_task_seed_or_vlm_is_an_error(written, load_args, message):
+def test_mismatched_task_seed_or_vlm_is_an_error(written, load_args, message, capsys):
     path, _ = written
     task, seed, vlm = load_args
     with pytest.raises(SystemExit, match=message) as exc:
-        sf.load_positives(str(path), task, seed, 1, vlm=vlm)
-    assert "\n" not in str(exc.value.code)
+        load(path, task, seed, 1, vlm)
+    assert exc.value.code == 2 and "\n" not in str(exc.value)
+    assert capsys.readouterr().err.splitlines() == [f"error: {exc.value}"]
 
 
 def test_foreign_format_and_non_positives_file_are_errors(tmp_path):
     path = write_positives(tmp_path / "old.npz", emb_dim=DIM, meta_update={"format": "fudrl-positives/0"})
     with pytest.raises(SystemExit, match="has format 'fudrl-positives/0', expected 'fudrl-positives/1'"):
-        sf.load_positives(str(path), "door-open", 0, 1, vlm="random:tiny")
+        load(path)
     junk = tmp_path / "junk.npz"
     junk.write_bytes(b"\x00" * 64)
     with pytest.raises(SystemExit, match="is not a positives file"):
-        sf.load_positives(str(junk), "door-open", 0, 1, vlm="random:tiny")
-
-
-def pipeline_args(quality: str):
-    return SimpleNamespace(render_quality=quality)
-
-
-def test_image_crop_mismatch_is_an_error():
-    file_meta = meta(image=dict(FAST_PIPELINE, crop=[0, 192]))
-    with pytest.raises(SystemExit, match=r"image crop \[0, 192\], this run has \[32, 224\]"):
-        sf.check_positives_pipeline(file_meta, pipeline_args("fast"))
-
-
-def test_missing_image_metadata_is_an_error():
-    with pytest.raises(SystemExit, match="image camera None, this run has 'corner2'"):
-        sf.check_positives_pipeline(meta(image={}), pipeline_args("fast"))
-
-
-def test_render_quality_mismatch_is_only_a_warning(capsys):
-    sf.check_positives_pipeline(meta(), pipeline_args("default"))  # file: fast, run: default
-    out = capsys.readouterr().out
-    assert "warning" in out and "'fast'" in out and "'default'" in out
-    sf.check_positives_pipeline(meta(), pipeline_args("fast"))
-    assert capsys.readouterr().out == ""
-
-
-def test_pipeline_of_a_run_matches_the_documented_settings():
-    assert sf.image_pipeline(pipeline_args("fast")) == FAST_PIPELINE
-
-
-@pytest.mark.parametrize("script", ["sac_furl.py", "sac_fudrl.py"])
-def test_emb_dim_mismatch_is_one_line_from_main(script, tmp_path):
-    # random:tiny gives 64-d embeddings; this file holds 8-d ones.
-    path = write_positives(tmp_path / "pos.npz", emb_dim=8, meta_update={"image": FAST_PIPELINE})
-    proc = run_script(script, "--vlm", "random:tiny", "--render-quality", "fast", "--preload-positives", path,
-                      "--num-preload", 1, "--output-dir", tmp_path / "runs", check=False, timeout=120)  # fmt: skip
-    assert proc.returncode != 0
-    assert proc.stderr.strip().splitlines() == [
-        "error: --preload-positives: embeddings of dim 8, --vlm random:tiny gives 64"
-    ], proc.stderr
-    assert not (tmp_path / "runs").exists()
+        load(junk)
+    with pytest.raises(SystemExit, match="is not a positives file"):
+        load(tmp_path / "missing.npz")
 
 
 def test_episodes_of_another_length_are_refused(tmp_path):
     """MetaWorld episodes run 500 steps: a file whose episodes do not was not written by these scripts."""
     rng = np.random.default_rng(1)
     path = tmp_path / "short.npz"
-    writer = sf.PositivesWriter(str(path), meta())
-    writer.add(hand_episode(rng, 20, 5)[0])
+    writer = positives_file.Writer(str(path), meta())
+    writer.add(*hand_episode(rng, 20, 5)[:2])
     with pytest.raises(SystemExit, match="not 500 steps long"):
-        sf.load_positives(str(path), "door-open", 0, 1, vlm="random:tiny")
+        load(path)
+
+
+def test_check_fits_the_replay_buffer(written):
+    path, _ = written
+    preload = load(path)  # 2 episodes: 1,000 transitions
+    positives_file.check_fits(preload, 1000)
+    with pytest.raises(SystemExit, match="1000 transitions do not fit in --buffer-size 999"):
+        positives_file.check_fits(preload, 999)
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# The image pipeline: positives_file.check_pipeline against the script's image_pipeline(args)
+
+
+def pipeline(quality: str) -> dict:
+    return sf.image_pipeline(SimpleNamespace(render_quality=quality))
+
+
+def test_image_crop_mismatch_is_an_error():
+    with pytest.raises(SystemExit, match=r"image crop \[0, 192\], this run has \[32, 224\]"):
+        positives_file.check_pipeline(meta(image=dict(FAST_IMAGE, crop=[0, 192])), pipeline("fast"))
+
+
+def test_missing_image_metadata_is_an_error():
+    with pytest.raises(SystemExit, match="image camera None, this run has 'corner2'"):
+        positives_file.check_pipeline(meta(image={}), pipeline("fast"))
+
+
+def test_render_quality_mismatch_is_only_a_warning(capsys):
+    positives_file.check_pipeline(meta(), pipeline("default"))  # file: fast, run: default
+    out = capsys.readouterr().out
+    assert "warning" in out and "'fast'" in out and "'default'" in out
+    positives_file.check_pipeline(meta(), pipeline("fast"))
+    assert capsys.readouterr().out == ""
+
+
+@pytest.mark.parametrize("module", [sf, sd], ids=["furl", "fudrl"])
+def test_pipeline_of_a_run_matches_the_documented_settings(module):
+    assert module.image_pipeline(SimpleNamespace(render_quality="fast")) == FAST_IMAGE
+    assert module.image_pipeline(SimpleNamespace(render_quality="default")) == dict(FAST_IMAGE, render_quality="default")
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# The scripts refuse a file of other embeddings before anything is written
+
+
+@pytest.mark.parametrize("module", [sf, sd], ids=["furl", "fudrl"])
+@pytest.mark.parametrize(
+    "file_meta, message",
+    [
+        ({"emb_dim": 8}, "embeddings of dim 8, --vlm random:tiny gives 64"),  # random:tiny: 64-d embeddings
+        ({"emb_dim": 64, "vlm_fingerprint": "0000000000000000"}, "file made with other weights under --vlm random:tiny"),
+    ],
+    ids=["emb_dim", "fingerprint"],
+)
+def test_other_embeddings_are_refused_by_main(module, file_meta, message, tmp_path, capsys):
+    path = write_positives(tmp_path / "pos.npz", emb_dim=file_meta["emb_dim"], meta_update={"image": FAST_IMAGE, **file_meta})
+    args = module.Args(vlm="random:tiny", render_quality="fast", preload_positives=str(path), output_dir=str(tmp_path / "runs"))
+    with pytest.raises(SystemExit, match=message) as exc:
+        module.main(args)
+    assert exc.value.code == 2
+    assert str(exc.value).startswith("--preload-positives: ")
+    assert capsys.readouterr().err.splitlines() == [f"error: {exc.value}"]  # one line, the whole message
+    assert not (tmp_path / "runs").exists()
+
+
+def test_emb_dim_mismatch_is_one_line_on_the_command_line(tmp_path):
+    path = write_positives(tmp_path / "pos.npz", emb_dim=8, meta_update={"image": FAST_IMAGE})
+    proc = run_script("sac_fudrl.py", "--vlm", "random:tiny", "--render-quality", "fast", "--preload-positives", path,
+                      "--num-preload", 1, "--output-dir", tmp_path / "runs", check=False, timeout=120)  # fmt: skip
+    assert proc.returncode == 2
+    assert proc.stderr.strip().splitlines() == [
+        "error: --preload-positives: embeddings of dim 8, --vlm random:tiny gives 64"
+    ], proc.stderr
+    assert not (tmp_path / "runs").exists()

@@ -49,8 +49,14 @@ def test_quick_run_prints_the_table(tmp_path):
     assert ms["other"] > -1e-6  # the columns are disjoint parts of the window
     assert abs(sum(ms[c] for c in throughput.CATEGORIES) + ms["other"] - ms["total"]) < 1e-6
     assert abs(result["steps_per_s"] - 1000 / ms["total"]) < 1e-6 * result["steps_per_s"]
-    assert result["calls"]["env.step"] == steps and result["calls"]["SAC.update"] == 2 * steps
-    assert result["calls"]["VLM.encode_images"] == steps and result["calls"]["FrameRenderer.__call__"] == steps
+    calls = result["calls"]
+    assert calls["env.step"] == steps and calls["SAC.update"] == 2 * steps
+    assert calls["VLM.encode_images"] == steps and calls["FrameRenderer.__call__"] == steps
+    # one replay batch, one frame stored and one head update a step; the batch's gathers (s_{t-k} through emb_k)
+    # are inside sample
+    assert calls["EmbeddingReplayBuffer.sample"] == calls["store_frame"] == calls["head_losses"] == steps
+    assert calls["ReplayBuffer.sample"] == calls["EmbeddingReplayBuffer.emb_k"] == steps
+    assert calls["shaped_reward"] >= steps and calls["RewardHeads.forward"] >= 2 * steps  # + the log's per-step r_P, r_D
     assert result["emb_dim"] == 64 and result["buffer_size"] == 500_000
     assert 1.1 < result["replay_gb_500k_liv"] < 1.3  # fp16 embeddings: about 2.4 kB a transition
 
@@ -68,34 +74,59 @@ def test_profiler_windows_and_exclusive_times():
             pass
 
     env = prof.timed_env(Env())
-    sample_idx = prof.timed("ReplayBuffer.sample_idx", "buffer", lambda: None, opens_span=True)
-    emb_k = prof.timed("EmbeddingReplayBuffer.emb_k", "buffer", lambda: time.sleep(0.02))
+    ranking_sample = prof.timed("RankingBuffer.sample", "buffer", lambda: time.sleep(0.02))
+    head_losses = prof.timed("head_losses", "heads", lambda: ranking_sample())  # a timed call inside a timed call
+    sample = prof.timed("ReplayBuffer.sample", "buffer", lambda: time.sleep(0.001), opens_span=True)
     update = prof.timed("SAC.update", "sac", lambda: time.sleep(0.003))
     for _ in range(2 + 2 * 3 + 1):  # before the window, the timed window, the untimed one, the closing step
         env.step(None)
-        sample_idx()
-        emb_k()
-        time.sleep(0.002)  # head work: between the sampling and the agent's update
+        sample()
+        time.sleep(0.002)  # head work written inline (backward, optimizer step): in the span
+        head_losses()
         update()
         update()
         time.sleep(0.001)  # logging: other
 
     assert len(prof.marks) == 3 and syncs
-    assert prof.calls["env.step"] == 3 and prof.calls["SAC.update"] == 6 and prof.calls["ReplayBuffer.sample_idx"] == 3
+    calls = prof.calls
+    assert (calls["env.step"], calls["SAC.update"], calls["ReplayBuffer.sample"], calls["head_losses"]) == (3, 6, 3, 3)
     t = prof.totals
-    assert t["env"] >= 3 * 0.002 and t["sac"] >= 6 * 0.003 and t["buffer"] >= 3 * 0.02
-    assert 3 * 0.002 <= t["heads"] < 3 * 0.02  # the span excludes emb_k, which ran inside it
+    assert t["env"] >= 3 * 0.002 and t["sac"] >= 6 * 0.003 and t["buffer"] >= 3 * (0.001 + 0.02)
+    assert 3 * 0.002 <= t["heads"] < 3 * 0.02  # the span and head_losses, without the RankingBuffer.sample inside
     assert sum(t.values()) + 3 * 0.001 <= prof.marks[1] - prof.marks[0]
-    assert prof.marks[2] - prof.marks[1] > 3 * (0.002 + 0.02 + 0.002 + 0.006)
+    assert prof.marks[2] - prof.marks[1] > 3 * (0.002 + 0.001 + 0.002 + 0.02 + 0.006)
 
 
 def test_synthetic_positives_load_in_the_script(tmp_path):
     import sac_fudrl
+    from fudrl_utils import positives_file
 
     path = throughput.write_synthetic_positives(tmp_path / "p.npz", "random:tiny", "fast", 64)
-    data = sac_fudrl.load_positives(str(path), "door-open", 0, 6, vlm="random:tiny")
+    data = positives_file.load(str(path), "door-open", 0, 6, sac_fudrl.MAX_EPISODE_STEPS, "random:tiny")
     assert len(data["episodes"]) == 6
     for e in data["episodes"]:
         assert e["emb"].shape == (500, 64) and e["emb"].dtype.name == "float16" and e["reset_emb"].shape == (64,)
         assert not e["success"][:60].any() and e["success"][60:].all()
-    sac_fudrl.check_positives_pipeline(data["meta"], sac_fudrl.Args(vlm="random:tiny", render_quality="fast"))
+    positives_file.check_pipeline(data["meta"], sac_fudrl.image_pipeline(sac_fudrl.Args(render_quality="fast")))
+
+
+def test_hooks_name_what_the_scripts_define():
+    """Every hooked name exists in the script it times (a renamed function would silently drop out of its column)."""
+    import sac_baseline
+    import sac_fudrl
+    import sac_furl
+
+    def defined(module, qualname):
+        owner_name, _, attr = qualname.rpartition(".")
+        owner = getattr(module, owner_name, None) if owner_name else module
+        return owner is not None and attr in vars(owner)
+
+    for name, _ in throughput.HOOKS:
+        assert defined(sac_fudrl, name), name  # the full set: every hook names something of sac_fudrl.py
+    furl_lacks = ["EmbeddingReplayBuffer.add_reset", "EmbeddingReplayBuffer.emb_k", "EpisodeFrames.frame_row",
+                  "directional_input"]  # the directional stream's bookkeeping  # fmt: skip
+    assert [n for n, _ in throughput.HOOKS if not defined(sac_furl, n)] == furl_lacks
+    baseline_has = {"FrameRenderer.__call__", "FrameRenderer.after_reset", "SAC.act", "SAC.update", "ReplayBuffer.add",
+                    "ReplayBuffer.sample"}  # fmt: skip
+    assert {n for n, _ in throughput.HOOKS if defined(sac_baseline, n)} == baseline_has
+    assert set(throughput.SPAN_OPENERS) <= {n for n, _ in throughput.HOOKS}

@@ -1,5 +1,6 @@
-"""VLM loading of sac_furl.py (shared by sac_fudrl.py and the ablations): LIV's checkpoint layout, the random VLMs,
-and the clear errors when weights cannot be had.
+"""VLM loading (fudrl_utils.weights, and the scripts' VLM / load_vlm, shared by sac_furl.py, sac_fudrl.py and the
+ablations): LIV's checkpoint layout, the image pipeline (resize, autocast dtype), the random VLMs, and the clear
+errors when weights cannot be had.
 
 LIV's model.pt is OpenAI's CLIP RN50 in OpenAI's `clip/model.py` layout, wrapped as {"liv": DataParallel state dict,
 CLIP under `module.model.`}. The tests build small random models with OpenAI's own model code (PyPI package
@@ -16,6 +17,7 @@ import torch
 
 import sac_furl as sf
 from conftest import ROOT, run_python, run_script
+from fudrl_utils import records, weights
 
 CPU = torch.device("cpu")
 TEXTS = ["open a door with a revolving joint", "closed door with a revolving joint"]
@@ -92,7 +94,7 @@ def test_liv_checkpoint_preprocessing_of_a_flat_frame(tmp_path):
     # (value / 255 - CLIP mean) / CLIP std, a tensor the reference model can be given directly. (The ViT, whose
     # random image embeddings depend on their input much more than the small ResNet's.)
     reference = openai_clip("vit")
-    vlm = sf.load_vlm("liv", str(save_liv_layout(reference, tmp_path / "model.pt")), 0, CPU)
+    vlm = sf.load_vlm("liv", str(save_liv_layout(reference, tmp_path / "model.pt")), 0, CPU, dtype="float32")
 
     def normalised(rgb):
         x = (torch.tensor(rgb / 255.0) - torch.tensor(CLIP_MEAN)) / torch.tensor(CLIP_STD)
@@ -109,26 +111,134 @@ def test_liv_checkpoint_preprocessing_of_a_flat_frame(tmp_path):
     assert (got - want_if_bgr).abs().max().item() > 1e-2  # RGB, not BGR, would be told apart
 
 
-def test_checkpoint_without_clip_weights_is_a_one_line_error(tmp_path):
+def random_frames(n: int = 2, seed: int = 0) -> np.ndarray:
+    return np.random.default_rng(seed).integers(0, 256, (n, 192, 192, 3), dtype=np.uint8)
+
+
+def reference_input(frames: np.ndarray, interpolation) -> torch.Tensor:
+    """The frames as the image tower must get them, through torchvision's own transforms: uint8 RGB -> [0, 1], Resize
+    to 224 on a tensor (antialiased, as LIV's `transforms.Resize(224)`), clipped to [0, 1] (the pixel range that
+    PIL-based pipelines round to), then CLIP's mean / std."""
+    from torchvision import transforms
+
+    x = torch.tensor(frames).permute(0, 3, 1, 2).float() / 255
+    x = transforms.Resize(224, interpolation=interpolation, antialias=True)(x).clamp(0, 1)
+    return transforms.Normalize(CLIP_MEAN, CLIP_STD)(x)
+
+
+def test_liv_resize_is_torchvisions_bilinear_resize_of_a_tensor(tmp_path):
+    from torchvision.transforms import InterpolationMode
+
+    reference = openai_clip("vit")
+    vlm = sf.load_vlm("liv", str(save_liv_layout(reference, tmp_path / "model.pt")), 0, CPU, dtype="float32")
+    assert vlm.resize == "bilinear" and vlm.image_size == (224, 224)
+    frames = random_frames()  # noise: every interpolation gives another picture
+    with torch.no_grad():
+        want = reference.encode_image(reference_input(frames, InterpolationMode.BILINEAR))
+        if_bicubic = reference.encode_image(reference_input(frames, InterpolationMode.BICUBIC))
+    got = vlm.encode_images(frames)
+    assert (got - want).abs().max().item() < 1e-4
+    assert (got - if_bicubic).abs().max().item() > 1e-3  # a bicubic resize would be told apart
+
+
+def test_random_vlms_resize_bilinearly():
+    assert sf.load_vlm("random:tiny", None, 0, CPU).resize == "bilinear"
+
+
+def fake_open_clip_model(interpolation):
+    """What open_clip.create_model returns, small: a CLIP whose image tower carries open_clip's preprocess config."""
+    model = weights.tiny_clip()
+    if interpolation is not None:
+        model.visual.preprocess_cfg = {"size": (224, 224), "mode": "RGB", "mean": CLIP_MEAN, "std": CLIP_STD,
+                                       "interpolation": interpolation, "resize_mode": "shortest", "fill_color": 0}  # fmt: skip
+    return model
+
+
+@pytest.mark.parametrize("interpolation, want", [("bicubic", "bicubic"), ("bilinear", "bilinear"), (None, "bicubic")])
+def test_openclip_uses_open_clips_own_interpolation(interpolation, want, monkeypatch, tmp_path):
+    """`openclip:MODEL` with a local state dict: the weights of the file, and the resize open_clip configures for the
+    model (bicubic when it says nothing, open_clip's default). open_clip.create_model is replaced by a small CLIP so
+    the test needs neither RN50's 100 MB nor the network."""
+    import open_clip
+    from torchvision.transforms import InterpolationMode
+
+    torch.manual_seed(5)
+    source = weights.tiny_clip().eval()
+    path = tmp_path / "state_dict.pt"
+    torch.save(source.state_dict(), path)
+    made = []
+
+    def create_model(name, pretrained=None, **kwargs):
+        made.append((name, pretrained))
+        torch.manual_seed(6)  # other random weights, which the file's must replace
+        return fake_open_clip_model(interpolation)
+
+    monkeypatch.setattr(open_clip, "create_model", create_model)
+    vlm = sf.load_vlm("openclip:RN50", str(path), 0, CPU, dtype="float32")
+    assert made == [("RN50", None)]  # built without any download
+    assert vlm.resize == want and vlm.id == "openclip:RN50"
+    frames = random_frames()
+    with torch.no_grad():
+        expected = source.encode_image(reference_input(frames, InterpolationMode(want)))
+    assert (vlm.encode_images(frames) - expected).abs().max().item() < 1e-4
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# --vlm-dtype: the image tower under autocast; the weights, the text side and the returned embeddings stay float32
+
+
+def test_image_tower_dtype_is_a_choice_of_load_vlm():
+    for dtype in ("float32", "bfloat16", "float16"):
+        assert sf.load_vlm("random:tiny", None, 0, CPU, dtype=dtype).dtype == getattr(torch, dtype)
+
+
+@pytest.mark.parametrize("dtype", ["bfloat16", "float16"])
+def test_half_precision_embeddings_agree_with_float32(dtype):
+    frames = random_frames(4)
+    full = sf.load_vlm("random:tiny", None, 0, CPU, dtype="float32")
+    half = sf.load_vlm("random:tiny", None, 0, CPU, dtype=dtype)
+    want = full.encode_images(frames)
+    try:
+        got = half.encode_images(frames)
+    except RuntimeError as e:  # float16 autocast needs kernels a CPU build may lack
+        pytest.skip(f"{dtype} autocast on this CPU: {e}")
+    assert got.dtype == torch.float32 and got.shape == want.shape == (4, 64)
+    assert all(p.dtype == torch.float32 for p in half.model.parameters())  # the weights stay float32
+    cosine = torch.nn.functional.cosine_similarity(got, want, dim=-1)
+    assert cosine.min().item() > 0.99
+    assert not torch.equal(got, want)  # the tower really ran in half precision
+    assert torch.equal(half.encode_texts(TEXTS), full.encode_texts(TEXTS))  # text embeddings: float32, once a run
+
+
+@pytest.mark.parametrize("native_bf16, want", [(True, torch.bfloat16), (False, torch.float32)])
+def test_auto_dtype_on_the_cpu(native_bf16, want, monkeypatch):
+    """auto: float16 on CUDA; on a CPU, bfloat16 where it is native (AVX512-BF16 or AMX), float32 elsewhere."""
+    monkeypatch.setattr(records, "cpu_has_bf16", lambda: native_bf16)
+    assert sf.load_vlm("random:tiny", None, 0, CPU).dtype == want  # dtype="auto" is the default
+    assert sf.load_vlm("random:tiny", None, 0, CPU, dtype="auto").dtype == want
+    assert sf.load_vlm("random:tiny", None, 0, CPU, dtype="float32").dtype == torch.float32  # a choice is kept
+
+
+def test_vlm_dtype_default_of_the_scripts_is_auto():
+    assert sf.Args().vlm_dtype == "auto"
+
+
+def test_checkpoint_without_clip_weights_is_a_one_line_error(tmp_path, capsys):
     path = tmp_path / "not_clip.pt"
     torch.save({"foo": torch.zeros(3)}, path)
-    with pytest.raises(SystemExit, match="--vlm-checkpoint"):
+    with pytest.raises(SystemExit, match="--vlm-checkpoint") as exc:
         sf.load_vlm("liv", str(path), 0, CPU)
+    assert exc.value.code == 2
+    assert capsys.readouterr().err.splitlines() == [f"error: {exc.value}"]
 
 
-def test_unreadable_checkpoint_is_a_clear_error(tmp_path):
+def test_unreadable_checkpoint_is_a_clear_one_line_error(tmp_path, capsys):
     path = tmp_path / "model.pt"
     path.write_text("<html>not a torch file</html>")  # say, an error page saved in place of the weights
-    with pytest.raises(SystemExit, match="^error: --vlm-checkpoint: cannot read .*model.pt"):
+    with pytest.raises(SystemExit, match="^--vlm-checkpoint: cannot read .*model.pt") as exc:
         sf.load_vlm("liv", str(path), 0, CPU)
-
-
-def test_unreadable_checkpoint_error_is_one_line(tmp_path):
-    path = tmp_path / "model.pt"
-    path.write_text("<html>not a torch file</html>")
-    with pytest.raises(SystemExit) as exc:
-        sf.load_vlm("liv", str(path), 0, CPU)
-    assert "\n" not in str(exc.value.code)
+    assert exc.value.code == 2 and "\n" not in str(exc.value)
+    assert capsys.readouterr().err.splitlines() == [f"error: {exc.value}"]
 
 
 # ---------------------------------------------------------------------------------------------------------------
@@ -205,7 +315,7 @@ def check_fails(tmp_path, message, **fields):
     args = sf.Args(output_dir=str(tmp_path / "runs"), **fields)
     with pytest.raises(SystemExit, match=message) as exc:
         sf.main(args)
-    assert "\n" not in str(exc.value.code)
+    assert exc.value.code == 2 and "\n" not in str(exc.value)
     assert not (tmp_path / "runs").exists()
 
 

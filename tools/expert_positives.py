@@ -9,14 +9,16 @@ cleaner than an agent's, so results that start from them are not comparable with
     python sac_fudrl.py --task door-open --seed 0 --vlm random:tiny --render-quality fast \
         --preload-positives positives/door-open__0__expert.npz --num-preload 6
 
-The file is written by sac_furl.py's own code (same pipeline, same format, same metadata), so it loads into any
-script run with the same task, seed, VLM and render quality.
+The frames go through sac_furl.py's own environment, renderer and VLM (same pipeline, same --vlm-dtype) and the
+file is written by fudrl_utils.positives_file.Writer (same format, same metadata, the VLM weights' fingerprint
+included), so it loads into any script run with the same task, seed, VLM and render quality.
 """
+import random
 import sys
 import warnings
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Optional
+from typing import Literal, Optional
 
 import numpy as np
 import torch
@@ -24,19 +26,22 @@ import tyro
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 import sac_furl as furl  # noqa: E402  (sets MUJOCO_GL before mujoco is imported)
+from fudrl_utils import PROJECT_VERSION, checks, positives_file, records, weights  # noqa: E402
 
 
 @dataclass
 class Args:
     task: str = "door-open"
-    """MetaWorld v3 task (short name)"""
+    """MetaWorld v3 task (short name, or the full `-v3` one)"""
     seed: int = 0
     """seed: fixes the task's object and goal positions, as in the training scripts"""
     vlm: str = "liv"
     """VLM whose embeddings go into the file: the runs that preload it must use the same one"""
     vlm_checkpoint: Optional[str] = None
     """local VLM weights (see sac_furl.py --help)"""
-    render_quality: str = "default"
+    vlm_dtype: Literal["auto", "float32", "float16", "bfloat16"] = "auto"
+    """the image tower's autocast dtype, as the training scripts' --vlm-dtype"""
+    render_quality: Literal["default", "fast"] = "default"
     """`default` or `fast`, as the runs that preload the file"""
     episodes: int = 6
     """successful expert episodes to write"""
@@ -44,51 +49,65 @@ class Args:
     """std of Gaussian noise on the expert's actions, so that the episodes differ"""
     out: str = "positives/expert.npz"
     """the positives file to write"""
+    overwrite: bool = False
+    """allow --out to replace an existing file"""
     cuda: bool = True
     """use the GPU for the VLM when there is one"""
 
 
+def expert_policy(task: str):
+    """MetaWorld's scripted policy of the task (the one sac_furl.py's goal_frame uses for o_g)."""
+    import metaworld.policies
+
+    return getattr(metaworld.policies, "Sawyer" + task.title().replace("-", "") + "V3Policy")()
+
+
 def main(args: Args) -> Path:
-    args.task = furl.resolve_task(args.task)
-    furl.check_vlm_args(furl.Args(vlm=args.vlm, vlm_checkpoint=args.vlm_checkpoint, render_quality=args.render_quality))
-    if args.episodes <= 0 or args.noise < 0:
-        furl.fail("--episodes must be positive and --noise >= 0")
-    device = torch.device("cuda" if torch.cuda.is_available() and args.cuda else "cpu")
-    furl.seed_everything(args.seed, True)
-    vlm = furl.load_vlm(args.vlm, args.vlm_checkpoint, args.seed, device)
+    args.task = checks.resolve_task(args.task, furl.TASK_TEXTS)
+    if args.episodes < 1 or not np.isfinite(args.noise) or args.noise < 0:
+        checks.fail("--episodes must be at least 1 and --noise a finite number >= 0")
+    checks.check_file(args.vlm_checkpoint, "--vlm-checkpoint")
+    weights.check_vlm_name(args.vlm, args.vlm_checkpoint)
+    checks.check_new_file(args.out, "--out", args.overwrite)
+    device = records.pick_device(args.cuda)
+    random.seed(args.seed)
+    np.random.seed(args.seed)
+    torch.manual_seed(args.seed)
+    vlm = furl.load_vlm(args.vlm, args.vlm_checkpoint, args.seed, device, args.vlm_dtype)
     env = furl.make_env(args.task, args.seed)
     render = furl.FrameRenderer(env, args.render_quality)
-    policy = furl.expert_policy(args.task)
-    meta = {"format": furl.POSITIVES_FORMAT, "task": args.task, "seed": args.seed, "vlm": args.vlm, "emb_dim": vlm.dim,
-            "image": furl.image_pipeline(args), "project_version": furl.PROJECT_VERSION, "source": "scripted expert"}  # fmt: skip
-    writer = furl.PositivesWriter(args.out, meta)
-    ep = furl.EpisodeFrames(vlm.dim, device)
+    policy = expert_policy(args.task)
+    meta = {"task": args.task, "seed": args.seed, "vlm": args.vlm, "vlm_fingerprint": vlm.fingerprint, "emb_dim": vlm.dim,
+            "image": furl.image_pipeline(args), "project_version": PROJECT_VERSION, "source": "scripted expert"}  # fmt: skip
+    writer = positives_file.Writer(args.out, meta)
     rng = np.random.default_rng(args.seed)
     written, tried = 0, 0
     while written < args.episodes:
         if tried >= 3 * args.episodes:
-            furl.fail(f"the expert succeeded in only {written} of {tried} episodes with --noise {args.noise}")
+            checks.fail(f"the expert succeeded in only {written} of {tried} episodes with --noise {args.noise}")
         obs, _ = env.reset()
         render.after_reset()
-        ep.reset(vlm.encode_images(render()[None])[0])
-        for _ in range(furl.MAX_EPISODE_STEPS):
+        frames, transitions = [vlm.encode_images(render()[None])[0]], []  # o_0 first
+        for _ in range(furl.MAX_EPISODE_STEPS):  # truncated at 500 steps, never terminated
             obs_with_goal = obs.copy()
             obs_with_goal[-3:] = env.unwrapped._get_pos_goal()  # the expert reads the goal; the file keeps obs
             with warnings.catch_warnings():
-                warnings.simplefilter("ignore")
+                warnings.simplefilter("ignore")  # the experts warn about their own gains
                 action = policy.get_action(obs_with_goal)
             action = np.clip(action + args.noise * rng.standard_normal(action.shape), -1, 1).astype(np.float32)
-            next_obs, _, _, truncated, info = env.step(action)
-            success = float(info["success"])
-            ep.add(len(ep.rows), vlm.encode_images(render()[None])[0], bool(success), 0.0, (obs, action, next_obs, success))
+            next_obs, _, _, _, info = env.step(action)
+            transitions.append((obs, action, next_obs, float(info["success"])))
+            frames.append(vlm.encode_images(render()[None])[0])  # the frame after the step
             obs = next_obs
         tried += 1
-        if any(ep.success):
-            writer.add(ep)
+        successes = [t[3] for t in transitions]
+        if any(successes):
+            writer.add(transitions, torch.stack(frames))
             written += 1
-            print(f"episode {tried}: success at step {ep.success.index(True) + 1}, written ({written}/{args.episodes})")
+            print(f"episode {tried}: success at step {successes.index(1.0) + 1}, written ({written}/{args.episodes})")
         else:
             print(f"episode {tried}: no success, skipped")
+    render.close()
     print(f"wrote {args.out}: {written} successful expert episodes of {args.task}, seed {args.seed}, --vlm {args.vlm}")
     return Path(args.out)
 
