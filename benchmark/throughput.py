@@ -332,14 +332,14 @@ def run_one(opts) -> dict:
     kwargs = dict(total_timesteps=start + steps * (2 if cuda else 1) + 1, learning_starts=opts.learning_starts,
                   output_dir=str(run_dir), cuda=cuda, seed=0, task="door-open")  # fmt: skip
     if cfg["vlm"] is not None:
-        kwargs.update(vlm=cfg["vlm"], render_quality=cfg["quality"])
+        kwargs.update(vlm=cfg["vlm"], render_quality=cfg["quality"], vlm_dtype=opts.vlm_dtype)
         if opts.preload:
             dim = VLM_DIMS[cfg["vlm"].split(":")[1]]
             path = write_synthetic_positives(run_dir / "positives.npz", cfg["vlm"], cfg["quality"], dim)
             kwargs.update(preload_positives=str(path), num_preload=6)
     fields = set(module.Args.__dataclass_fields__)
     args = module.Args(**{k: v for k, v in kwargs.items() if k in fields})
-    module.main(args)
+    summary = module.main(args)
     if len(prof.marks) < len(prof.edges):
         sys.exit(f"error: the run ended after {prof.loop_steps} loop steps, before its window closed")
 
@@ -363,7 +363,7 @@ def run_one(opts) -> dict:
         "episode_ends": prof.episode_ends, "calls": dict(prof.calls),
         "max_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
         "cuda_peak_mb": torch.cuda.max_memory_allocated() / 2**20 if cuda else None,
-        "emb_dim": emb_dim, "buffer_size": rb.size,
+        "emb_dim": emb_dim, "buffer_size": rb.size, "vlm_dtype": summary.get("vlm_dtype"),
         "replay_bytes_per_transition": tensor_bytes(rb) / rb.size,
         "load_avg_1min": os.getloadavg()[0],
         "ranking_mb": sum(v.nbytes for b in seen["ranking"] for v in b.data.values()) / 2**20,
@@ -393,7 +393,7 @@ def run_children(opts, jobs: list, out_dir: Path) -> list:
         cmd = [sys.executable, str(Path(__file__).resolve()), "--one", name, "--device", device,
                "--steps", str(opts.steps[device]), "--warmup", str(opts.warmup),
                "--learning-starts", str(opts.learning_starts), "--output-dir", str(folder),
-               "--result", str(result_path)] + (["--preload"] if opts.preload else [])  # fmt: skip
+               "--result", str(result_path), "--vlm-dtype", opts.vlm_dtype] + (["--preload"] if opts.preload else [])  # fmt: skip
         sys.stdout.flush()
         print(f"running {name} on {device} ...", end=" ", file=sys.stderr, flush=True)
         t0 = time.time()
@@ -412,6 +412,7 @@ COLUMNS = [
     ("config", lambda r: r["config"]),
     ("device", lambda r: r["device"]),
     ("stage", lambda r: "-" if r["stage"] is None else r["stage"]),
+    ("VLM dtype", lambda r: r.get("vlm_dtype") or "-"),
     ("steps/s", lambda r: f"{r['steps_per_s']:.1f}"),
     ("total ms", lambda r: f"{r['ms']['total']:.2f}"),
     ("env", lambda r: f"{r['ms']['env']:.2f}"),
@@ -509,6 +510,8 @@ def main(argv=None) -> int:
     parser.add_argument("--warmup", type=int, default=50, help="steps after learning starts before the window")
     parser.add_argument("--learning-starts", type=int, default=300, help="random-action steps before the first update")
     parser.add_argument("--preload", action="store_true", help="measure Stage 2: preload synthetic positives")
+    parser.add_argument("--vlm-dtype", default="auto", choices=("auto", "float32", "float16", "bfloat16"),
+                        help="the VLM scripts' --vlm-dtype (auto: float16 on CUDA, bfloat16 on a CPU with native bf16)")
     parser.add_argument("--output-dir", default=None, help="folder for the run folders (default: a temporary one)")
     parser.add_argument("--json", default=None, metavar="PATH", help="also save the figures as JSON")
     parser.add_argument("--one", default=None, help=argparse.SUPPRESS)  # child: run this configuration here
