@@ -15,7 +15,7 @@ spec = importlib.util.spec_from_file_location("throughput", ROOT / "benchmark" /
 throughput = importlib.util.module_from_spec(spec)
 spec.loader.exec_module(throughput)
 
-COLUMNS = ["config", "device", "stage", "steps/s", "total ms", "env", "render", "VLM", "act", "SAC", "upd/step",
+COLUMNS = ["config", "device", "stage", "VLM dtype", "steps/s", "total ms", "env", "render", "VLM", "act", "SAC", "upd/step",
            "heads", "buffer", "other", "learn%", "max RSS MB", "CUDA peak MB", "B/trans", "GB@500k"]  # fmt: skip
 
 
@@ -42,6 +42,9 @@ def test_quick_run_prints_the_table(tmp_path):
                    "B/trans", "GB@500k"):  # fmt: skip
         assert float(row[column]) > 0, (column, row[column])
     assert float(row["upd/step"]) == 2.0  # Stage 1 from scratch: the relay agent updates too
+    import fudrl_utils.records as records  # --vlm-dtype auto: bfloat16 on a CPU with native bf16, else float32
+
+    assert row["VLM dtype"] == ("bfloat16" if records.cpu_has_bf16() else "float32")
     assert "Targets:" in proc.stdout and "fp16 replay buffer at 500k LIV" in proc.stdout
 
     result = json.loads((tmp_path / "figures.json").read_text())["results"][0]
