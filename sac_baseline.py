@@ -298,7 +298,7 @@ class ReplayBuffer:
 
 # TRY NOT TO MODIFY: argument checks (fudrl_utils/checks.py)
 ARG_RANGES = {  # every float must also be finite
-    "video_interval": "[1, inf)", "checkpoint_every": "[0, inf)", "total_timesteps": "[1, inf)",
+    "seed": "[0, 4294967295]", "video_interval": "[1, inf)", "checkpoint_every": "[0, inf)", "total_timesteps": "[1, inf)",
     "buffer_size": "[1, inf)", "gamma": "[0, 1]", "tau": "(0, 1]", "batch_size": "[1, inf)",
     "learning_starts": "[0, inf)", "policy_lr": "(0, inf)", "q_lr": "(0, inf)", "alpha_lr": "(0, inf)",
     "target_entropy_scale": "[0, inf)", "num_preload": "[1, inf)", "log_every": "[1, inf)", "ras_window": "[1, inf)",
@@ -315,6 +315,9 @@ def check_args(args: Args) -> None:
                     "no update would ever run")  # fmt: skip
     if args.buffer_size < args.batch_size:
         checks.fail(f"--buffer-size {args.buffer_size} must hold a batch ({args.batch_size})")
+    checks.check_fits_memory(args.buffer_size * 4 * (2 * 39 + 4 + 2), f"--buffer-size {args.buffer_size}", args.cuda)
+    if args.track:
+        checks.check_importable("wandb", "track")
     checks.check_file(args.preload_positives, "--preload-positives")
     if args.resume is None:
         checks.check_writable_dir(args.output_dir, "--output-dir")

@@ -642,7 +642,7 @@ def relay_acts(t: int, relay_freq: int, episode: int) -> bool:
 
 # TRY NOT TO MODIFY: argument checks (fudrl_utils/checks.py)
 ARG_RANGES = {  # every float must also be finite
-    "video_interval": "[1, inf)", "checkpoint_every": "[0, inf)", "total_timesteps": "[1, inf)",
+    "seed": "[0, 4294967295]", "video_interval": "[1, inf)", "checkpoint_every": "[0, inf)", "total_timesteps": "[1, inf)",
     "buffer_size": "[1, inf)", "gamma": "[0, 1]", "tau": "(0, 1]", "batch_size": "[1, inf)",
     "learning_starts": "[0, inf)", "policy_lr": "(0, inf)", "q_lr": "(0, inf)", "alpha_lr": "(0, inf)",
     "target_entropy_scale": "[0, inf)", "num_preload": "[1, inf)", "log_every": "[1, inf)", "ras_window": "[1, inf)",
@@ -663,6 +663,10 @@ def check_args(args: Args) -> None:
                     "no update would ever run")  # fmt: skip
     if args.buffer_size < max(args.batch_size, MAX_EPISODE_STEPS + args.k):
         checks.fail(f"--buffer-size {args.buffer_size} must hold a batch ({args.batch_size}) and an episode plus k")
+    row_bytes = 4 * (2 * 39 + 4 + 3) + 4 + 2 * (64 if args.vlm == "random:tiny" else 1024)  # a LIV-sized embedding
+    checks.check_fits_memory(args.buffer_size * row_bytes, f"--buffer-size {args.buffer_size}", args.cuda)
+    if args.track:
+        checks.check_importable("wandb", "track")
     checks.check_file(args.preload_positives, "--preload-positives")
     checks.check_file(args.vlm_checkpoint, "--vlm-checkpoint")
     weights.check_vlm_name(args.vlm, args.vlm_checkpoint)
@@ -781,6 +785,8 @@ def main(args: Args) -> dict:
         meta = {"task": args.task, "seed": args.seed, "vlm": args.vlm, "vlm_fingerprint": vlm.fingerprint,
                 "emb_dim": vlm.dim, "image": image_pipeline(args), "project_version": PROJECT_VERSION}  # fmt: skip
         saver = positives_file.Writer(args.save_positives, meta)
+        if ckpt is None:  # --overwrite: an old file must not outlive a run that saves nothing
+            Path(args.save_positives).unlink(missing_ok=True)
     saves = resume.Checkpointer(run_dir, __file__, args, env, dims=(obs_dim, act_dim, vlm.dim),
         nets={"agent": agent, "relay_agent": relay_agent, "pos_heads": pos_heads, "dir_heads": dir_heads,
               "head_optimizer": head_optimizer, "rb": rb, "positives": positives, "negatives": negatives, "ep": ep},
@@ -885,8 +891,9 @@ def main(args: Args) -> dict:
     if saver is not None:
         extra.update(positives_saved=len(saver.episodes), positives_asked=args.stop_after_successes)
         if args.stop_after_successes is not None and len(saver.episodes) < args.stop_after_successes:
+            where = f"are in {args.save_positives}" if saver.episodes else "were saved: no positives file was written"
             print(f"warning: Stage 1 came short: {len(saver.episodes)} of the {args.stop_after_successes} successful "
-                  f"episodes asked for are in {args.save_positives} (the budget ran out first)")  # fmt: skip
+                  f"episodes asked for {where} (the budget ran out first)")  # fmt: skip
     summary = records.write_summary(run_dir, args, log, sps, wall_time, extra)
     log.close()
     writer.close()

@@ -115,3 +115,24 @@ def make_run_dir(output_dir: str, run_name: str) -> Path:
         except FileExistsError:
             continue
     fail(f"cannot create a new run folder for {run_name!r} under {output_dir!r}")
+
+
+def check_importable(module: str, flag_name: str) -> None:
+    """A flag that needs an optional package: refused at start, not after the run folder exists."""
+    import importlib.util
+
+    if importlib.util.find_spec(module) is None:
+        fail(f"--{flag_name} needs the {module} package (pip install {module})")
+
+
+def check_fits_memory(nbytes: int, what: str, cuda: bool) -> None:
+    """A buffer that cannot be allocated is refused now, not after the run folder exists (the GPU's memory when
+    the run will be on CUDA, the machine's otherwise)."""
+    import torch
+
+    if cuda and torch.cuda.is_available():
+        total, where = torch.cuda.get_device_properties(0).total_memory, "the GPU's memory"
+    else:
+        total, where = os.sysconf("SC_PHYS_PAGES") * os.sysconf("SC_PAGE_SIZE"), "this machine's memory"
+    if nbytes > total:
+        fail(f"{what} needs {nbytes / 1e9:.1f} GB, more than {where} ({total / 1e9:.1f} GB)")

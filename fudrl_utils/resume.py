@@ -24,7 +24,9 @@ from fudrl_utils.checks import fail
 
 CHECKPOINT, AGENT = "checkpoint.pt", "agent.pt"
 AGENT_FORMAT = "fudrl-agent/1"
-RESUMABLE_CHANGES = ("total_timesteps", "resume", "checkpoint_every", "output_dir")  # may differ on resume
+# may differ on resume: they change the budget or what is written, never the results
+RESUMABLE_CHANGES = ("total_timesteps", "resume", "checkpoint_every", "keep_checkpoint", "save_model", "log_every",
+                     "output_dir", "overwrite")  # fmt: skip
 
 
 # Arguments
@@ -48,6 +50,8 @@ def resume_args(args, defaults, script: str):
     merged = {}
     for f in fields(args):
         now, default, before = getattr(args, f.name), getattr(defaults, f.name), saved.get(f.name, getattr(defaults, f.name))
+        if f.name == "task" and isinstance(now, str):
+            now = now.removesuffix("-v3")  # the full v3 name of the same task
         if f.name in RESUMABLE_CHANGES:
             merged[f.name] = now if now != default else before
         elif now == default or now == before:
@@ -56,6 +60,9 @@ def resume_args(args, defaults, script: str):
             fail(f"--resume: --{f.name.replace('_', '-')} {now!r} differs from the run's {before!r}; only the budget "
                  "(--total-timesteps) may change on resume")  # fmt: skip
     merged["resume"] = args.resume
+    if merged["total_timesteps"] < ckpt["loop"]["global_step"]:
+        fail(f"--resume: --total-timesteps {merged['total_timesteps']} is below the {ckpt['loop']['global_step']} "
+             "steps the run has done")  # fmt: skip
     return type(args)(**merged), ckpt
 
 

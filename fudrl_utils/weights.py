@@ -6,6 +6,7 @@ state dict. `openclip:MODEL:PRETRAINED` is checked against open_clip's own lists
 Every way for weights to be missing or malformed ends in one line that says what to do.
 """
 import hashlib
+import logging
 import os
 import socket
 from typing import Optional
@@ -172,7 +173,13 @@ def load_clip(name: str, checkpoint: Optional[str], seed: int):
     else:
         model_name, _, pretrained = rest.partition(":")
         if checkpoint is not None:
-            model = open_clip.create_model(model_name, pretrained=None)
+            factory_log = logging.getLogger("open_clip.factory")
+            level = factory_log.level
+            factory_log.setLevel(logging.ERROR)  # its "no pretrained weights loaded" is untrue: they load next
+            try:
+                model = open_clip.create_model(model_name, pretrained=None)
+            finally:
+                factory_log.setLevel(level)
             load_clip_weights(checkpoint, lambda sd: model.load_state_dict(sd, strict=True))
         else:
             if not hub_reachable():
@@ -184,7 +191,22 @@ def load_clip(name: str, checkpoint: Optional[str], seed: int):
                 fail(f"cannot load open_clip weights {model_name}:{pretrained} ({type(e).__name__}: {str(e)[:200]})")
         tokenizer = open_clip.get_tokenizer(model_name)
         resize = getattr(model.visual, "preprocess_cfg", {}).get("interpolation", "bicubic")  # open_clip's own
+    if checkpoint is not None:
+        check_runs(model, tokenizer, checkpoint)
     return model, tokenizer, resize
+
+
+def check_runs(model, tokenizer, path: str) -> None:
+    """Weights can load strictly and still not run (a positional embedding of another grid or context length):
+    one image and one text through the model now, so that this is one line at start-up, not a crash later."""
+    size = tuple(getattr(model.visual, "preprocess_cfg", {}).get("size", (224, 224)))
+    try:
+        with torch.no_grad():
+            model.encode_text(tokenizer(["a robot arm"]))
+            model.encode_image(torch.zeros(1, 3, *size))
+    except Exception as e:
+        first = (str(e).strip().splitlines() or [type(e).__name__])[0]
+        fail(f"--vlm-checkpoint: the weights of {path!r} load but do not run ({type(e).__name__}: {first[:200]})")
 
 
 def fingerprint(model) -> str:

@@ -3,22 +3,30 @@ with `--vlm random:tiny` (random weights: the rewards mean nothing, the plumbing
 
 Each run crosses learning_starts, so head and SAC updates run: 550 steps with updates from step 450 on, the first
 episode ending at step 500 while training. The runs are subprocesses (one MuJoCo renderer per process), started
-together two at a time when the module's first smoke test asks for one, each configuration once.
+together two at a time when the module's first smoke test asks for one, each configuration once. Every script
+getting through its run is also the test of its start-up order: once a MuJoCo EGL context exists, importing triton
+(open_clip -> torchvision -> torch._dynamo, or torch's optimizers on their first step) crashes the process on this
+machine's Mesa, so a script that made its renderer before the VLM and the optimizers would not finish.
+
+The configurations: FuRL and FuD-RL from scratch (Stage 1 with relay; FuRL's with --save-positives and
+--stop-after-successes that the budget cannot reach, so Stage 1 comes short), FuD-RL from scratch twice on the CPU
+(the same seed gives the same run), and every script preloading a positives file without --num-preload (Stage 2
+from the start, every successful episode of the file). The range checks of the flags are in test_bad_input.py.
 """
 import csv
-import inspect
 import json
+import os
 import re
+import types
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 import pytest
+import torch
 
-from conftest import (
-    load_script, only_run_dir, read_episodes, read_scalars, run_python, run_script, write_positives,
-)
+from conftest import only_run_dir, read_episodes, read_scalars, run_python, run_script, write_positives
 
 STEPS, LEARNING_STARTS, LOG_EVERY = 550, 450, 50
 SMOKE_ARGS = (
@@ -26,6 +34,7 @@ SMOKE_ARGS = (
     "--total-timesteps", STEPS, "--learning-starts", LEARNING_STARTS,
 )  # fmt: skip
 LOGGED_STEPS = [500, 550]  # updates run at global_step 450..549, logged where global_step + 1 is a multiple of 50
+STAGE1_ASKED = 2  # --stop-after-successes of the FuRL scratch run: a random policy in 550 steps saves none
 
 SCRIPTS = {
     "furl": "sac_furl.py",
@@ -34,31 +43,33 @@ SCRIPTS = {
     "no_positional": "ablations/sac_fudrl_no_positional.py",
     "generic_baseline": "ablations/sac_fudrl_generic_baseline.py",
 }
-# configuration name -> (script, preload the positives file?)
+# configuration name -> (script, preload the positives file?, extra flags; "{root}" is the module's folder)
 CONFIGS = {
-    "furl_scratch": ("sac_furl.py", False),
-    "fudrl_scratch": ("sac_fudrl.py", False),
-    **{f"{name}_preload": (script, True) for name, script in SCRIPTS.items()},
+    "furl_scratch": ("sac_furl.py", False, ("--save-positives", "{root}/stage1.npz", "--stop-after-successes", STAGE1_ASKED)),
+    "fudrl_scratch": ("sac_fudrl.py", False, ("--no-cuda",)),
+    "fudrl_scratch_again": ("sac_fudrl.py", False, ("--no-cuda",)),
+    **{f"{name}_preload": (script, True, ()) for name, script in SCRIPTS.items()},
 }
 SCRATCH = ["furl_scratch", "fudrl_scratch"]
 PRELOAD = [f"{name}_preload" for name in SCRIPTS]
 
-# The positives file: 6 episodes of 500 steps, successful from step 60 to the end, so every frame is a positive:
-# 3,000 positive frames, above the 2,500 at which relay exploration is off.
+# The positives file: 6 successful episodes of 500 steps, successful from step 60 to the end, so every frame is a
+# positive (3,000 positive frames, above the 2,500 at which relay exploration is off), and one failed episode that
+# --num-preload's default (every successful episode of the file) leaves out.
 PRELOAD_EPISODES, PRELOAD_FIRST_SUCCESS = 6, 60
 
 
 def write_smoke_positives(path: Path) -> Path:
     """A positives file in the documented layout, written without the scripts' own writer (conftest)."""
     image = {"camera": "corner2", "render_size": 256, "crop": [32, 224], "flip": "vertical", "render_quality": "fast"}
-    return write_positives(path, successes=(True,) * PRELOAD_EPISODES, emb_dim=64, meta_update={"image": image},
-                           success_steps=(PRELOAD_FIRST_SUCCESS, 500))  # fmt: skip
-
+    return write_positives(path, successes=(True,) * PRELOAD_EPISODES + (False,), emb_dim=64,
+                           meta_update={"image": image}, success_steps=(PRELOAD_FIRST_SUCCESS, 500))  # fmt: skip
 
 
 @dataclass
 class Run:
     stdout: str
+    stderr: str
     run_dir: Path
 
     @property
@@ -91,11 +102,13 @@ class SmokeRuns:
         self.futures = {name: self.pool.submit(self.run, name) for name in names}
 
     def run(self, name: str) -> Run:
-        script, preload = CONFIGS[name]
+        script, preload, extra = CONFIGS[name]
         out = self.root / name
-        extra = ("--preload-positives", self.positives, "--num-preload", PRELOAD_EPISODES) if preload else ()
+        extra = tuple(str(a).format(root=self.root) for a in extra)
+        if preload:  # no --num-preload: every successful episode of the file
+            extra += ("--preload-positives", self.positives)
         proc = run_script(script, *SMOKE_ARGS, *extra, "--output-dir", out, timeout=400)
-        return Run(proc.stdout, only_run_dir(out))
+        return Run(proc.stdout, proc.stderr, only_run_dir(out))
 
     def get(self, name: str) -> Run:
         if name not in self.futures:  # a test outside the collected set asked for it
@@ -108,12 +121,22 @@ def smoke(request, tmp_path_factory):
     names = []  # the configurations of this module's collected tests, in test order
     for item in request.session.items:
         params = getattr(getattr(item, "callspec", None), "params", {})
-        config = params.get("config")
-        if getattr(item, "module", None) is request.module and config in CONFIGS and config not in names:
-            names.append(config)
+        wanted = [params.get("config")] + list(getattr(item.function, "configs", ()))
+        if getattr(item, "module", None) is request.module:
+            names += [c for c in wanted if c in CONFIGS and c not in names]
     runs = SmokeRuns(tmp_path_factory.mktemp("smoke"), names)
     yield runs
     runs.pool.shutdown(wait=True)
+
+
+def uses(*configs):
+    """Marks a test that reads these configurations without a `config` parameter, so that they start with the rest."""
+
+    def mark(test):
+        test.configs = configs
+        return test
+
+    return mark
 
 
 def read_trace(path: Path) -> tuple:
@@ -193,14 +216,19 @@ def test_image_pipeline_goal_frame_and_embeddings(tmp_path):
     assert not np.array_equal(emb[0], emb[1])  # random weights: different frames, barely different embeddings
 
 
-@pytest.mark.parametrize("name", list(SCRIPTS))
-def test_main_makes_the_renderer_after_the_vlm_and_the_optimizers(name):
-    """Once a MuJoCo EGL context exists, importing triton (open_clip -> torchvision -> torch._dynamo, or torch's
-    optimizers) crashes the process on this machine's Mesa: all of those come first."""
-    src = inspect.getsource(load_script(SCRIPTS[name]).main)
-    renderer = src.index("FrameRenderer(")
-    for before in ("load_vlm(", "head_optimizer = torch.optim.Adam(", "agent = SAC("):
-        assert src.index(before) < renderer, before
+
+# ---------------------------------------------------------------------------------------------------------------
+# Every script gets through its run (which is also the test of its start-up order: see the module docstring)
+
+
+@pytest.mark.parametrize("config", list(CONFIGS))
+def test_every_configuration_runs_to_the_end_cleanly(smoke, config):
+    run = smoke.get(config)
+    for text in (run.stdout, run.stderr):
+        assert "Traceback" not in text and "Exception ignored" not in text, text[-3000:]
+    assert re.search(r"^done: ", run.stdout, re.M)
+    assert (run.run_dir / "agent.pt").is_file() and not (run.run_dir / "checkpoint.pt").exists()
+    assert [s for s, _ in read_scalars(run.run_dir, "losses/qf_loss")] == LOGGED_STEPS  # optimizer steps ran
 
 
 # ---------------------------------------------------------------------------------------------------------------
@@ -239,6 +267,124 @@ def test_scratch_run_logs_stage1_head_losses(smoke, config):
     assert all(np.isfinite(v) for _, v in read_scalars(run.run_dir, "losses/qf_loss"))
 
 
+@uses("fudrl_scratch", "fudrl_scratch_again")
+def test_same_seed_gives_the_same_run_on_the_cpu(smoke):
+    first, again = smoke.get("fudrl_scratch"), smoke.get("fudrl_scratch_again")
+    assert first.run_dir != again.run_dir
+    drop = lambda rows: [{k: v for k, v in r.items() if k != "wall_time"} for r in rows]  # noqa: E731
+    assert drop(first.rows) == drop(again.rows)
+    for tag in ("losses/qf_loss", "losses/head_positional_stage1", "losses/head_directional_stage1"):
+        assert read_scalars(first.run_dir, tag) == read_scalars(again.run_dir, tag), tag
+    assert (first.run_dir / "traces" / "last_failure.csv").read_text() == (again.run_dir / "traces" / "last_failure.csv").read_text()
+
+
+@uses("furl_scratch")
+def test_stage1_that_comes_short_says_so(smoke):
+    """--save-positives with --stop-after-successes the budget does not reach: a warning line, and the count in the
+    summary (a Stage-2 run preloading fewer episodes than asked for would otherwise go unnoticed)."""
+    run = smoke.get("furl_scratch")
+    lines = [line for line in run.stdout.splitlines() if line.startswith("warning: Stage 1 came short")]
+    assert len(lines) == 1 and f"0 of the {STAGE1_ASKED} successful episodes" in lines[0], run.stdout[-2000:]
+    assert "stopping:" not in run.stdout  # the budget ended the run, not --stop-after-successes
+    summary = run.summary
+    assert (summary["positives_saved"], summary["positives_asked"]) == (0, STAGE1_ASKED)
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# The console: the start block, progress lines, the end line
+
+
+PROGRESS = re.compile(
+    r"^step (?P<step>[\d,]+)/550 \((?P<pct>\d+\.\d)%\) \| (?P<sps>\d+\.\d) steps/s \| elapsed \d+:\d\d:\d\d \| "
+    r"ETA \d+:\d\d:\d\d \| success \d\.\d{3} \| stage [12]$"
+)
+
+
+@uses("fudrl_scratch", "furl_scratch")
+def test_start_block_progress_lines_and_end_line(smoke):
+    run = smoke.get("fudrl_scratch")  # --no-cuda
+    lines = run.stdout.splitlines()
+    assert f"run folder    {run.run_dir}" in lines
+    (device,) = [line for line in lines if line.startswith("device ")]
+    assert "CPU" in device and "(CUDA)" not in device
+    assert not any("CUDA is not available" in line for line in lines)  # CUDA not asked for: no loud line
+    assert any(re.fullmatch(r"torch threads 1 on \d+ cores; load average \d+\.\d\d", line) for line in lines)
+    assert any(line.startswith("VLM           random:tiny (64-d, image tower in ") for line in lines)
+
+    progress = [PROGRESS.match(line) for line in lines if line.startswith("step ")]
+    assert all(progress), [line for line in lines if line.startswith("step ")]
+    assert [int(m["step"].replace(",", "")) for m in progress] == list(range(LOG_EVERY, STEPS + 1, LOG_EVERY))
+    assert [m["pct"] for m in progress][-1] == "100.0" and all(float(m["sps"]) > 0 for m in progress)
+
+    done = [line for line in lines if line.startswith("done: ")]
+    assert len(done) == 1 and re.fullmatch(
+        rf"done: {re.escape(str(run.run_dir))} ras_at_budget=0\.0 ttfs=None sps=\d+\.\d wall_time=\d+:\d\d:\d\d", done[0]
+    ), done
+    summary = run.summary
+    assert summary["wall_time_s"] > 0 and summary["device"] == "cpu" and summary["device_name"].startswith("CPU")
+
+    asked = smoke.get("furl_scratch")  # CUDA asked for (the default)
+    if not torch.cuda.is_available():
+        assert "CUDA is not available: THIS RUN IS ON THE CPU" in asked.stdout
+        assert asked.summary["device"] == "cpu"
+    else:
+        assert "(CUDA)" in asked.stdout and asked.summary["device"] == "cuda"
+
+
+def test_start_block_warns_when_the_load_exceeds_the_cores(monkeypatch, capsys, tmp_path):
+    from fudrl_utils import records
+
+    monkeypatch.setattr(os, "cpu_count", lambda: 2)
+    monkeypatch.setattr(os, "getloadavg", lambda: (9.0, 9.0, 9.0))
+    info = records.start_block(tmp_path, torch.device("cpu"), cuda_asked=True)
+    out = capsys.readouterr().out
+    assert "WARNING: the load average (9.0) exceeds the 2 cores" in out
+    assert "CUDA is not available: THIS RUN IS ON THE CPU" in out
+    assert info["device"] == "cpu" and info["device_name"].startswith("CPU") and info["load_avg_1min"] == 9.0
+
+    monkeypatch.setattr(os, "getloadavg", lambda: (1.0, 1.0, 1.0))
+    records.start_block(tmp_path, torch.device("cpu"), cuda_asked=False)
+    out = capsys.readouterr().out
+    assert "WARNING" not in out and "CUDA is not available" not in out
+
+
+def test_progress_speed_is_over_a_recent_window(monkeypatch):
+    """The random phase runs far faster than training: the speed and the ETA come from the last marks only."""
+    from fudrl_utils import records
+
+    clock = [100.0]
+    monkeypatch.setattr(records, "time", types.SimpleNamespace(time=lambda: clock[0]))
+    progress = records.Progress(total=10_000, window=2)
+    for step in (1000, 2000, 3000):  # 1,000 steps/s
+        clock[0] += 1
+        progress.mark(step)
+    for step in (3010, 3020):  # then 10 steps/s
+        clock[0] += 1
+        sps = progress.mark(step)
+    assert sps == pytest.approx(10.0)  # the window of the last 2 marks, not 3,020 steps over 5 s
+    assert progress.rate(3020) == pytest.approx(3020 / 5)
+    line = progress.line(3020, sps, success="0.000", stage=1)
+    assert line == "step 3,020/10,000 (30.2%) | 10.0 steps/s | elapsed 0:00:05 | ETA 0:11:38 | success 0.000 | stage 1"
+
+    resumed = records.Progress(total=10_000, start_step=3020, elapsed=3600.0)  # a resumed run: elapsed goes on
+    clock[0] += 10
+    assert resumed.rate(3120) == pytest.approx(10.0) and resumed.line(3120, 10.0).split(" | ")[2] == "elapsed 1:00:10"
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# The agent a run leaves
+
+
+@uses("fudrl_scratch")
+def test_agent_of_a_run_evaluates(smoke):
+    run = smoke.get("fudrl_scratch")
+    proc = run_python("tools/evaluate.py", run.run_dir, "--episodes", 1, "--device", "cpu", timeout=300)
+    assert proc.returncode == 0, proc.stdout[-2000:] + proc.stderr[-2000:]
+    assert re.search(r"^success_rate=\d\.\d{3} \(\d/1\)", proc.stdout, re.M), proc.stdout
+    result = json.loads((run.run_dir / "eval.json").read_text())
+    assert 0.0 <= result["success_rate"] <= 1.0
+
+
 # ---------------------------------------------------------------------------------------------------------------
 # Runs that preload positives: Stage 2 from the start, relay off
 
@@ -247,13 +393,17 @@ def test_scratch_run_logs_stage1_head_losses(smoke, config):
 def test_preload_run_starts_in_stage2_with_relay_off(smoke, config):
     run = smoke.get(config)
     assert re.fullmatch(rf"door-open__{Path(CONFIGS[config][0]).stem}__0__\d+", run.run_dir.name)
-    assert f"preloaded {PRELOAD_EPISODES} successful episodes (3000 transitions, 3000 positive frames)" in run.stdout
+    # no --num-preload: every successful episode of the file (6 of its 7), with a line that says how many
+    (line,) = [line for line in run.stdout.splitlines() if line.startswith("preloaded ")]
+    assert line.startswith(f"preloaded {PRELOAD_EPISODES} successful episodes of {smoke.positives}"), line
+    assert "(3000 transitions, 3000 positive frames" in line
     assert "stage 2, relay off" in run.stdout
     (row,) = run.rows
     assert row["success"] == "0", "a random policy opened the door: the checks below assume a failed episode"
     assert (row["stage"], row["relay"]) == ("2", "0")
     summary = run.summary
     assert (summary["positive_frames"], summary["negative_frames"]) == (3000, 500)
+    assert summary["args"]["num_preload"] is None
 
 
 @pytest.mark.parametrize("config", PRELOAD)
@@ -267,7 +417,7 @@ def test_preload_run_logs_stage2_head_losses(smoke, config):
     else:
         assert [s for s, _ in read_scalars(run.run_dir, "losses/head_directional_stage2")] == LOGGED_STEPS
         assert "losses/head_directional_stage1" not in tags
-        for tag in ("rewards/r_D_mean", "rewards/r_D_high_count", "rewards/r_D_high_frac", "losses/r_D_batch_mean"):
+        for tag in ("rewards/r_D_mean", "rewards/r_D_high_count", "rewards/r_D_high_frac", "rewards/r_D_batch_mean"):
             assert tag in tags, tag
 
 
@@ -302,19 +452,3 @@ def test_episodic_return_is_the_shaped_reward_of_the_script(smoke, config):
     args = run.summary["args"]
     # r_D_mean is logged to 6 decimals: off by 5e-7 at most, times 500 * rho * lam (2,000 for lam = 80) = 1e-3
     assert float(row["episodic_return"]) == pytest.approx(shaped_return_from_means(config, row, args), abs=2e-3)
-
-
-# ---------------------------------------------------------------------------------------------------------------
-# Bad input of the directional scripts, on the command line
-
-
-@pytest.mark.parametrize(
-    "flag, value, message",
-    [("--k", "0", "error: --k must be >= 1, got 0"), ("--lam", "-1", "error: --lam must be >= 0, got -1.0")],
-    ids=["k=0", "lam=-1"],
-)
-def test_bad_directional_flags_are_one_line_errors(flag, value, message, tmp_path):
-    proc = run_script("sac_fudrl.py", flag, value, "--output-dir", tmp_path / "runs", check=False, timeout=60)
-    assert proc.returncode != 0
-    assert proc.stderr.strip().splitlines() == [message]
-    assert not (tmp_path / "runs").exists()
