@@ -36,7 +36,7 @@ TASK_TEXTS = {
 Task = Literal[
     "drawer-open", "door-open", "window-open", "window-close", "push", "button-press-topdown",
     "drawer-open-v3", "door-open-v3", "window-open-v3", "window-close-v3", "push-v3", "button-press-topdown-v3",
-]  # fmt: skip
+]
 MAX_EPISODE_STEPS = 500  # MetaWorld's max_path_length: truncation, never termination
 
 
@@ -258,7 +258,7 @@ class SAC:
         with torch.no_grad():  # Polyak averaging of both target critics in one fused op
             torch._foreach_lerp_(list(self.qf_target.parameters()), list(self.qf.parameters()), self.tau)
         return {"qf_loss": qf_loss.detach(), "qf_values": q.detach().mean(), "actor_loss": actor_loss.detach(),
-                "alpha_loss": alpha_loss.detach(), "alpha": alpha}  # fmt: skip
+                "alpha_loss": alpha_loss.detach(), "alpha": alpha}
 
 
 # ALGO LOGIC: buffers: replay (r_task only, never a shaped reward), and the positive / negative rings
@@ -302,7 +302,7 @@ ARG_RANGES = {  # every float must also be finite
     "buffer_size": "[1, inf)", "gamma": "[0, 1]", "tau": "(0, 1]", "batch_size": "[1, inf)",
     "learning_starts": "[0, inf)", "policy_lr": "(0, inf)", "q_lr": "(0, inf)", "alpha_lr": "(0, inf)",
     "target_entropy_scale": "[0, inf)", "num_preload": "[1, inf)", "log_every": "[1, inf)", "ras_window": "[1, inf)",
-}  # fmt: skip
+}
 
 
 def check_args(args: Args) -> None:
@@ -312,7 +312,7 @@ def check_args(args: Args) -> None:
     checks.check_exp_name(args.exp_name)
     if args.total_timesteps <= args.learning_starts:
         checks.fail(f"--total-timesteps ({args.total_timesteps}) must exceed --learning-starts ({args.learning_starts}): "
-                    "no update would ever run")  # fmt: skip
+                    "no update would ever run")
     if args.buffer_size < args.batch_size:
         checks.fail(f"--buffer-size {args.buffer_size} must hold a batch ({args.batch_size})")
     checks.check_fits_memory(args.buffer_size * 4 * (2 * 39 + 4 + 2), f"--buffer-size {args.buffer_size}", args.cuda)
@@ -371,13 +371,13 @@ def main(args: Args) -> dict:
             for t in range(MAX_EPISODE_STEPS):
                 rb.add(e["obs"][t], e["actions"][t], float(e["success"][t]) - 1.0, e["next_obs"][t], False)
         print(f"preloaded {len(preload['episodes'])} successful episodes of {preload['path']} ({len(rb)} transitions) "
-              "into the replay buffer")  # fmt: skip
+              "into the replay buffer")
     obs, _ = env.reset()
     ep_success, frames, elapsed = [], [], 0.0
 
     # TRY NOT TO MODIFY: checkpoints, resume
     saves = resume.Checkpointer(run_dir, __file__, args, env, dims=(obs_dim, act_dim, None), nets={"agent": agent, "rb": rb},
-                                agent={"actor": agent.actor, "qf": agent.qf})  # fmt: skip
+                                agent={"actor": agent.actor, "qf": agent.qf})
     if ckpt is not None:  # the state of the step boundary the checkpoint was written at
         loop = saves.restore(ckpt)
         elapsed, obs, ep_success = loop["elapsed"], loop["obs"], loop["ep_success"]
@@ -445,7 +445,7 @@ def main(args: Args) -> dict:
     log.close()
     writer.close()
     print(f"done: {run_dir} ras_at_budget={summary['ras_at_budget']} ttfs={summary['ttfs']} sps={sps:.1f} "
-          f"wall_time={records.hms(wall_time)}")  # fmt: skip
+          f"wall_time={records.hms(wall_time)}")
     return summary
 
 

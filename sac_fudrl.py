@@ -37,7 +37,7 @@ TASK_TEXTS = {
 Task = Literal[
     "drawer-open", "door-open", "window-open", "window-close", "push", "button-press-topdown",
     "drawer-open-v3", "door-open-v3", "window-open-v3", "window-close-v3", "push-v3", "button-press-topdown-v3",
-]  # fmt: skip
+]
 MAX_EPISODE_STEPS = 500  # MetaWorld's max_path_length: truncation, never termination
 
 
@@ -203,7 +203,7 @@ class FrameRenderer:
 def image_pipeline(args) -> dict:
     """What a positives file records about its frames, so that only comparable embeddings are mixed."""
     return {"camera": "corner2", "render_size": FrameRenderer.size, "crop": list(FrameRenderer.crop),
-            "flip": "vertical", "render_quality": args.render_quality}  # fmt: skip
+            "flip": "vertical", "render_quality": args.render_quality}
 
 
 def goal_frame(env, render: FrameRenderer, task: str) -> np.ndarray:
@@ -446,7 +446,7 @@ class SAC:
         with torch.no_grad():  # Polyak averaging of both target critics in one fused op
             torch._foreach_lerp_(list(self.qf_target.parameters()), list(self.qf.parameters()), self.tau)
         return {"qf_loss": qf_loss.detach(), "qf_values": q.detach().mean(), "actor_loss": actor_loss.detach(),
-                "alpha_loss": alpha_loss.detach(), "alpha": alpha}  # fmt: skip
+                "alpha_loss": alpha_loss.detach(), "alpha": alpha}
 
 
 # ALGO LOGIC: buffers: replay (r_task only, never a shaped reward), and the positive / negative rings
@@ -648,7 +648,7 @@ ARG_RANGES = {  # every float must also be finite
     "head_lr": "(0, inf)", "l2_margin": "[0, inf)", "rank_margin": "[0, inf)", "lag_gap": f"[1, {MAX_EPISODE_STEPS - 1}]",
     "ranking_buffer_size": "[1, inf)", "relay_off_positives": "[1, inf)", "relay_noise": "[0, inf)",
     "stop_after_successes": "[1, inf)",
-}  # fmt: skip
+}
 
 
 def check_args(args: Args) -> None:
@@ -658,7 +658,7 @@ def check_args(args: Args) -> None:
     checks.check_exp_name(args.exp_name)
     if args.total_timesteps <= args.learning_starts:
         checks.fail(f"--total-timesteps ({args.total_timesteps}) must exceed --learning-starts ({args.learning_starts}): "
-                    "no update would ever run")  # fmt: skip
+                    "no update would ever run")
     if args.buffer_size < max(args.batch_size, MAX_EPISODE_STEPS + args.k):
         checks.fail(f"--buffer-size {args.buffer_size} must hold a batch ({args.batch_size}) and an episode plus k")
     row_bytes = 4 * (2 * 39 + 4 + 3) + 4 + 2 * (64 if args.vlm == "random:tiny" else 1024)  # a LIV-sized embedding
@@ -677,7 +677,7 @@ def check_args(args: Args) -> None:
 EPISODE_FIELDS = [
     "global_step", "episode", "success", "first_success_step", "episodic_return",
     "r_P_mean", "r_D_mean", "r_D_high_count", "r_D_high_frac", "stage", "relay", "wall_time",
-]  # fmt: skip
+]
 
 
 def reset_episode(env, render: FrameRenderer, vlm: VLM, rb: EmbeddingReplayBuffer, ep: EpisodeFrames):
@@ -700,11 +700,11 @@ def preload_episodes(preload: dict, rb, ep, positives, negatives, s_g, args) -> 
             ep.add(i, emb[t], bool(e["success"][t]), 0.0, 0.0)
         add_episode_to_ranking_buffers(ep, positives, negatives, args.lag_gap, args.k, args.preload_rule == "whole-episode")
     print(f"preloaded {len(preload['episodes'])} successful episodes of {preload['path']} ({len(rb)} transitions, "
-          f"{len(positives)} positive frames, {positives.num_valid()} valid anchors; rule {args.preload_rule})")  # fmt: skip
+          f"{len(positives)} positive frames, {positives.num_valid()} valid anchors; rule {args.preload_rule})")
 
 
 def log_episode(writer, log, run_dir: Path, args, ep: EpisodeFrames, global_step: int, stage: int, relay_on: bool,
-                elapsed: float, frames: list) -> dict:  # fmt: skip
+                elapsed: float, frames: list) -> dict:
     """One finished episode: its row of episodes.csv, with the directional diagnostic (Sec. V-F), and its trace."""
     r_P, r_D = ep.r_P[: ep.t].cpu().numpy(), ep.r_D[: ep.t].cpu().numpy()  # one host sync per episode
     success = np.asarray(ep.success, dtype=bool)
@@ -724,7 +724,7 @@ def log_episode(writer, log, run_dir: Path, args, ep: EpisodeFrames, global_step
         "wall_time": round(elapsed, 2),
     }
     records.log_episode(writer, log, run_dir, row, args.ras_window, {"r_P": r_P, "r_D": r_D, "success": success}, frames,
-                        charts=("stage", "relay"), rewards=("r_P_mean", "r_D_mean", "r_D_high_count", "r_D_high_frac"))  # fmt: skip
+                        charts=("stage", "relay"), rewards=("r_P_mean", "r_D_mean", "r_D_high_count", "r_D_high_frac"))
     return row
 
 
@@ -780,14 +780,14 @@ def main(args: Args) -> dict:
     saver = None
     if args.save_positives:
         meta = {"task": args.task, "seed": args.seed, "vlm": args.vlm, "vlm_fingerprint": vlm.fingerprint,
-                "emb_dim": vlm.dim, "image": image_pipeline(args), "project_version": PROJECT_VERSION}  # fmt: skip
+                "emb_dim": vlm.dim, "image": image_pipeline(args), "project_version": PROJECT_VERSION}
         saver = positives_file.Writer(args.save_positives, meta)
         if ckpt is None:  # --overwrite: an old file must not outlive a run that saves nothing
             Path(args.save_positives).unlink(missing_ok=True)
     saves = resume.Checkpointer(run_dir, __file__, args, env, dims=(obs_dim, act_dim, vlm.dim),
         nets={"agent": agent, "relay_agent": relay_agent, "pos_heads": pos_heads, "dir_heads": dir_heads,
               "head_optimizer": head_optimizer, "rb": rb, "positives": positives, "negatives": negatives, "ep": ep},
-        agent={"actor": agent.actor, "qf": agent.qf, "pos_heads": pos_heads, "dir_heads": dir_heads})  # fmt: skip
+        agent={"actor": agent.actor, "qf": agent.qf, "pos_heads": pos_heads, "dir_heads": dir_heads})
     if ckpt is not None:  # the state of the step boundary the checkpoint was written at
         loop = saves.restore(ckpt)
         elapsed, stage, relay_on, obs, relay_freq = (loop[k] for k in ("elapsed", "stage", "relay_on", "obs", "relay_freq"))
@@ -797,7 +797,7 @@ def main(args: Args) -> dict:
     start_step = ckpt["loop"]["global_step"] if ckpt else 0
     progress, stop = records.Progress(args.total_timesteps, start_step, elapsed), resume.Preemption()
     loop_state = lambda: {"elapsed": progress.elapsed(), "stage": stage, "relay_on": relay_on, "obs": obs,  # noqa: E731
-                          "relay_freq": relay_freq, "log_rows": len(log), "saved_episodes": saver and saver.episodes}  # fmt: skip
+                          "relay_freq": relay_freq, "log_rows": len(log), "saved_episodes": saver and saver.episodes}
     print(f"stage {stage}, relay {'on' if relay_on else 'off'}")
 
     # TRY NOT TO MODIFY: start the game
@@ -884,18 +884,18 @@ def main(args: Args) -> dict:
     render.close()
     wall_time, sps = progress.elapsed(), progress.rate(steps_done)
     extra = {**start, "vlm_dim": vlm.dim, "vlm_dtype": str(vlm.dtype).split(".")[-1], "vlm_fingerprint": vlm.fingerprint,
-             "positive_frames": len(positives), "negative_frames": len(negatives)}  # fmt: skip
+             "positive_frames": len(positives), "negative_frames": len(negatives)}
     if saver is not None:
         extra.update(positives_saved=len(saver.episodes), positives_asked=args.stop_after_successes)
         if args.stop_after_successes is not None and len(saver.episodes) < args.stop_after_successes:
             where = f"are in {args.save_positives}" if saver.episodes else "were saved: no positives file was written"
             print(f"warning: Stage 1 came short: {len(saver.episodes)} of the {args.stop_after_successes} successful "
-                  f"episodes asked for {where} (the budget ran out first)")  # fmt: skip
+                  f"episodes asked for {where} (the budget ran out first)")
     summary = records.write_summary(run_dir, args, log, sps, wall_time, extra)
     log.close()
     writer.close()
     print(f"done: {run_dir} ras_at_budget={summary['ras_at_budget']} ttfs={summary['ttfs']} sps={sps:.1f} "
-          f"wall_time={records.hms(wall_time)}")  # fmt: skip
+          f"wall_time={records.hms(wall_time)}")
     return summary
 
 

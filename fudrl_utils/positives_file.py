@@ -21,7 +21,7 @@ TRANSITION_KEYS = ("obs", "actions", "next_obs", "success")
 
 
 def load(path: str, task: str, seed: int, num_episodes: Optional[int], episode_steps: int, vlm: Optional[str] = None,
-         obs_dim: int = 39, act_dim: int = 4) -> dict:  # fmt: skip
+         obs_dim: int = 39, act_dim: int = 4) -> dict:
     """The first `num_episodes` successful episodes of a positives file (all of them when None), after checking
     what the file was made for and that its arrays agree with each other. `vlm` None: the state part only."""
     what = f"--preload-positives: {path!r}"
@@ -98,7 +98,7 @@ def check_vlm(meta: dict, emb_dim: int, fingerprint: str, vlm: str) -> None:
         print("warning: the positives file records no VLM weights fingerprint: cannot check it was made with these weights")
     elif meta["vlm_fingerprint"] != fingerprint:
         fail(f"--preload-positives: file made with other weights under --vlm {vlm} (fingerprint "
-             f"{meta['vlm_fingerprint']}, this run's {fingerprint})")  # fmt: skip
+             f"{meta['vlm_fingerprint']}, this run's {fingerprint})")
 
 
 class Writer:

@@ -20,7 +20,7 @@ from fudrl_utils import PROJECT_VERSION
 # Metrics (paper Section V-C)
 # "RAS at a fixed timestep budget, varying by task difficulty": the per-task steps of the authors' analysis code
 PAPER_RAS_BUDGETS = {"drawer-open": 150_000, "door-open": 200_000, "window-open": 100_000, "window-close": 100_000,
-                     "push": 497_500, "button-press-topdown": 200_000}  # fmt: skip
+                     "push": 497_500, "button-press-topdown": 200_000}
 
 
 def running_average_success(successes: list, w: int) -> list:
@@ -186,7 +186,7 @@ def start_block(run_dir: Path, device: torch.device, cuda_asked: bool, extra: Op
     """The lines a long run starts with: where it writes, what it runs on, and whether the machine is overloaded."""
     cores, load = os.cpu_count() or 1, os.getloadavg()[0]
     info = {"run_dir": str(run_dir), "device": device.type, "device_name": device_name(device),
-            "torch_threads": torch.get_num_threads(), "cpu_cores": cores, "load_avg_1min": round(load, 2)}  # fmt: skip
+            "torch_threads": torch.get_num_threads(), "cpu_cores": cores, "load_avg_1min": round(load, 2)}
     print("-" * 100)
     print(f"run folder    {run_dir}")
     print(f"device        {info['device_name']}" + (" (CUDA)" if device.type == "cuda" else ""))
@@ -198,7 +198,7 @@ def start_block(run_dir: Path, device: torch.device, cuda_asked: bool, extra: Op
     if load > cores:
         print(f"WARNING: the load average ({load:.1f}) exceeds the {cores} cores: other processes compete with this "
               "run and torch's threads spin against theirs (runs can be 10x slower). Run fewer jobs at once, or give "
-              "each a share of the cores, e.g. OMP_NUM_THREADS=1 python ...")  # fmt: skip
+              "each a share of the cores, e.g. OMP_NUM_THREADS=1 python ...")
     print("-" * 100, flush=True)
     return info
 
@@ -233,7 +233,7 @@ class Progress:
         eta = (self.total - step) / sps if sps > 0 else float("inf")
         tail = "".join(f" | {k} {v}" for k, v in extra.items())
         return (f"step {step:,}/{self.total:,} ({100 * step / self.total:.1f}%) | {sps:.1f} steps/s | "
-                f"elapsed {hms(self.elapsed())} | ETA {hms(eta) if eta != float('inf') else '?'}{tail}")  # fmt: skip
+                f"elapsed {hms(self.elapsed())} | ETA {hms(eta) if eta != float('inf') else '?'}{tail}")
 
 
 def open_run(args, device: torch.device, ckpt: Optional[dict], extra: Optional[dict] = None):
@@ -248,7 +248,7 @@ def open_run(args, device: torch.device, ckpt: Optional[dict], extra: Optional[d
         import wandb
 
         wandb.init(project=args.wandb_project_name, entity=args.wandb_entity, sync_tensorboard=True, config=vars(args),
-                   name=run_dir.name, save_code=True)  # fmt: skip
+                   name=run_dir.name, save_code=True)
     from torch.utils.tensorboard import SummaryWriter
 
     writer = SummaryWriter(str(run_dir), purge_step=ckpt["loop"]["global_step"] + 1 if ckpt else None)
@@ -262,7 +262,7 @@ def add_scalars(writer, prefix: str, values: dict, step: int) -> None:
 
 
 def log_episode(writer, log: EpisodeLog, run_dir: Path, row: dict, ras_window: int, trace: Optional[dict] = None,
-                frames: Optional[list] = None, charts: tuple = (), rewards: tuple = ()) -> None:  # fmt: skip
+                frames: Optional[list] = None, charts: tuple = (), rewards: tuple = ()) -> None:
     """A finished episode everywhere it goes: its row of episodes.csv, its reward trace (Fig. 6), the console line,
     the TensorBoard scalars (`charts/` and `rewards/`, the row's fields named in `charts` and `rewards`), the GIF."""
     step = row["global_step"]
@@ -273,9 +273,9 @@ def log_episode(writer, log: EpisodeLog, run_dir: Path, row: dict, ras_window: i
     ttfs = time_to_first_success(log.successes)
     shown = {k: f"{row[k]:.3f}" if isinstance(row[k], float) else row[k] for k in (*rewards, *charts)}
     print(f"episode={row['episode']}, global_step={step}, success={row['success']}, ras={ras:.3f}"
-          + "".join(f", {k}={v}" for k, v in shown.items()))  # fmt: skip
+          + "".join(f", {k}={v}" for k, v in shown.items()))
     add_scalars(writer, "charts", {"episodic_success": row["success"], "episodic_return": row["episodic_return"],
-                                   "ras": ras, **({"ttfs": ttfs} if ttfs is not None else {})}, step)  # fmt: skip
+                                   "ras": ras, **({"ttfs": ttfs} if ttfs is not None else {})}, step)
     add_scalars(writer, "charts", {k: row[k] for k in charts}, step)
     add_scalars(writer, "rewards", {k: row[k] for k in rewards}, step)
     if frames:

@@ -26,7 +26,7 @@ CHECKPOINT, AGENT = "checkpoint.pt", "agent.pt"
 AGENT_FORMAT = "fudrl-agent/1"
 # may differ on resume: they change the budget or what is written, never the results
 RESUMABLE_CHANGES = ("total_timesteps", "resume", "checkpoint_every", "keep_checkpoint", "save_model", "log_every",
-                     "output_dir", "overwrite")  # fmt: skip
+                     "output_dir", "overwrite")
 
 
 # Arguments
@@ -58,11 +58,11 @@ def resume_args(args, defaults, script: str):
             merged[f.name] = before
         else:
             fail(f"--resume: --{f.name.replace('_', '-')} {now!r} differs from the run's {before!r}; only the budget "
-                 "(--total-timesteps) may change on resume")  # fmt: skip
+                 "(--total-timesteps) may change on resume")
     merged["resume"] = args.resume
     if merged["total_timesteps"] < ckpt["loop"]["global_step"]:
         fail(f"--resume: --total-timesteps {merged['total_timesteps']} is below the {ckpt['loop']['global_step']} "
-             "steps the run has done")  # fmt: skip
+             "steps the run has done")
     return type(args)(**merged), ckpt
 
 
@@ -106,7 +106,7 @@ def env_state(env) -> dict:
     mujoco.mj_getState(u.model, u.data, mj, spec)
     attrs = {k: copy.deepcopy(v) for k, v in vars(u).items() if _plain(v)}
     return {"mj": mj, "attrs": attrs, "action_space": env.action_space.np_random.bit_generator.state,
-            "np_random": u.np_random.bit_generator.state}  # fmt: skip
+            "np_random": u.np_random.bit_generator.state}
 
 
 def set_env_state(env, state: dict) -> None:
@@ -189,11 +189,11 @@ def save_checkpoint(run_dir: Path, script: str, args, state: dict) -> float:
 
 
 def save_agent(run_dir: Path, script: str, args, obs_dim: int, act_dim: int, global_step: int,
-               emb_dim: Optional[int], nets: dict) -> Path:  # fmt: skip
+               emb_dim: Optional[int], nets: dict) -> Path:
     """`agent.pt`: state dicts of the policy, critics and reward heads, with what rebuilds them."""
     agent = {"format": AGENT_FORMAT, "script": script, "args": asdict(args), "obs_dim": obs_dim, "act_dim": act_dim,
              "emb_dim": emb_dim, "global_step": global_step,
-             **{name: net.state_dict() for name, net in nets.items() if net is not None}}  # fmt: skip
+             **{name: net.state_dict() for name, net in nets.items() if net is not None}}
     path = Path(run_dir) / AGENT
     atomic_save(agent, path)
     return path
@@ -218,7 +218,7 @@ class Preemption:
             os._exit(self.EXIT.get(signum, 1))
         self.signum, self.first = signum, time.time()
         print(f"\n{signal.Signals(signum).name}: writing a checkpoint at the next step boundary, then exiting "
-              "(send it again to exit at once)", flush=True)  # fmt: skip
+              "(send it again to exit at once)", flush=True)
 
     @property
     def requested(self) -> bool:
@@ -228,7 +228,7 @@ class Preemption:
         for thing in to_close:  # the episode log, the TensorBoard writer, the renderer
             thing.close()
         print(f"stopped by {signal.Signals(self.signum).name}: checkpoint written; continue with "
-              f"--resume {run_dir}", flush=True)  # fmt: skip
+              f"--resume {run_dir}", flush=True)
         sys.exit(self.EXIT[self.signum])
 
     def restore(self) -> None:
@@ -246,7 +246,7 @@ class Checkpointer:
     def save(self, global_step: int, loop: dict) -> None:
         """At a step boundary: every object of the loop, the env, the loop's counters and the RNG states."""
         state = {"nets": capture(self.nets), "env": env_state(self.env), "loop": {**loop, "global_step": global_step},
-                 "rng": rng_state()}  # fmt: skip
+                 "rng": rng_state()}
         seconds = save_checkpoint(self.run_dir, self.script.stem, self.args, state)
         self.save_agent(global_step)
         print(f"checkpoint at step {global_step:,} ({seconds:.1f} s)", flush=True)

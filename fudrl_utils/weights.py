@@ -38,10 +38,10 @@ def check_vlm_name(name: str, checkpoint: Optional[str]) -> None:
         fail(f"--vlm {name!r}: open_clip has no model {model!r} (`python -c 'import open_clip; print(open_clip.list_models())'`)")
     if not pretrained and checkpoint is None:
         fail(f"--vlm {name!r} names no pretrained weights: use openclip:{model}:TAG (tags: "
-             f"{', '.join(open_clip.list_pretrained_tags_by_model(model)) or 'none'}) or pass --vlm-checkpoint")  # fmt: skip
+             f"{', '.join(open_clip.list_pretrained_tags_by_model(model)) or 'none'}) or pass --vlm-checkpoint")
     if pretrained and pretrained not in open_clip.list_pretrained_tags_by_model(model):
         fail(f"--vlm {name!r}: open_clip has no pretrained weights {pretrained!r} for {model} (tags: "
-             f"{', '.join(open_clip.list_pretrained_tags_by_model(model)) or 'none'})")  # fmt: skip
+             f"{', '.join(open_clip.list_pretrained_tags_by_model(model)) or 'none'})")
 
 
 def tiny_clip():
@@ -184,7 +184,7 @@ def load_clip(name: str, checkpoint: Optional[str], seed: int):
         else:
             if not hub_reachable():
                 fail(f"cannot download open_clip weights {model_name}:{pretrained}: no network. Pass "
-                     "--vlm-checkpoint PATH (an open_clip state dict), or --vlm random:tiny for an offline demo")  # fmt: skip
+                     "--vlm-checkpoint PATH (an open_clip state dict), or --vlm random:tiny for an offline demo")
             try:
                 model = open_clip.create_model(model_name, pretrained=pretrained)
             except Exception as e:
