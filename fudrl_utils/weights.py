@@ -200,6 +200,7 @@ def check_runs(model, tokenizer, path: str) -> None:
     """Weights can load strictly and still not run (a positional embedding of another grid or context length):
     one image and one text through the model now, so that this is one line at start-up, not a crash later."""
     size = tuple(getattr(model.visual, "preprocess_cfg", {}).get("size", (224, 224)))
+    model.eval()  # in training mode the probe would move the batch-norm statistics of a ResNet tower
     try:
         with torch.no_grad():
             model.encode_text(tokenizer(["a robot arm"]))
