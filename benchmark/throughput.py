@@ -62,7 +62,6 @@ import functools
 import inspect
 import json
 import os
-import platform
 import resource
 import subprocess
 import sys
@@ -374,13 +373,11 @@ def run_one(opts) -> dict:
 
 
 def cpu_name() -> str:
-    try:
-        for line in open("/proc/cpuinfo"):
-            if line.startswith("model name"):
-                return f"{line.split(':', 1)[1].strip()} ({os.cpu_count()} cores)"
-    except OSError:
-        pass
-    return f"{platform.processor() or platform.machine()} ({os.cpu_count()} cores)"
+    import torch
+
+    from fudrl_utils import records
+
+    return f"{records.device_name(torch.device('cpu')).removeprefix('CPU: ')} ({os.cpu_count()} cores)"
 
 
 # ---------------------------------------------------------------- the parent: run the children, print the table
