@@ -15,6 +15,7 @@ import numpy as np
 import torch
 
 from fudrl_utils import PROJECT_VERSION
+from fudrl_utils.checks import make_run_dir
 
 
 # Metrics (paper Section V-C)
@@ -239,8 +240,6 @@ class Progress:
 def open_run(args, device: torch.device, ckpt: Optional[dict], extra: Optional[dict] = None):
     """The run folder (made exclusively; the resumed run's own on --resume), the start block, wandb and TensorBoard
     (continued without duplicate steps on resume). Returns (run_dir, writer, start info)."""
-    from fudrl_utils.checks import make_run_dir
-
     run_name = f"{args.task}__{args.exp_name}__{args.seed}__{int(time.time())}"
     run_dir = Path(args.resume) if ckpt else make_run_dir(args.output_dir, run_name)
     info = start_block(run_dir, device, args.cuda, extra)

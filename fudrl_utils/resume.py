@@ -57,8 +57,9 @@ def resume_args(args, defaults, script: str):
         elif now == default or now == before:
             merged[f.name] = before
         else:
+            changeable = ", ".join("--" + n.replace("_", "-") for n in RESUMABLE_CHANGES if n not in ("total_timesteps", "resume"))
             fail(f"--resume: --{f.name.replace('_', '-')} {now!r} differs from the run's {before!r}; only the budget "
-                 "(--total-timesteps) may change on resume")
+                 f"(--total-timesteps) and what is written ({changeable}) may change on resume")
     merged["resume"] = args.resume
     if merged["total_timesteps"] < ckpt["loop"]["global_step"]:
         fail(f"--resume: --total-timesteps {merged['total_timesteps']} is below the {ckpt['loop']['global_step']} "
