@@ -38,7 +38,8 @@ def build(n: int, emb_dim: int):
     pos_heads, dir_heads = fd.RewardHeads(emb_dim, emb_dim), fd.RewardHeads(2 * emb_dim, emb_dim)
     head_opt = torch.optim.Adam([*pos_heads.parameters(), *dir_heads.parameters()], fused=True)
     agents = [fd.SAC(39, 4, args, cpu) for _ in range(2)]
-    for net, opt in [(pos_heads, head_opt)] + [(a.actor, a.actor_optimizer) for a in agents] + [(a.qf, a.q_optimizer) for a in agents]:
+    trained = [(pos_heads, head_opt)] + [(a.actor, a.actor_optimizer) for a in agents]
+    for net, opt in trained + [(a.qf, a.q_optimizer) for a in agents]:
         loss = sum(p.sum() for p in net.parameters())
         opt.zero_grad(), loss.backward(), opt.step()  # so that Adam's moments exist, as in a real checkpoint
     return {"agent": agents[0], "relay_agent": agents[1], "pos_heads": pos_heads, "dir_heads": dir_heads,
@@ -51,12 +52,13 @@ def measure(n: int, emb_dim: int, folder: Path) -> tuple:
     path = folder / resume.CHECKPOINT
     t0 = time.time()
     state = {"nets": resume.capture(nets), "loop": {}, "rng": resume.rng_state()}
-    seconds = resume.atomic_save(state, path)
+    seconds = resume.atomic_save(resume.encode(state, resume.CHECKPOINT), path)  # as save_checkpoint writes it
     return path.stat().st_size, time.time() - t0, seconds
 
 
 def main(argv=None) -> None:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0], formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0],
+                                     formatter_class=argparse.ArgumentDefaultsHelpFormatter)
     parser.add_argument("--transitions", type=int, default=50_000, help="filled replay rows to measure")
     parser.add_argument("--target", type=int, default=500_000, help="replay rows to scale to (the paper's budget)")
     parser.add_argument("--emb-dim", type=int, default=1024, help="embedding size (LIV: 1024)")
@@ -69,10 +71,12 @@ def main(argv=None) -> None:
     per_row_s = (big[1] - small[1]) / (opts.transitions - 1000)
     size = small[0] + per_row * (opts.target - 1000)
     secs = small[1] + per_row_s * (opts.target - 1000)
-    print(f"measured: {opts.transitions:,} rows -> {big[0] / 1e9:.3f} GB in {big[1]:.2f} s (write alone {big[2]:.2f} s); "
+    print(f"measured: {opts.transitions:,} rows -> {big[0] / 1e9:.3f} GB in {big[1]:.2f} s "
+          f"(write alone {big[2]:.2f} s); "
           f"1,000 rows -> {small[0] / 1e9:.3f} GB in {small[1]:.2f} s")
     print(f"per replay row: {per_row:.0f} B, {1e6 * per_row_s:.1f} us")
-    print(f"scaled to {opts.target:,} rows ({opts.emb_dim}-d): checkpoint.pt {size / 1e9:.2f} GB ({size / 2**30:.2f} GiB), "
+    print(f"scaled to {opts.target:,} rows ({opts.emb_dim}-d): checkpoint.pt {size / 1e9:.2f} GB "
+          f"({size / 2**30:.2f} GiB), "
           f"capture + write {secs:.1f} s on this machine's disk")
 
 

@@ -6,19 +6,29 @@ MuJoCo's integration state), the loop counters and the Python / NumPy / torch RN
 temporary file and renamed, so a kill during the write leaves the previous checkpoint intact. `agent.pt` (the
 policy, critics and reward heads with the arguments that rebuild them) is written beside it; `tools/evaluate.py`
 reads it.
+
+Both files are read with `torch.load(weights_only=True)`, which builds tensors, numbers, strings, lists, tuples
+and dicts and nothing else, so a run folder from elsewhere cannot run code when resumed or evaluated. NumPy
+values (the NumPy RNG state, MuJoCo's state, the env's arrays, the observation, the episodes kept for
+--save-positives) go into the checkpoint as tagged byte tensors (`encode`) and come back with the same dtype,
+shape and bytes (`decode`).
 """
 import copy
 import os
+import pickle
 import random
+import re
 import signal
 import sys
 import time
+from collections import OrderedDict
 from dataclasses import asdict, fields
 from pathlib import Path
 from typing import Optional
 
 import numpy as np
 import torch
+from numpy.lib import format as npy_format
 
 from fudrl_utils.checks import fail
 
@@ -41,7 +51,15 @@ def resume_args(args, defaults, script: str):
     if not path.is_file():
         fail(f"--resume {args.resume!r}: no {CHECKPOINT} there (runs write one every --checkpoint-every episodes)")
     try:
-        ckpt = torch.load(path, map_location="cpu", weights_only=False)  # our own file, written by this code
+        ckpt = torch.load(path, map_location="cpu", weights_only=True)
+    except Exception as e:
+        refused = safe_load_refusal(e)
+        if refused is not None:
+            fail(f"--resume {args.resume!r}: {CHECKPOINT} holds objects a safe load refuses ({refused}); only "
+                 "checkpoints written by this version of the code can be resumed")
+        fail(f"--resume {args.resume!r}: cannot read {CHECKPOINT} ({type(e).__name__}: {str(e)[:200]})")
+    try:
+        ckpt = decode(ckpt)
         saved = ckpt["args"]
     except Exception as e:
         fail(f"--resume {args.resume!r}: cannot read {CHECKPOINT} ({type(e).__name__}: {str(e)[:200]})")
@@ -49,7 +67,8 @@ def resume_args(args, defaults, script: str):
         fail(f"--resume {args.resume!r}: the checkpoint is of {ckpt.get('script')!r}, not of {script!r}")
     merged = {}
     for f in fields(args):
-        now, default, before = getattr(args, f.name), getattr(defaults, f.name), saved.get(f.name, getattr(defaults, f.name))
+        now, default = getattr(args, f.name), getattr(defaults, f.name)
+        before = saved.get(f.name, default)
         if f.name == "task" and isinstance(now, str):
             now = now.removesuffix("-v3")  # the full v3 name of the same task
         if f.name in RESUMABLE_CHANGES:
@@ -57,7 +76,8 @@ def resume_args(args, defaults, script: str):
         elif now == default or now == before:
             merged[f.name] = before
         else:
-            changeable = ", ".join("--" + n.replace("_", "-") for n in RESUMABLE_CHANGES if n not in ("total_timesteps", "resume"))
+            changeable = ", ".join("--" + n.replace("_", "-") for n in RESUMABLE_CHANGES
+                                   if n not in ("total_timesteps", "resume"))
             fail(f"--resume: --{f.name.replace('_', '-')} {now!r} differs from the run's {before!r}; only the budget "
                  f"(--total-timesteps) and what is written ({changeable}) may change on resume")
     merged["resume"] = args.resume
@@ -65,6 +85,89 @@ def resume_args(args, defaults, script: str):
         fail(f"--resume: --total-timesteps {merged['total_timesteps']} is below the {ckpt['loop']['global_step']} "
              "steps the run has done")
     return type(args)(**merged), ckpt
+
+
+# Safe checkpoints
+NUMPY_TAG = "__numpy__"  # {NUMPY_TAG: "array" or "scalar", "dtype": descr, "shape": [...], "bytes": uint8 tensor}
+_ATOMS = (bool, int, float, complex, str, bytes, type(None), torch.dtype, torch.device)
+
+
+def encode(obj, where: str = "state"):
+    """`obj` with every NumPy array and scalar replaced by a tagged dict of its bytes, for torch.save; anything a
+    weights-only load would refuse raises TypeError (at the save, not at the resume). Containers whose contents
+    need no change are returned as they are (a state dict keeps its OrderedDict and metadata)."""
+    if isinstance(obj, (torch.Tensor, torch.Size)) or type(obj) in _ATOMS:
+        return obj
+    if isinstance(obj, (np.ndarray, np.generic)):
+        array = np.asarray(obj)
+        if array.dtype.hasobject:
+            raise TypeError(f"{where}: a NumPy array of Python objects cannot be stored safely")
+        raw = np.ascontiguousarray(array).reshape(-1).view(np.uint8).copy()
+        return {NUMPY_TAG: "array" if isinstance(obj, np.ndarray) else "scalar",
+                "dtype": npy_format.dtype_to_descr(array.dtype), "shape": list(array.shape),
+                "bytes": torch.from_numpy(raw)}
+    if type(obj) in (dict, OrderedDict):
+        if NUMPY_TAG in obj:
+            raise TypeError(f"{where}: the key {NUMPY_TAG!r} is reserved")
+        for key in obj:
+            if type(key) not in _ATOMS:
+                raise TypeError(f"{where}: a dict key of type {type(key).__name__}")
+        items = {key: encode(value, f"{where}[{key!r}]") for key, value in obj.items()}
+        return obj if all(items[key] is value for key, value in obj.items()) else _like(obj, items)
+    if type(obj) in (list, tuple):
+        items = [encode(value, f"{where}[{i}]") for i, value in enumerate(obj)]
+        return obj if all(a is b for a, b in zip(items, obj)) else type(obj)(items)
+    raise TypeError(f"{where}: a {type(obj).__module__}.{type(obj).__qualname__} cannot be stored safely")
+
+
+def decode(obj):
+    """The inverse of `encode`: the NumPy values back, bit for bit, with their dtypes and shapes."""
+    if type(obj) in (dict, OrderedDict):
+        if NUMPY_TAG in obj:
+            return _numpy_value(obj)
+        items = {key: decode(value) for key, value in obj.items()}
+        return obj if all(items[key] is value for key, value in obj.items()) else _like(obj, items)
+    if type(obj) in (list, tuple):
+        items = [decode(value) for value in obj]
+        return obj if all(a is b for a, b in zip(items, obj)) else type(obj)(items)
+    return obj
+
+
+def _like(mapping: dict, items: dict) -> dict:
+    """A dict of the same type as `mapping` (an OrderedDict keeps a state dict's `_metadata`) holding `items`."""
+    out = type(mapping)(items)
+    if hasattr(mapping, "_metadata"):
+        out._metadata = mapping._metadata
+    return out
+
+
+def _numpy_value(entry: dict):
+    kind, raw, shape = entry.get(NUMPY_TAG), entry.get("bytes"), entry.get("shape")
+    if kind not in ("array", "scalar") or not isinstance(raw, torch.Tensor) or raw.dtype != torch.uint8 or \
+            not isinstance(shape, list) or not all(type(n) is int and n >= 0 for n in shape):
+        raise ValueError(f"a malformed NumPy entry ({kind!r})")
+    dtype = npy_format.descr_to_dtype(entry["dtype"])
+    data = raw.numpy().copy()
+    if data.size != dtype.itemsize * int(np.prod(shape)):
+        raise ValueError(f"a NumPy entry of {data.size} bytes for shape {shape} of {dtype}")
+    array = data.view(dtype).reshape(shape) if dtype.itemsize else np.empty(shape, dtype)
+    return array if kind == "array" else array.reshape(())[()]
+
+
+def safe_load_refusal(error: Exception) -> Optional[str]:
+    """What torch.load(weights_only=True) refused, in a few words (the global the file names); None when `error`
+    is of another kind (a truncated or foreign file)."""
+    text = str(error)
+    if not isinstance(error, pickle.UnpicklingError) or "Weights only load failed" not in text or \
+            not any(what in text for what in ("GLOBAL", "unrecognized function", "Can only")):
+        return None  # a pickle it cannot parse at all is not a refusal: the file is not one of ours
+    named = re.search(r"GLOBAL (\S+)", text)
+    if named:
+        return f"it names {named.group(1)}"
+    marker = "WeightsUnpickler error:"
+    tail = re.sub(r"\x1b\[[0-9;]*m", "", text.split(marker)[-1]) if marker in text else ""
+    lines = [line.strip() for line in tail.splitlines() if line.strip()]
+    return lines[0][:160] if lines else "objects of types it does not build"
 
 
 # RNG and environment state
@@ -97,8 +200,8 @@ def STATE_SPEC() -> int:
 
 
 def env_state(env) -> dict:
-    """MuJoCo's full integration state and warm start, the env's plain attributes (path length, previous observation, reset
-    positions) and the action space's sampler."""
+    """MuJoCo's full integration state and warm start, the env's plain attributes (path length, previous observation,
+    reset positions) and the action space's sampler."""
     import mujoco
 
     u = env.unwrapped
@@ -144,9 +247,11 @@ def _state(obj):
         if isinstance(value, (torch.nn.Module, torch.optim.Optimizer)):
             out[key] = value.state_dict()
         elif isinstance(value, torch.Tensor):
-            out[key] = value[:filled].clone() if size is not None and value.dim() and len(value) == size else value.clone()
+            ring = size is not None and value.dim() and len(value) == size
+            out[key] = value[:filled].clone() if ring else value.clone()
         elif isinstance(value, dict) and all(isinstance(v, torch.Tensor) for v in value.values()):
-            out[key] = {k: v[:filled].clone() if size is not None and len(v) == size else v.clone() for k, v in value.items()}
+            out[key] = {k: v[:filled].clone() if size is not None and len(v) == size else v.clone()
+                        for k, v in value.items()}
         elif isinstance(value, (bool, int, float, str, list, tuple, type(None))):
             out[key] = copy.deepcopy(value)
     return out
@@ -186,7 +291,9 @@ def atomic_save(obj, path: Path) -> float:
 
 
 def save_checkpoint(run_dir: Path, script: str, args, state: dict) -> float:
-    return atomic_save({**state, "script": script, "args": asdict(args)}, Path(run_dir) / CHECKPOINT)
+    """checkpoint.pt, encoded so that torch.load(weights_only=True) reads it (`decode` undoes the encoding)."""
+    checkpoint = encode({**state, "script": script, "args": asdict(args)}, CHECKPOINT)
+    return atomic_save(checkpoint, Path(run_dir) / CHECKPOINT)
 
 
 def save_agent(run_dir: Path, script: str, args, obs_dim: int, act_dim: int, global_step: int,
@@ -195,6 +302,8 @@ def save_agent(run_dir: Path, script: str, args, obs_dim: int, act_dim: int, glo
     agent = {"format": AGENT_FORMAT, "script": script, "args": asdict(args), "obs_dim": obs_dim, "act_dim": act_dim,
              "emb_dim": emb_dim, "global_step": global_step,
              **{name: net.state_dict() for name, net in nets.items() if net is not None}}
+    if encode(agent, AGENT) is not agent:  # tools/evaluate.py reads it with weights_only=True, as it is
+        raise TypeError(f"{AGENT} would hold NumPy values")
     path = Path(run_dir) / AGENT
     atomic_save(agent, path)
     return path
@@ -256,7 +365,8 @@ class Checkpointer:
         if self.args.save_model:
             root, path = Path(__file__).resolve().parents[1], self.script.resolve()
             script = path.relative_to(root).as_posix() if path.is_relative_to(root) else str(path)
-            save_agent(self.run_dir, script, self.args, self.dims[0], self.dims[1], global_step, self.dims[2], self.agent)
+            obs_dim, act_dim, emb_dim = self.dims
+            save_agent(self.run_dir, script, self.args, obs_dim, act_dim, global_step, emb_dim, self.agent)
 
     def restore(self, ckpt: dict) -> dict:
         """Put a checkpoint's state back; the RNG states last, once everything that draws at start-up has drawn."""

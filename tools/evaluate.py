@@ -18,6 +18,9 @@ several `--seed` values (each one a different object and goal configuration).
 only rendered when a GIF is asked for; `--render-quality` defaults to the run's own (`fast` for the SAC baseline,
 which has no VLM view).
 
+The agent file is read with `torch.load(weights_only=True)`: a file whose pickle names anything but tensors,
+numbers, strings, lists and dicts (which could run code when read) is refused, never unpickled.
+
 Any problem with the input (missing file, not an agent file, a state dict that does not fit the script's Actor,
 a missing script) is one line `error: ...` on stderr and exit status 2.
 """
@@ -80,6 +83,14 @@ def load_agent_file(path: Path, device) -> dict:
     try:
         ckpt = torch.load(path, map_location=device, weights_only=True)
     except Exception as e:  # not a torch file, a pickle with foreign objects, a truncated file, ...
+        if str(ROOT) not in sys.path:
+            sys.path.insert(0, str(ROOT))
+        from fudrl_utils.resume import safe_load_refusal
+
+        refused = safe_load_refusal(e)
+        if refused is not None:  # a pickle that would build other objects (and could run code): never unpickled
+            raise EvalError(f"{str(path)!r} holds objects a safe load refuses ({refused}); only agent files written "
+                            "by this code can be evaluated") from None
         if not zipfile.is_zipfile(path):
             raise EvalError(f"{str(path)!r} is not an agent file: torch.load cannot read it") from None
         reason = str(e).strip().splitlines()[0] if str(e).strip() else ""

@@ -1,0 +1,205 @@
+"""What a careful user meets first: run folders from elsewhere cannot run code, the ETA does not mislead, and the
+report reads a sweep folder that holds broken runs."""
+import csv
+import importlib.util
+import json
+import os
+import random
+import shlex
+from collections import OrderedDict
+from dataclasses import asdict, dataclass
+from pathlib import Path
+from typing import Optional
+
+import numpy as np
+import pytest
+import torch
+
+from conftest import ROOT, load_script, run_python
+from fudrl_utils import records, resume
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# 1. Safe checkpoints: a checkpoint or agent.pt whose pickle would run code is refused, and the code does not run
+
+
+class Payload:
+    """Unpickling it runs a shell command that creates `marker`."""
+
+    def __init__(self, marker: Path):
+        self.marker = marker
+
+    def __reduce__(self):
+        return os.system, (f"touch {shlex.quote(str(self.marker))}",)
+
+
+@dataclass
+class RunArgs:
+    total_timesteps: int = 100
+    lr: float = 0.1
+    seed: int = 0
+    resume: Optional[str] = None
+    output_dir: str = "runs"
+
+
+def one_error_line(err: str) -> str:
+    lines = err.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith("error: "), err
+    return lines[0]
+
+
+def test_the_payload_runs_code_when_unpickled_unsafely(tmp_path):
+    """The check of the tests below: loaded without weights_only, this file does create its marker."""
+    marker = tmp_path / "MARKER"
+    torch.save({"evil": Payload(marker)}, tmp_path / "evil.pt")
+    torch.load(tmp_path / "evil.pt", weights_only=False)
+    assert marker.exists()
+
+
+def test_a_checkpoint_that_would_run_code_is_refused_in_one_line(tmp_path, capsys):
+    run_dir, marker = tmp_path / "run", tmp_path / "MARKER"
+    run_dir.mkdir()
+    torch.save({"script": "sac_x", "args": asdict(RunArgs()), "loop": {"global_step": 10}, "evil": Payload(marker)},
+               run_dir / "checkpoint.pt")
+    with pytest.raises(SystemExit) as stop:
+        resume.resume_args(RunArgs(resume=str(run_dir)), RunArgs(), "sac_x")
+    assert stop.value.code == 2
+    line = one_error_line(capsys.readouterr().err)
+    assert line == (f"error: --resume {str(run_dir)!r}: checkpoint.pt holds objects a safe load refuses (it names "
+                    "posix.system); only checkpoints written by this version of the code can be resumed")
+    assert not marker.exists()
+
+
+def test_an_unreadable_checkpoint_keeps_its_own_error(tmp_path, capsys):
+    run_dir = tmp_path / "run"
+    run_dir.mkdir()
+    (run_dir / "checkpoint.pt").write_bytes(b"PK\x03\x04 cut short")
+    with pytest.raises(SystemExit):
+        resume.resume_args(RunArgs(resume=str(run_dir)), RunArgs(), "sac_x")
+    assert one_error_line(capsys.readouterr().err).startswith(f"error: --resume {str(run_dir)!r}: cannot read "
+                                                              "checkpoint.pt (")
+
+
+def test_the_script_refuses_such_a_checkpoint(tmp_path):
+    run_dir, marker = tmp_path / "run", tmp_path / "MARKER"
+    run_dir.mkdir()
+    torch.save({"script": "sac_baseline", "args": {}, "loop": {"global_step": 10}, "evil": Payload(marker)},
+               run_dir / "checkpoint.pt")
+    proc = run_python(ROOT / "sac_baseline.py", "--resume", run_dir, timeout=120)
+    assert proc.returncode == 2, proc.stdout + proc.stderr
+    assert "Traceback" not in proc.stderr
+    assert "checkpoint.pt holds objects a safe load refuses (it names posix.system)" in one_error_line(proc.stderr)
+    assert not marker.exists()
+
+
+def test_evaluate_refuses_an_agent_file_that_would_run_code(tmp_path, capsys):
+    marker, path = tmp_path / "MARKER", tmp_path / "agent.pt"
+    torch.save({"format": "fudrl-agent/1", "script": "sac_baseline.py", "args": {"task": "door-open"}, "obs_dim": 39,
+                "act_dim": 4, "actor": {}, "evil": Payload(marker)}, path)
+    ev = load_script("tools/evaluate.py")
+    assert ev.main([str(path), "--episodes", "1", "--device", "cpu"]) == 2
+    line = one_error_line(capsys.readouterr().err)
+    assert line == (f"error: {str(path)!r} holds objects a safe load refuses (it names posix.system); only agent "
+                    "files written by this code can be evaluated")
+    assert not marker.exists()
+
+    proc = run_python(ROOT / "tools" / "evaluate.py", path, "--episodes", 1, "--device", "cpu", timeout=120)
+    assert proc.returncode == 2 and one_error_line(proc.stderr) == line, proc.stderr
+    assert not marker.exists() and not (tmp_path / "eval.json").exists()
+
+
+def same(a, b, where="state") -> None:
+    """a and b are equal and of the same types all the way down; arrays to the byte (NaN included)."""
+    assert type(a) is type(b), (where, type(a), type(b))
+    if isinstance(a, np.ndarray):
+        assert (a.dtype, a.shape, a.tobytes()) == (b.dtype, b.shape, np.ascontiguousarray(b).tobytes()), where
+    elif isinstance(a, np.generic):
+        assert a.dtype == b.dtype and a.tobytes() == b.tobytes(), where
+    elif isinstance(a, torch.Tensor):
+        assert a.dtype == b.dtype and torch.equal(a, b), where
+    elif isinstance(a, dict):
+        assert list(a) == list(b), where
+        for k in a:
+            same(a[k], b[k], f"{where}[{k!r}]")
+    elif isinstance(a, (list, tuple)):
+        assert len(a) == len(b), where
+        for i, (x, y) in enumerate(zip(a, b)):
+            same(x, y, f"{where}[{i}]")
+    else:
+        assert a == b, where
+
+
+def test_encode_decode_round_trip_through_a_weights_only_load(tmp_path):
+    random.seed(3)
+    np.random.seed(4)
+    np.random.standard_normal(3)  # a cached Gaussian in the legacy state
+    mt = np.random.Generator(np.random.MT19937(5))  # its state holds a uint32 array
+    pcg = np.random.default_rng(6)  # its state holds 128-bit Python ints
+    net = torch.nn.Linear(3, 2)
+    state = {
+        "arrays": [np.array([0.1, np.nan, -np.inf]), np.arange(6, dtype=np.float32).reshape(2, 3),
+                   np.array([1.5, -2.25], np.float16), np.array([-(2**62), 7]), np.array([3, 4], np.int32),
+                   np.array([255, 0], np.uint8), np.array([True, False]), np.array([2**32 - 1], np.uint32),
+                   np.array(2.5), np.zeros((0, 3)), np.arange(12.0).reshape(3, 4)[:, ::2],
+                   np.array([1.0, 2.0], dtype=">f8")],
+        "scalars": (np.float64(0.1), np.int64(-3), np.float32(1.25), np.bool_(True), 7, 0.5, "text", None, True),
+        "python_random": random.getstate(),
+        "numpy_random": np.random.get_state(),
+        "generators": {"mt": mt.bit_generator.state, "pcg": pcg.bit_generator.state},
+        "nested": {"a": [{"b": (np.array([1, 2]), [np.float64(3.0)])}], 1: ()},
+        "tensor": torch.arange(4, dtype=torch.int16),
+        "net": net.state_dict(),
+    }
+    path = tmp_path / "state.pt"
+    torch.save(resume.encode(state), path)
+    back = resume.decode(torch.load(path, weights_only=True))
+    same(state, back)
+    assert isinstance(back["net"], OrderedDict) and back["net"]._metadata == state["net"]._metadata
+    # and the generators go on as they would have
+    expected = (random.random(), np.random.standard_normal(2).tolist(), mt.random(), pcg.random())
+    random.setstate(back["python_random"])
+    np.random.set_state(back["numpy_random"])
+    mt.bit_generator.state, pcg.bit_generator.state = back["generators"]["mt"], back["generators"]["pcg"]
+    assert (random.random(), np.random.standard_normal(2).tolist(), mt.random(), pcg.random()) == expected
+
+
+def test_encode_refuses_what_a_safe_load_would_refuse():
+    with pytest.raises(TypeError, match=r"state\['x'\]\[1\]: a NumPy array of Python objects"):
+        resume.encode({"x": [1, np.array([object()])]})
+    with pytest.raises(TypeError, match=r"state\['p'\]: a \S*Payload cannot be stored safely"):
+        resume.encode({"p": Payload(Path("unused"))})
+    with pytest.raises(TypeError, match="the key '__numpy__' is reserved"):
+        resume.encode({"__numpy__": 1})
+
+
+def test_save_checkpoint_and_save_agent_write_what_a_weights_only_load_reads(tmp_path):
+    loop = {"global_step": 50, "obs": np.linspace(0, 1, 39), "saved_episodes": [(np.ones((2, 39), np.float32),
+            np.zeros(2, bool), np.zeros(8, np.float16))], "log_rows": 3}
+    resume.save_checkpoint(tmp_path, "sac_x", RunArgs(seed=3), {"loop": loop, "rng": resume.rng_state()})
+    raw = torch.load(tmp_path / "checkpoint.pt", weights_only=True)
+    assert raw["loop"]["log_rows"] == 3 and raw["loop"]["obs"]["__numpy__"] == "array"
+    merged, ckpt = resume.resume_args(RunArgs(resume=str(tmp_path)), RunArgs(), "sac_x")
+    assert merged.seed == 3
+    same(loop, ckpt["loop"])
+
+    actor = torch.nn.Linear(39, 4)
+    path = resume.save_agent(tmp_path, "sac_baseline.py", RunArgs(seed=3), 39, 4, 50, None, {"actor": actor})
+    agent = torch.load(path, weights_only=True)
+    assert agent["args"] == asdict(RunArgs(seed=3)) and (agent["obs_dim"], agent["global_step"]) == (39, 50)
+    assert torch.equal(agent["actor"]["weight"], actor.weight)
+
+
+def test_env_state_comes_back_bit_for_bit_through_the_file(tmp_path):
+    import sac_baseline as sb
+
+    env, fresh = sb.make_env("door-open", 0), sb.make_env("door-open", 0)
+    env.reset()
+    for _ in range(7):
+        env.step(env.action_space.sample())
+    torch.save(resume.encode({"env": resume.env_state(env)}), tmp_path / "env.pt")
+    fresh.reset()
+    resume.set_env_state(fresh, resume.decode(torch.load(tmp_path / "env.pt", weights_only=True))["env"])
+    for _ in range(5):  # the same sampled actions, the same observations to the bit
+        a, b = env.action_space.sample(), fresh.action_space.sample()
+        assert np.array_equal(a, b)
+        assert env.step(a)[0].tobytes() == fresh.step(b)[0].tobytes()
