@@ -121,7 +121,10 @@ def git_commit() -> Optional[str]:
     """HEAD of this checkout, with "-dirty" when it has uncommitted changes."""
     try:
         here = Path(__file__).resolve().parents[1]
-        git = lambda *cmd: subprocess.run(["git", *cmd], cwd=here, capture_output=True, text=True, timeout=5).stdout  # noqa: E731
+
+        def git(*cmd):
+            return subprocess.run(["git", *cmd], cwd=here, capture_output=True, text=True, timeout=5).stdout
+
         commit = git("rev-parse", "HEAD").strip()
         return (commit + ("-dirty" if git("status", "--porcelain", "--untracked-files=no").strip() else "")) or None
     except Exception:
@@ -135,8 +138,8 @@ def write_summary(run_dir: Path, args, log: EpisodeLog, sps: float, wall_time: f
         "ras_at_budget": ras_at_budget(log.end_steps, log.successes, args.total_timesteps, args.ras_window),
         "ras_window": args.ras_window,
         "paper_budget": PAPER_RAS_BUDGETS.get(args.task),
-        "ras_at_paper_budget": ras_at_budget(log.end_steps, log.successes, PAPER_RAS_BUDGETS[args.task], args.ras_window)
-        if args.task in PAPER_RAS_BUDGETS else None,
+        "ras_at_paper_budget": None if args.task not in PAPER_RAS_BUDGETS else
+        ras_at_budget(log.end_steps, log.successes, PAPER_RAS_BUDGETS[args.task], args.ras_window),
         "ttfs": time_to_first_success(log.successes),
         "sps": sps,
         "wall_time_s": round(wall_time, 1),
@@ -211,18 +214,35 @@ def hms(seconds: float) -> str:
 
 class Progress:
     """Steps/s over a recent window (not since the start: the random phase runs far faster than training), and
-    the progress line: step / total, percent, speed, elapsed, ETA and what the caller adds."""
+    the progress line: step / total, percent, speed, elapsed, ETA and what the caller adds.
 
-    def __init__(self, total: int, start_step: int = 0, elapsed: float = 0.0, window: int = 10):
+    `learning_starts`: the step the updates start at. Before it the speed is the random phase's and the ETA covers
+    the random phase only; from the first mark at or after it the window holds training marks only (a mark at
+    `learning_starts` itself opens it), and until the window spans a training interval the ETA is unknown.
+    """
+
+    def __init__(self, total: int, start_step: int = 0, elapsed: float = 0.0, window: int = 10,
+                 learning_starts: int = 0):
         self.total, self.t0, self.elapsed0, self.start_step = total, time.time(), elapsed, start_step
+        self.learning_starts = learning_starts
         self.marks = deque([(start_step, self.t0)], maxlen=window + 1)
+        self.training_speed = start_step >= learning_starts  # whether the window's speed is the training speed
 
     def elapsed(self) -> float:
         return self.elapsed0 + time.time() - self.t0
 
     def mark(self, step: int) -> float:
-        """Record that `step` steps are done; returns steps/s over the window of the last marks."""
+        """Record that `step` steps are done; returns steps/s over the window of the last marks (from the first
+        mark at or after `learning_starts` on, over training marks only)."""
         self.marks.append((step, time.time()))
+        (s0, t0), (s1, t1) = self.marks[-2] if len(self.marks) > 1 else self.marks[-1], self.marks[-1]
+        last = (s1 - s0) / max(t1 - t0, 1e-9)
+        if step >= self.learning_starts:
+            while self.marks[0][0] < self.learning_starts:  # the random phase leaves the window
+                self.marks.popleft()
+        self.training_speed = step >= self.learning_starts and len(self.marks) > 1
+        if len(self.marks) == 1:  # the window has just been opened: the speed of the last interval
+            return last
         (s0, t0), (s1, t1) = self.marks[0], self.marks[-1]
         return (s1 - s0) / max(t1 - t0, 1e-9)
 
@@ -231,10 +251,17 @@ class Progress:
         return (step - self.start_step) / max(time.time() - self.t0, 1e-9)
 
     def line(self, step: int, sps: float, **extra) -> str:
-        eta = (self.total - step) / sps if sps > 0 else float("inf")
+        if step < self.learning_starts:
+            left = (self.learning_starts - step) / sps if sps > 0 else float("inf")
+            eta = f"ETA random phase {hms(left) if left != float('inf') else '?'} (training speed not yet known)"
+        elif not self.training_speed:
+            eta = "ETA ? (training speed not yet known)"
+        else:
+            left = (self.total - step) / sps if sps > 0 else float("inf")
+            eta = f"ETA {hms(left) if left != float('inf') else '?'}"
         tail = "".join(f" | {k} {v}" for k, v in extra.items())
         return (f"step {step:,}/{self.total:,} ({100 * step / self.total:.1f}%) | {sps:.1f} steps/s | "
-                f"elapsed {hms(self.elapsed())} | ETA {hms(eta) if eta != float('inf') else '?'}{tail}")
+                f"elapsed {hms(self.elapsed())} | {eta}{tail}")
 
 
 def open_run(args, device: torch.device, ckpt: Optional[dict], extra: Optional[dict] = None):

@@ -203,3 +203,79 @@ def test_env_state_comes_back_bit_for_bit_through_the_file(tmp_path):
         a, b = env.action_space.sample(), fresh.action_space.sample()
         assert np.array_equal(a, b)
         assert env.step(a)[0].tobytes() == fresh.step(b)[0].tobytes()
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# 2. The progress line before and after learning_starts
+
+
+class Clock:
+    def __init__(self, now: float):
+        self.now = now
+
+    def time(self) -> float:
+        return self.now
+
+
+def test_progress_before_and_after_learning_starts(monkeypatch):
+    clock = Clock(100.0)
+    monkeypatch.setattr(records, "time", clock)
+    progress = records.Progress(total=10_000, window=2, learning_starts=3000)
+    clock.now = 110.0
+    assert progress.mark(1000) == pytest.approx(100.0)  # 1,000 random steps in 10 s
+    # the random phase has 2,000 steps left at 100 steps/s: 20 s
+    assert progress.line(1000, 100.0, success="0.000") == (
+        "step 1,000/10,000 (10.0%) | 100.0 steps/s | elapsed 0:00:10 | ETA random phase 0:00:20 (training speed not "
+        "yet known) | success 0.000"
+    )
+    clock.now = 120.0
+    progress.mark(2000)
+    clock.now = 130.0
+    sps = progress.mark(3000)  # the random phase ends here: its last interval's speed
+    assert sps == pytest.approx(100.0)
+    assert progress.line(3000, sps) == (
+        "step 3,000/10,000 (30.0%) | 100.0 steps/s | elapsed 0:00:30 | ETA ? (training speed not yet known)"
+    )
+    clock.now = 230.0
+    sps = progress.mark(4000)  # training: (4000 - 3000) / (230 - 130); with the random marks 2000 / 110 = 18.2
+    assert sps == pytest.approx(10.0)
+    # 6,000 steps to go at 10 steps/s: 600 s
+    assert progress.line(4000, sps) == "step 4,000/10,000 (40.0%) | 10.0 steps/s | elapsed 0:02:10 | ETA 0:10:00"
+    clock.now = 330.0
+    assert progress.mark(5000) == pytest.approx(10.0)  # (5000 - 3000) / (330 - 130)
+    clock.now = 355.0
+    sps = progress.mark(6000)  # the window of 3 marks: (6000 - 4000) / (355 - 230)
+    assert sps == pytest.approx(16.0)
+    assert progress.line(6000, sps).endswith("| 16.0 steps/s | elapsed 0:04:15 | ETA 0:04:10")  # 4,000 / 16
+
+
+def test_progress_when_learning_starts_falls_between_marks(monkeypatch):
+    clock = Clock(0.0)
+    monkeypatch.setattr(records, "time", clock)
+    progress = records.Progress(total=10_000, window=10, learning_starts=2500)
+    clock.now = 10.0
+    progress.mark(1000)
+    clock.now = 20.0
+    assert progress.line(2000, progress.mark(2000)).endswith("| ETA random phase 0:00:05 (training speed not yet "
+                                                             "known)")  # 500 steps at 100 steps/s
+    clock.now = 65.0
+    sps = progress.mark(3000)  # 500 random and 500 training steps: not the training speed
+    assert sps == pytest.approx(1000 / 45)
+    assert progress.line(3000, sps) == (
+        "step 3,000/10,000 (30.0%) | 22.2 steps/s | elapsed 0:01:05 | ETA ? (training speed not yet known)"
+    )
+    clock.now = 165.0
+    sps = progress.mark(4000)  # from the mark at 3,000 only: 1,000 / 100
+    assert sps == pytest.approx(10.0)
+    assert progress.line(4000, sps).endswith("| 10.0 steps/s | elapsed 0:02:45 | ETA 0:10:00")
+
+
+def test_progress_of_a_run_resumed_after_learning_starts(monkeypatch):
+    clock = Clock(0.0)
+    monkeypatch.setattr(records, "time", clock)
+    progress = records.Progress(total=10_000, start_step=5000, elapsed=100.0, learning_starts=3000)
+    clock.now = 50.0
+    sps = progress.mark(6000)  # 1,000 steps in 50 s
+    assert sps == pytest.approx(20.0)
+    # 4,000 steps to go at 20 steps/s: 200 s; elapsed 100 + 50 s
+    assert progress.line(6000, sps) == "step 6,000/10,000 (60.0%) | 20.0 steps/s | elapsed 0:02:30 | ETA 0:03:20"
