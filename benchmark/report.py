@@ -5,7 +5,9 @@ Run:  python benchmark/report.py --runs runs --out benchmark/out --compare
 Reads every run folder under --runs (as written by the sac_*.py scripts: `episodes.csv`, `summary.json`,
 `traces/`), keeps one run per (exp_name, task, seed) (the latest), and writes `report.md` and the figures to
 --out; the tables are printed too. Runs without `summary.json` (unfinished or crashed) are read from their
-folder name and `episodes.csv` and listed under the tables.
+folder name and `episodes.csv` and listed under the tables. A folder that cannot be read as a run (summary.json
+not valid JSON or not a run's, episodes.csv missing beside a summary, cut short or not numbers) is skipped with
+a one-line warning naming it; the last line of the output counts them.
 
 Expected exp names (the benchmark/*.sh scripts set them; TABLES maps them to the paper's rows):
     furl_scratch_rho0.05                 Table I, Fig. 3     table1.sh
@@ -119,11 +121,11 @@ class Run:
             return PAPER_BUDGETS.get(self.task, DEFAULT_BUDGET)
         if budget not in (None, "run"):
             return int(budget)
-        return self.summary["args"]["total_timesteps"] if self.summary else DEFAULT_BUDGET
+        return self.summary["args"].get("total_timesteps", DEFAULT_BUDGET) if self.summary else DEFAULT_BUDGET
 
     def ras(self, budget: Optional[int], w: int) -> Optional[float]:
         s, budget = self.summary, self.budget(budget)
-        if s and s.get("ras_window") == w and s["args"].get("total_timesteps") == budget:
+        if s and "ras_at_budget" in s and s.get("ras_window") == w and s["args"].get("total_timesteps") == budget:
             return s["ras_at_budget"]
         return ras_at_budget(self.end_steps, self.successes, budget, w)
 
@@ -138,51 +140,99 @@ class Run:
         return self.end_steps[t - 1] if t is not None and t <= len(self.end_steps) else None
 
 
-def read_episodes(path: Path) -> tuple:
-    end_steps, successes = [], []
-    if path.is_file():
+class NotARun(Exception):
+    """A folder under --runs that cannot be read as a run: reported in one line and skipped."""
+
+
+def read_episodes(path: Path, finished: bool) -> tuple:
+    """(end steps, successes) of an episodes.csv. Of an unfinished run (no summary.json) a last row cut short is
+    dropped: the run may have been stopped while writing it. Any other row that is not whole is an error."""
+    if not path.is_file():
+        raise NotARun(f"no {path.name}" + (" beside its summary.json" if finished else ""))
+    try:
         with open(path, newline="") as f:
-            for row in csv.DictReader(f):
-                if not row.get("success"):  # a line cut short by a crash
-                    continue
-                end_steps.append(int(row["global_step"]))
-                successes.append(int(float(row["success"])))
+            rows = [row for row in csv.reader(f) if row]
+    except (OSError, UnicodeDecodeError, csv.Error) as e:
+        raise NotARun(f"cannot read {path.name} ({type(e).__name__}: {str(e)[:100]})")
+    if not rows or not {"global_step", "success"} <= set(rows[0]):
+        raise NotARun(f"{path.name} has no global_step and success columns")
+    header = rows[0]
+    step_col, success_col = header.index("global_step"), header.index("success")
+    end_steps, successes = [], []
+    for n, row in enumerate(rows[1:], start=2):
+        try:
+            if len(row) != len(header):
+                raise ValueError
+            step, z = int(row[step_col]), float(row[success_col])
+            if z not in (0.0, 1.0):
+                raise ValueError
+        except ValueError:
+            if n == len(rows) and not finished:
+                break
+            raise NotARun(f"{path.name} row {n} is cut short or not numbers ({','.join(row)[:60]!r})") from None
+        end_steps.append(step)
+        successes.append(int(z))
     return end_steps, successes
 
 
-def read_run(run_dir: Path) -> Optional[Run]:
-    """A run folder `{task}__{exp_name}__{seed}__{unix time}`; summary.json, when present, names the run."""
+def read_summary(path: Path) -> dict:
+    """summary.json: a dict whose `args` name the task, exp name and seed, with numbers where numbers belong."""
+    try:
+        summary = json.loads(path.read_text())
+    except (OSError, UnicodeDecodeError, ValueError) as e:
+        raise NotARun(f"{path.name} is not valid JSON ({type(e).__name__}: {str(e)[:100]})")
+    args = summary.get("args") if isinstance(summary, dict) else None
+    if not isinstance(args, dict) or not isinstance(args.get("task"), str) or \
+            not isinstance(args.get("exp_name"), str) or type(args.get("seed")) is not int:
+        raise NotARun(f"{path.name} is not a run summary (no args with task, exp_name and seed)")
+    kinds = {"total_timesteps": (int,), "episodes": (int,), "ras_window": (int,), "ras_at_budget": (int, float),
+             "ttfs": (int,)}
+    for key, kind in kinds.items():
+        value = args.get(key) if key == "total_timesteps" else summary.get(key)
+        if value is not None and type(value) not in kind:
+            raise NotARun(f"{path.name}: {key} is {value!r}, not a number")
+    return summary
+
+
+def read_run(run_dir: Path) -> Run:
+    """A run folder `{task}__{exp_name}__{seed}__{unix time}`; summary.json, when present, names the run. Raises
+    NotARun for a folder that is not a readable run."""
     parts = run_dir.name.split("__")
     summary_path = run_dir / "summary.json"
-    summary = json.loads(summary_path.read_text()) if summary_path.is_file() else None
+    summary = read_summary(summary_path) if summary_path.is_file() else None
     start_time = int(parts[-1]) if len(parts) >= 4 and parts[-1].isdigit() else int(run_dir.stat().st_mtime)
     if summary is not None:
         args = summary["args"]
-        task, exp_name, seed = args["task"], args["exp_name"], int(args["seed"])
+        task, exp_name, seed = args["task"], args["exp_name"], args["seed"]
     elif len(parts) >= 4 and parts[-2].lstrip("-").isdigit():
         task, exp_name, seed = parts[0], "__".join(parts[1:-2]), int(parts[-2])
     else:
-        return None
+        raise NotARun("neither summary.json nor a run-folder name")
     task = task[: -len("-v3")] if task.endswith("-v3") else task
-    end_steps, successes = read_episodes(run_dir / "episodes.csv")
+    end_steps, successes = read_episodes(run_dir / "episodes.csv", finished=summary is not None)
+    if summary is not None and summary.get("episodes") not in (None, len(successes)):
+        raise NotARun(f"episodes.csv holds {len(successes)} episodes, summary.json says {summary['episodes']}")
     return Run(run_dir, exp_name, task, seed, start_time, end_steps, successes, summary)
 
 
-def load_runs(root: Path) -> dict:
-    """{(exp_name, task, seed): Run} for every run folder under root, the latest run of each key."""
+def load_runs(root: Path) -> tuple:
+    """({(exp_name, task, seed): Run} for every run folder under root, the latest run of each key; the number of
+    folders skipped as not readable runs, each with a one-line warning)."""
     folders = {p.parent for name in ("episodes.csv", "summary.json") for p in root.rglob(name)}
-    runs = {}
+    runs, skipped = {}, 0
     for folder in sorted(folders):
-        run = read_run(folder)
-        if run is None:
-            print(f"skipped {folder}: neither summary.json nor a run-folder name", file=sys.stderr)
+        try:
+            run = read_run(folder)
+        except NotARun as e:
+            print(f"warning: skipped {folder}: {e}", file=sys.stderr)
+            skipped += 1
             continue
         key = (run.exp_name, run.task, run.seed)
         if key in runs:
             older, run = sorted([runs[key], run], key=lambda r: r.start_time)
             print(f"duplicate run {key}: using {run.path}, ignoring {older.path}", file=sys.stderr)
         runs[key] = run
-    return runs
+    return runs, skipped
 
 
 def by_setting(runs: dict) -> dict:
@@ -448,7 +498,7 @@ def write_figures(settings: dict, others: dict, run6: Optional[Run], out: Path, 
 
 
 def build_report(runs: dict, out: Path, budget: Optional[int], w: int, threshold: float, compare: bool,
-                 paper: dict, fig6: tuple, figures: bool = True) -> str:
+                 paper: dict, fig6: tuple, figures: bool = True, skipped: int = 0) -> str:
     """report.md in out (and the figures unless figures=False); returns its text."""
     out.mkdir(parents=True, exist_ok=True)
     settings = by_setting(runs)
@@ -457,7 +507,9 @@ def build_report(runs: dict, out: Path, budget: Optional[int], w: int, threshold
                    "run": "each run's --total-timesteps"}.get(budget, f"{budget} steps")  # fmt: skip
     sections = [f"# FuD-RL reproduction: Section V\n\nRuns: {len(runs)}. RAS at the episode ending closest to "
                 f"{budget_text}, w = {w} episodes; mean over seeds. Best entry of each column in **bold**."
-                + (" Cells read `ours vs paper (ours - paper)`." if compare else "")]
+                + (" Cells read `ours vs paper (ours - paper)`." if compare else "")
+                + (f" Skipped: {skipped} folder{'s' if skipped != 1 else ''} that could not be read as runs (the "
+                   "report's warnings name them)." if skipped else "")]
 
     for table_id, (title, key, rows) in TABLES.items():
         cmp = (paper, key) if compare else None
@@ -535,14 +587,19 @@ def main(argv=None) -> str:
     if args.window <= 0:
         parser.error("--window must be positive")
 
-    runs = load_runs(args.runs)
+    runs, skipped = load_runs(args.runs)
     if not runs:
-        sys.exit(f"error: no run folders (episodes.csv or summary.json) under {args.runs}")
+        sys.exit(f"error: no run folders (episodes.csv or summary.json) under {args.runs}"
+                 + (f" that can be read ({skipped} skipped)" if skipped else ""))
     paper = json.loads(args.paper.read_text())
     report = build_report(runs, args.out, args.budget, args.window, args.threshold, args.compare, paper,
-                          (args.fig6_exp, args.fig6_task, args.fig6_seed), figures=not args.no_figures)
+                          (args.fig6_exp, args.fig6_task, args.fig6_seed), figures=not args.no_figures,
+                          skipped=skipped)
     print(report)
     print(f"wrote {args.out / 'report.md'}", file=sys.stderr)
+    if skipped:
+        print(f"skipped {skipped} of {skipped + len(runs)} folders: not readable runs (see the warnings above)",
+              file=sys.stderr)
     return report
 
 

@@ -279,3 +279,103 @@ def test_progress_of_a_run_resumed_after_learning_starts(monkeypatch):
     assert sps == pytest.approx(20.0)
     # 4,000 steps to go at 20 steps/s: 200 s; elapsed 100 + 50 s
     assert progress.line(6000, sps) == "step 6,000/10,000 (60.0%) | 20.0 steps/s | elapsed 0:02:30 | ETA 0:03:20"
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# 6. benchmark/report.py on a sweep folder with broken runs
+
+EPISODE_COLUMNS = ["global_step", "episode", "success", "first_success_step", "episodic_return", "wall_time"]
+
+
+def episode_rows(successes: list) -> list:
+    return [[500 * (i + 1), i + 1, z, 7 if z else "", -493.0 if z else -500.0, i] for i, z in enumerate(successes)]
+
+
+def write_run(root: Path, task: str, seed: int, successes: list, summary: bool = True, csv_text: str = None,
+              exp_name: str = "sac") -> Path:
+    """A run folder as the scripts write it (500-step episodes, a budget of 2,000 steps, w = 2)."""
+    run_dir = root / f"{task}__{exp_name}__{seed}__1700000000"
+    run_dir.mkdir(parents=True)
+    if csv_text is None:
+        with open(run_dir / "episodes.csv", "w", newline="") as f:
+            csv.writer(f).writerows([EPISODE_COLUMNS, *episode_rows(successes)])
+    elif csv_text:
+        (run_dir / "episodes.csv").write_text(csv_text)
+    if summary:
+        (run_dir / "summary.json").write_text(json.dumps({
+            "args": {"task": task, "seed": seed, "exp_name": exp_name, "total_timesteps": 2000},
+            "episodes": len(successes), "ras_window": 2,
+            "ras_at_budget": sum(successes[-2:]) / 2, "ttfs": successes.index(1) + 1 if 1 in successes else None,
+        }))
+    return run_dir
+
+
+@pytest.fixture
+def sweep(tmp_path):
+    """Good runs of `sac`, w = 2 at 2,000 steps (episodes 3 and 4; RAS = their mean):
+    door-open seed 0 [0, 1, 1, 0] -> 0.5, seed 1 [0, 0, 1, 1] -> 1.0: 75.0
+    push seed 0, unfinished, [0, 1, 1] and a last row cut short (dropped): episode 3 ends closest to 2,000,
+        episodes 2 and 3 -> 1.0: 100.0
+    Avg 87.5. Every broken run succeeds in every episode: were one read, door-open would not be 75.0."""
+    root = tmp_path / "runs"
+    write_run(root, "door-open", 0, [0, 1, 1, 0])
+    write_run(root, "door-open", 1, [0, 0, 1, 1])
+    rows = "\n".join(",".join(map(str, r)) for r in [EPISODE_COLUMNS, *episode_rows([0, 1, 1])])
+    write_run(root, "push", 0, [0, 1, 1], summary=False, csv_text=rows + "\n2000,4,0,,-5")
+    broken = {
+        "half-written summary": write_run(root, "door-open", 2, [1, 1, 1, 1]),
+        "summary, no episodes.csv": write_run(root, "door-open", 3, [1, 1, 1, 1], csv_text=""),
+        "half row": write_run(root, "door-open", 4, [1, 1, 1, 1], csv_text="\n".join(
+            ",".join(map(str, r)) for r in [EPISODE_COLUMNS, *episode_rows([1, 1, 1])]) + "\n2000,4,1\n"),
+        "cut at a row boundary": write_run(root, "door-open", 5, [1, 1, 1, 1], csv_text="\n".join(
+            ",".join(map(str, r)) for r in [EPISODE_COLUMNS, *episode_rows([1, 1])]) + "\n"),
+    }
+    summary = broken["half-written summary"] / "summary.json"
+    summary.write_text(summary.read_text()[:40])
+    for name, content in (("tensorboard_export", '{"loss": [0.5, 0.25]}'), ("a_list", "[1, 2]")):
+        (root / name).mkdir()
+        (root / name / "summary.json").write_text(content)
+    (root / "other_tool").mkdir()
+    (root / "other_tool" / "episodes.csv").write_text("episode,reward\n1,3.0\n")
+    return root
+
+
+def test_report_skips_broken_folders_and_reports_the_rest(sweep, tmp_path, capsys):
+    spec = importlib.util.spec_from_file_location("report", ROOT / "benchmark" / "report.py")
+    report = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(report)
+    text = report.main(["--runs", str(sweep), "--out", str(tmp_path / "out"), "--window", "2", "--budget", "2000",
+                        "--no-figures"])
+    row = next(line for line in text.splitlines() if line.startswith("| SAC (`sac`)"))
+    assert [c.strip() for c in row.strip("|").split("|")][1:] == ["75.0", "100.0", "87.5 (2/6 tasks)", "1-2"]
+    assert "- `push__sac__0__1700000000`: 3 episodes, last step 1500" in text
+    assert "Skipped: 7 folders that could not be read as runs" in text
+    assert "Skipped: 7 folders" in (tmp_path / "out" / "report.md").read_text()
+
+    err = capsys.readouterr().err.strip().splitlines()
+    warnings = [line for line in err if line.startswith("warning: skipped ")]
+    reasons = {
+        "door-open__sac__2__1700000000": "summary.json is not valid JSON (JSONDecodeError:",
+        "door-open__sac__3__1700000000": "no episodes.csv beside its summary.json",
+        "door-open__sac__4__1700000000": "episodes.csv row 5 is cut short or not numbers ('2000,4,1')",
+        "door-open__sac__5__1700000000": "episodes.csv holds 2 episodes, summary.json says 4",
+        "tensorboard_export": "summary.json is not a run summary (no args with task, exp_name and seed)",
+        "a_list": "summary.json is not a run summary",
+        "other_tool": "neither summary.json nor a run-folder name",
+    }
+    assert len(warnings) == len(reasons) == 7, err
+    for folder, reason in reasons.items():
+        assert any(line.startswith(f"warning: skipped {sweep / folder}: {reason}") for line in warnings), folder
+    assert err[-1] == "skipped 7 of 10 folders: not readable runs (see the warnings above)"
+
+
+def test_report_of_only_broken_folders_is_one_error(tmp_path):
+    (tmp_path / "runs" / "x").mkdir(parents=True)
+    (tmp_path / "runs" / "x" / "summary.json").write_text('{"args": ')
+    proc = run_python(ROOT / "benchmark" / "report.py", "--runs", tmp_path / "runs", "--out", tmp_path / "out",
+                      "--no-figures", timeout=120)
+    assert proc.returncode == 1 and "Traceback" not in proc.stderr
+    lines = proc.stderr.strip().splitlines()
+    assert lines[0].startswith(f"warning: skipped {tmp_path / 'runs' / 'x'}: summary.json is not valid JSON")
+    assert lines[1:] == [f"error: no run folders (episodes.csv or summary.json) under {tmp_path / 'runs'} that can "
+                         "be read (1 skipped)"]
