@@ -1,10 +1,11 @@
-# make setup | test | run | demo    (extra script arguments: make run ARGS="--seed 1")
+# make setup | test | test-fast | run | demo    (extra script arguments: make run ARGS="--seed 1")
 
 PYTHON ?= python3
 VENV := .venv
 PY := $(VENV)/bin/python
 STAMP := $(VENV)/.requirements.stamp
 TEST_CMD := $(PY) -m pytest -q tests
+TEST_FAST_CMD := $(PY) -m pytest -q -m "not slow" tests
 GL_PACKAGES := libegl1 libgl1 libegl-mesa0 libgl1-mesa-dri libglx-mesa0 libglvnd0
 SUDO := $(shell [ "$$(id -u)" = 0 ] || echo sudo)
 
@@ -19,7 +20,7 @@ DEMO_CMD := $(PY) sac_baseline.py --task door-open --total-timesteps 3000 --lear
 DEMO_NOTE := sac_fudrl.py is missing, so this runs the SAC baseline (task reward only, no VLM).
 endif
 
-.PHONY: setup gl-libs test run demo
+.PHONY: setup gl-libs test test-fast run demo
 
 setup: gl-libs $(STAMP)
 
@@ -41,6 +42,10 @@ $(STAMP): requirements.txt | $(PY)
 
 test: setup
 	$(TEST_CMD)
+
+# the edit loop: everything but the end-to-end runs (tests marked slow)
+test-fast: setup
+	$(TEST_FAST_CMD)
 
 run: setup
 	$(RUN_CMD) $(ARGS)

@@ -1,13 +1,20 @@
-"""Shared helpers for the tests: import the scripts, run them as subprocesses, read their outputs."""
+"""Shared helpers for the tests: import the scripts, run them as subprocesses, read their outputs; the session's
+runs of every script, shared by the tests that read them; the `slow` marker (`make test-fast` leaves it out)."""
 import csv
 import importlib.util
 import json
 import os
+import signal
 import subprocess
 import sys
+import threading
+import time
+from concurrent.futures import ThreadPoolExecutor
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
+import pytest
 
 os.environ.setdefault("MUJOCO_GL", "egl")  # before anything imports mujoco
 
@@ -153,3 +160,288 @@ def without_rendering(module, monkeypatch) -> None:
     the scripted expert's episode. Everything else (env, VLM, heads, SAC, buffers, records) is the script's own."""
     monkeypatch.setattr(module, "FrameRenderer", FakeRenderer)
     monkeypatch.setattr(module, "goal_frame", lambda env, render, task: render())
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# The session's runs: each script end to end, once, shared by every test that reads a run
+#
+# A test that reads runs takes the `runs` fixture and names them with `@pytest.mark.runs("fudrl_preload", ...)` (or
+# through a `config` parameter). The runs every collected test needs start together when the session's first test
+# starts, two processes at a time, while the in-process tests go on; such tests are marked `slow` (left out by
+# `make test-fast`). The VLM scripts run `--vlm random:tiny --render-quality fast`; every run has batch 32 and logs
+# every 50 steps. Two budgets:
+#   SHORT: 600 steps, one finished 500-step episode, updates from step 500 on (from 400 for the runs stopped at 450,
+#          inside episode 1, and their references);
+#   LONG:  1,000 steps, episodes ending at 500 and 1,000, updates from step 500 on (stopped at 580 or after 500).
+# A stopped run is resumed before an episode ends, so that the row of that episode (returns of the shaped reward from
+# the restored heads, the r_P / r_D means) and the losses after the stop depend on the restored state.
+
+LOG_EVERY = 50
+TINY = ("--vlm", "random:tiny", "--render-quality", "fast")
+STAGE1_ASKED = 2  # --stop-after-successes of the FuRL scratch run: a random policy saves none in 600 steps
+# The session's positives file: 6 successful episodes of 500 steps, successful from step 60 to the end, so that
+# every frame is a positive (3,000 positive frames: relay is off), and one failed episode that --num-preload's
+# default (every successful episode of the file) leaves out.
+PRELOAD_EPISODES, PRELOAD_FIRST_SUCCESS = 6, 60
+ABLATION_SCRIPTS = {
+    "dir_only": "ablations/sac_fudrl_dir_only.py",
+    "no_positional": "ablations/sac_fudrl_no_positional.py",
+    "generic_baseline": "ablations/sac_fudrl_generic_baseline.py",
+}
+PRELOAD = ("--preload-positives", "{positives}")
+
+
+@dataclass
+class RunSpec:
+    script: str
+    flags: tuple = ()  # "{positives}" and "{root}" are filled in
+    total: int = 600  # SHORT; 1000: LONG
+    learning_starts: int = 500
+    stop: str = ""  # "": one process; "budget": --total-timesteps stop_at, then --resume; "SIGTERM", "SIGKILL"; "purge"
+    stop_at: int = 0  # the budget of the first process; for SIGTERM the step whose progress line triggers the signal
+
+    @property
+    def vlm(self) -> bool:
+        return self.script != "sac_baseline.py"
+
+    @property
+    def logged_steps(self) -> list:
+        """The steps the losses are logged at: (global_step + 1) % 50 == 0 for every update step."""
+        return list(range(self.learning_starts + LOG_EVERY, self.total + 1, LOG_EVERY))
+
+    @property
+    def episode_ends(self) -> list:
+        return list(range(500, self.total + 1, 500))
+
+
+LONG, EARLY = {"total": 1000}, {"learning_starts": 400}
+RUN_SPECS = {
+    # sac_baseline.py from scratch (cheap: no rendering), and preloading the positives file
+    "base": RunSpec("sac_baseline.py", ("--no-cuda", "--checkpoint-every", 0), **LONG),
+    "base_again": RunSpec("sac_baseline.py", ("--no-cuda", "--capture-video", "--video-interval", 2), **LONG),
+    "base_seed1": RunSpec("sac_baseline.py", ("--no-cuda", "--seed", 1)),
+    "base_sigterm": RunSpec("sac_baseline.py", ("--no-cuda", "--checkpoint-every", 1), **LONG, stop="SIGTERM",
+                            stop_at=550),
+    "base_purge": RunSpec("sac_baseline.py", ("--no-cuda",), **LONG, stop="purge", stop_at=580),
+    "base_preload": RunSpec("sac_baseline.py", ("--no-cuda", *PRELOAD)),
+    # Stage 1 from scratch, relay on. FuRL's asks for CUDA (the loud CPU line) and saves positives over an existing
+    # file (--overwrite) with --stop-after-successes that the budget cannot reach, so Stage 1 comes short.
+    "furl_scratch": RunSpec("sac_furl.py", ("--save-positives", "{root}/stage1.npz", "--overwrite",
+                                            "--stop-after-successes", STAGE1_ASKED)),
+    "fudrl_scratch": RunSpec("sac_fudrl.py", ("--no-cuda",), **EARLY),
+    "fudrl_scratch_stop": RunSpec("sac_fudrl.py", ("--no-cuda",), **EARLY, stop="budget", stop_at=450),
+    # Stage 2 from the session's positives file, every script
+    "furl_preload": RunSpec("sac_furl.py", ("--no-cuda", *PRELOAD), **LONG),
+    "furl_preload_sigkill": RunSpec("sac_furl.py", ("--no-cuda", *PRELOAD), **LONG, stop="SIGKILL"),
+    "fudrl_preload": RunSpec("sac_fudrl.py", ("--no-cuda", *PRELOAD), **EARLY),
+    "fudrl_preload_sigterm": RunSpec("sac_fudrl.py", ("--no-cuda", *PRELOAD), **EARLY, stop="SIGTERM", stop_at=450),
+    "dir_only_preload": RunSpec(ABLATION_SCRIPTS["dir_only"], ("--no-cuda", *PRELOAD)),
+    "no_positional_preload": RunSpec(ABLATION_SCRIPTS["no_positional"], ("--no-cuda", *PRELOAD)),
+    "generic_baseline_preload": RunSpec(ABLATION_SCRIPTS["generic_baseline"], ("--no-cuda", *PRELOAD), **EARLY),
+    "generic_baseline_preload_stop": RunSpec(ABLATION_SCRIPTS["generic_baseline"], ("--no-cuda", *PRELOAD), **EARLY,
+                                             stop="budget", stop_at=450),
+}
+# the uninterrupted run each stopped run must equal
+REFERENCE = {"base_sigterm": "base", "base_purge": "base", "fudrl_scratch_stop": "fudrl_scratch",
+             "furl_preload_sigkill": "furl_preload", "fudrl_preload_sigterm": "fudrl_preload",
+             "generic_baseline_preload_stop": "generic_baseline_preload"}
+
+
+def write_session_positives(path) -> Path:
+    return write_positives(path, successes=(True,) * PRELOAD_EPISODES + (False,), emb_dim=64,
+                           meta_update={"image": FAST_IMAGE}, success_steps=(PRELOAD_FIRST_SUCCESS, 500))
+
+
+@dataclass
+class Run:
+    """A finished run: its folder and the output of each of its processes (one, or the stopped part, the resumed
+    part, ...)."""
+
+    name: str
+    run_dir: Path
+    stdout: list
+    stderr: list = field(default_factory=list)
+    rows_at_stop: int = 0  # rows of episodes.csv when the first process ended
+
+    @property
+    def spec(self) -> RunSpec:
+        return RUN_SPECS[self.name]
+
+    @property
+    def rows(self) -> list:
+        return read_episodes(self.run_dir)[1]
+
+    @property
+    def header(self) -> list:
+        return read_episodes(self.run_dir)[0]
+
+    @property
+    def summary(self) -> dict:
+        return json.loads((self.run_dir / "summary.json").read_text())
+
+    def tags(self) -> list:
+        from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+        acc = EventAccumulator(str(self.run_dir))
+        acc.Reload()
+        return acc.Tags()["scalars"]
+
+    def scalars(self, tag: str) -> list:
+        return read_scalars(self.run_dir, tag)
+
+
+SUBPROCESS_ENV = {**os.environ, "OMP_NUM_THREADS": "1"}
+
+
+def start_process(script: str, *args) -> subprocess.Popen:
+    return subprocess.Popen([sys.executable, str(ROOT / script), *map(str, args)], cwd=ROOT, env=SUBPROCESS_ENV,
+                            text=True, stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+
+
+def finish_process(proc: subprocess.Popen, expect: int = 0, timeout: float = 600) -> tuple:
+    out, err = proc.communicate(timeout=timeout)
+    assert proc.returncode == expect, f"exit {proc.returncode}\n--- stdout\n{out[-3000:]}\n--- stderr\n{err[-3000:]}"
+    return out, err
+
+
+def count_rows(path: Path) -> int:
+    if not path.exists():
+        return 0
+    with open(path, newline="") as f:
+        return max(len(list(csv.reader(f))) - 1, 0)
+
+
+def wait_for(proc: subprocess.Popen, ready, what: str, timeout: float = 300) -> None:
+    deadline = time.time() + timeout
+    while time.time() < deadline and proc.poll() is None and not ready():
+        time.sleep(0.05)
+    if proc.poll() is not None or not ready():
+        proc.kill()
+        raise AssertionError(f"the run ended or stalled before {what} (exit {proc.wait()})")
+
+
+class SessionRuns:
+    """Starts runs two processes at a time, each once; `get(name)` waits for one."""
+
+    def __init__(self, root: Path, names: list):
+        self.root, self.positives = root, write_session_positives(root / "positives.npz")
+        self.pool, self.futures, self.lock = ThreadPoolExecutor(max_workers=2), {}, threading.Lock()
+        for name in names:
+            self.future(name)
+
+    def future(self, name: str):
+        with self.lock:
+            if name not in self.futures:
+                self.futures[name] = self.pool.submit(self.run, name)
+            return self.futures[name]
+
+    def get(self, name: str) -> Run:
+        return self.future(name).result()
+
+    def run(self, name: str) -> Run:
+        spec = RUN_SPECS[name]
+        out = self.root / name
+        flags = [str(a).format(positives=self.positives, root=self.root) for a in spec.flags]
+        flags = [*(TINY if spec.vlm else ()), "--total-timesteps", str(spec.total), "--learning-starts",
+                 str(spec.learning_starts), "--batch-size", "32", "--log-every", str(LOG_EVERY), *flags,
+                 "--output-dir", str(out)]
+        if "--overwrite" in flags:  # an old file for --save-positives to replace
+            write_positives(flags[flags.index("--save-positives") + 1])
+        if spec.stop == "":
+            stdout, stderr = finish_process(start_process(spec.script, *flags))
+            return Run(name, only_run_dir(out), [stdout], [stderr])
+        if spec.stop in ("budget", "purge"):
+            return self.stopped_by_budget(name, spec, flags, out)
+        return self.stopped_by_signal(name, spec, flags, out)
+
+    def stopped_by_budget(self, name: str, spec: RunSpec, flags: list, out: Path) -> Run:
+        """The budget ends the first process at `stop_at` (--keep-checkpoint); `--resume DIR --total-timesteps TOTAL`
+        alone goes on. "purge": resumed once to step 700 (logging 600 to 700), then from the checkpoint of `stop_at`
+        again, with a garbage row appended to episodes.csv, to the end."""
+        first = finish_process(start_process(spec.script, *flags, "--total-timesteps", spec.stop_at,
+                                             "--keep-checkpoint"))
+        run_dir = only_run_dir(out)
+        outputs, saved = [first], self.checkpoint_at_stop(name)
+        saved.write_bytes((run_dir / "checkpoint.pt").read_bytes())  # for the tests of what it holds
+        if spec.stop == "purge":
+            outputs.append(finish_process(start_process(spec.script, "--resume", run_dir, "--total-timesteps", 700)))
+            (run_dir / "checkpoint.pt").write_bytes(saved.read_bytes())  # back to step stop_at
+            with open(run_dir / "episodes.csv", "a") as f:
+                f.write("600,2,1,12,-11.0,9.99\n")  # a row written after the checkpoint, as if the run went on
+        rows = count_rows(run_dir / "episodes.csv")
+        outputs.append(finish_process(start_process(spec.script, "--resume", run_dir, "--total-timesteps",
+                                                    spec.total)))
+        return Run(name, run_dir, [o for o, _ in outputs], [e for _, e in outputs], rows)
+
+    def checkpoint_at_stop(self, name: str) -> Path:
+        """A copy of the checkpoint a stopped run's first process left, which its resume started from."""
+        return self.root / f"{name}_checkpoint_at_stop.pt"
+
+    def stopped_by_signal(self, name: str, spec: RunSpec, flags: list, out: Path) -> Run:
+        """SIGTERM once the progress line of step `stop_at` is out (the run checkpoints at the next step boundary and
+        exits 143); SIGKILL a second after the periodic checkpoint at the end of episode 1 (--checkpoint-every 1; no
+        handler runs). Then `--resume DIR` alone."""
+        periodic = ("--checkpoint-every", 1) if spec.stop == "SIGKILL" or "--checkpoint-every" in flags else ()
+        proc = start_process(spec.script, *flags, *periodic)
+        lines = []
+        reader = threading.Thread(target=lambda: lines.extend(iter(proc.stdout.readline, "")), daemon=True)
+        reader.start()
+        if spec.stop == "SIGTERM":
+            wait_for(proc, lambda: any(line.startswith(f"step {spec.stop_at}/") for line in lines),
+                     f"step {spec.stop_at}")
+            proc.send_signal(signal.SIGTERM)
+            expect = 143
+        else:
+            wait_for(proc, lambda: any(out.glob("*/checkpoint.pt")), "its first checkpoint")
+            time.sleep(1.0)
+            assert proc.poll() is None, "the run ended before SIGKILL"
+            proc.send_signal(signal.SIGKILL)
+            expect = -signal.SIGKILL
+        proc.wait(timeout=120)
+        reader.join(timeout=60)
+        first = ("".join(lines), proc.stderr.read())
+        assert proc.returncode == expect, f"exit {proc.returncode}\n{first[0][-2000:]}\n{first[1][-2000:]}"
+        run_dir = only_run_dir(out)
+        rows = count_rows(run_dir / "episodes.csv")
+        self.checkpoint_at_stop(name).write_bytes((run_dir / "checkpoint.pt").read_bytes())
+        second = finish_process(start_process(spec.script, "--resume", run_dir))
+        return Run(name, run_dir, [first[0], second[0]], [first[1], second[1]], rows)
+
+
+def _runs_of(item) -> list:
+    names = [n for m in item.iter_markers("runs") for n in m.args]
+    params = getattr(getattr(item, "callspec", None), "params", {})
+    names += [v for v in params.values() if isinstance(v, str) and v in RUN_SPECS]
+    for name in list(names):
+        if name in REFERENCE:
+            names.append(REFERENCE[name])
+    return names
+
+
+def pytest_configure(config):
+    config.addinivalue_line("markers", "slow: runs scripts end to end in subprocesses (`make test-fast` leaves it out)")
+    config.addinivalue_line("markers", "runs(*names): the session runs (RUN_SPECS) a test reads")
+
+
+def pytest_collection_modifyitems(config, items):
+    for item in items:
+        if "runs" in getattr(item, "fixturenames", ()) or _runs_of(item):
+            item.add_marker(pytest.mark.slow)
+
+
+@pytest.fixture(scope="session")
+def runs(request, tmp_path_factory):
+    names = []
+    for item in request.session.items:
+        names += [n for n in _runs_of(item) if n not in names]
+    session_runs = SessionRuns(tmp_path_factory.mktemp("runs"), names)
+    yield session_runs
+    session_runs.pool.shutdown(wait=True, cancel_futures=True)
+
+
+@pytest.fixture(scope="session", autouse=True)
+def _start_runs_early(request):
+    """The session's runs start with its first test, so that they go on while the in-process tests run."""
+    if any(_runs_of(item) for item in request.session.items):
+        request.getfixturevalue("runs")
+    yield

@@ -1,4 +1,5 @@
-"""sac_baseline.py end to end: a smoke run that crosses learning_starts, preloading, determinism, bad input."""
+"""sac_baseline.py end to end (the session's runs, conftest): a smoke run that crosses learning_starts, preloading,
+determinism, video; positives files and bad input in process."""
 import json
 import math
 import re
@@ -9,11 +10,12 @@ from importlib.metadata import version
 import numpy as np
 import pytest
 import torch
+import tyro
 
 import sac_baseline as sb
 import sac_fudrl
 import sac_furl
-from conftest import ROOT, only_run_dir, read_episodes, read_scalars, run_script, write_positives
+from conftest import PRELOAD_EPISODES, ROOT, read_episodes, write_positives
 from fudrl_utils import positives_file
 
 
@@ -23,57 +25,48 @@ def git_head():
     return git("rev-parse", "HEAD") + ("-dirty" if dirty else "")
 
 
-def test_smoke_run_outputs(tmp_path):
-    run_script(
-        "sac_baseline.py",
-        *("--total-timesteps", 1500, "--learning-starts", 1000, "--batch-size", 64, "--log-every", 100),
-        *("--output-dir", tmp_path),
-    )
-    run_dir = only_run_dir(tmp_path)
-    assert re.fullmatch(r"door-open__sac_baseline__0__\d+", run_dir.name)
+@pytest.mark.runs("base")
+def test_smoke_run_outputs(runs):
+    run = runs.get("base")  # conftest: 1,000 steps, updates from step 500 on, batch 32, logs every 50 steps
+    assert re.fullmatch(r"door-open__sac_baseline__0__\d+", run.run_dir.name)
 
-    # Updates run for global_step 1000..1499 and are logged when global_step + 1 is a multiple of 100.
-    qf = read_scalars(run_dir, "losses/qf_loss")
-    assert [step for step, _ in qf] == [1100, 1200, 1300, 1400, 1500]
+    # Updates run for global_step 500..999 and are logged when global_step + 1 is a multiple of 50.
+    qf = run.scalars("losses/qf_loss")
+    assert [step for step, _ in qf] == run.spec.logged_steps == list(range(550, 1001, 50))
     assert all(math.isfinite(v) and v >= 0 for _, v in qf)  # a sum of squared errors
     for tag in ("losses/actor_loss", "losses/alpha_loss", "losses/alpha"):
-        assert len(read_scalars(run_dir, tag)) == 5, tag
-    assert [s for s, _ in read_scalars(run_dir, "charts/episodic_success")] == [500, 1000, 1500]
-    assert len(read_scalars(run_dir, "charts/SPS")) == 15  # every 100 steps
+        assert [step for step, _ in run.scalars(tag)] == run.spec.logged_steps, tag
+    assert [s for s, _ in run.scalars("charts/episodic_success")] == [500, 1000]
+    assert [s for s, _ in run.scalars("charts/SPS")] == list(range(50, 1001, 50))
 
-    header, rows = read_episodes(run_dir)
+    header, rows = read_episodes(run.run_dir)
     assert header == sb.EPISODE_FIELDS
-    assert [int(r["global_step"]) for r in rows] == [500, 1000, 1500]
-    assert [int(r["episode"]) for r in rows] == [1, 2, 3]
+    assert [int(r["global_step"]) for r in rows] == [500, 1000]
+    assert [int(r["episode"]) for r in rows] == [1, 2]
     for r in rows:  # r_task = success - 1 per step: -500 exactly when no step succeeded
         if r["success"] == "0":
             assert r["first_success_step"] == "" and float(r["episodic_return"]) == -500.0
         else:
             assert 1 <= int(r["first_success_step"]) <= 500 and float(r["episodic_return"]) > -500.0
 
-    summary = json.loads((run_dir / "summary.json").read_text())
+    summary = run.summary
     assert {"args", "ras_at_budget", "ttfs", "sps", "versions", "git_commit"} <= summary.keys()
-    assert summary["args"]["total_timesteps"] == 1500 and summary["args"]["task"] == "door-open"
+    assert summary["args"]["total_timesteps"] == 1000 and summary["args"]["task"] == "door-open"
     successes = [int(r["success"]) for r in rows]
-    assert summary["ras_at_budget"] == pytest.approx(sum(successes) / 3)  # w=150 covers all 3 episodes
+    assert summary["ras_at_budget"] == pytest.approx(sum(successes) / 2)  # w=150 covers both episodes
     assert summary["ttfs"] == (successes.index(1) + 1 if 1 in successes else None)
     assert summary["sps"] > 0
     assert summary["versions"]["torch"] == torch.__version__ and torch.__version__.startswith(version("torch"))
     assert summary["git_commit"] == git_head()
 
 
-def test_preload_positives_run_takes_every_successful_episode_by_default(tmp_path):
-    f = write_positives(tmp_path / "pos.npz", successes=(False, True, True))  # 2 successful episodes of 500 steps
-    out = tmp_path / "runs"
-    proc = run_script(
-        "sac_baseline.py",
-        *("--preload-positives", f, "--total-timesteps", 600, "--learning-starts", 100),  # no --num-preload
-        *("--batch-size", 32, "--output-dir", out),
-    )
-    assert f"preloaded 2 successful episodes of {f} (1000 transitions) into the replay buffer" in proc.stdout
-    _, rows = read_episodes(only_run_dir(out))
-    assert [int(r["global_step"]) for r in rows] == [500]
-    assert json.loads((only_run_dir(out) / "summary.json").read_text())["args"]["num_preload"] is None
+@pytest.mark.runs("base_preload")
+def test_preload_positives_run_takes_every_successful_episode_by_default(runs):
+    run = runs.get("base_preload")  # the session's file: 6 successful episodes and 1 failed; no --num-preload
+    assert (f"preloaded {PRELOAD_EPISODES} successful episodes of {runs.positives} ({PRELOAD_EPISODES * 500} "
+            "transitions) into the replay buffer") in run.stdout[0]
+    assert [int(r["global_step"]) for r in run.rows] == [500]
+    assert run.summary["args"]["num_preload"] is None
 
 
 def load(path, task="door-open", seed=0, num=None, vlm=None):
@@ -132,35 +125,48 @@ def test_buffer_size_defaults():
     assert sb.Args().num_preload is None and sac_fudrl.Args().num_preload is None  # all the file's episodes
 
 
-def test_help_shows_the_buffer_default(tmp_path):
-    proc = run_script("sac_baseline.py", "--help", timeout=60)
-    text = " ".join(proc.stdout.replace("\u2502", " ").split())  # without tyro's box and its line breaks
+def test_help_shows_the_buffer_default(capsys):
+    with pytest.raises(SystemExit) as e:
+        tyro.cli(sb.Args, args=["--help"])
+    assert e.value.code == 0
+    text = " ".join(capsys.readouterr().out.replace("\u2502", " ").split())  # without tyro's box and line breaks
     buffer_help = text.split("--buffer-size INT", 1)[1].split("--gamma", 1)[0]
     assert "(default: 1000000)" in buffer_help, buffer_help
 
 
-def short_run(out, seed):
-    run_script(
-        "sac_baseline.py",
-        *("--seed", seed, "--total-timesteps", 1200, "--learning-starts", 1000, "--batch-size", 32),
-        *("--log-every", 50, "--output-dir", out),
-    )
-    run_dir = only_run_dir(out)
-    _, rows = read_episodes(run_dir)
-    for r in rows:
-        del r["wall_time"]
-    return rows, read_scalars(run_dir, "losses/qf_loss"), read_scalars(run_dir, "losses/actor_loss")
+def rows_and_losses(run) -> tuple:
+    rows = [{k: v for k, v in r.items() if k != "wall_time"} for r in run.rows]
+    return rows, run.scalars("losses/qf_loss"), run.scalars("losses/actor_loss")
 
 
-def test_same_seed_same_run(tmp_path):
-    rows_a, qf_a, actor_a = short_run(tmp_path / "a", 0)
-    rows_b, qf_b, actor_b = short_run(tmp_path / "b", 0)
+@pytest.mark.runs("base", "base_again", "base_seed1")
+def test_same_seed_same_run(runs):
+    """Two processes with seed 0 (the second also rendering a GIF of episode 1: rendering does not move the run),
+    and one with seed 1."""
+    rows_a, qf_a, actor_a = rows_and_losses(runs.get("base"))
+    rows_b, qf_b, actor_b = rows_and_losses(runs.get("base_again"))
     assert [int(r["global_step"]) for r in rows_a] == [500, 1000]
     assert rows_a == rows_b
-    assert len(qf_a) == 4  # updates from step 1000 logged at 1050, 1100, 1150, 1200
+    assert len(qf_a) == 10  # updates from step 500 logged at 550, 600, ..., 1000
     assert qf_a == qf_b and actor_a == actor_b  # bit-identical losses: the updates are deterministic too
-    _, qf_c, _ = short_run(tmp_path / "c", 1)
-    assert qf_c != qf_a, "another seed must give another run"
+    _, qf_c, _ = rows_and_losses(runs.get("base_seed1"))  # 600 steps: logged at 550 and 600
+    assert [s for s, _ in qf_c] == [550, 600] and all(a != c for (_, a), (_, c) in zip(qf_a, qf_c)), "another seed"
+
+
+def start_in_process(argv, tmp_path, capsys) -> tuple:
+    """sac_baseline.py's command line through its parser and main, up to the run folder: (exit status, stderr)."""
+    from fudrl_utils import records
+
+    def guard(*args, **kwargs):
+        raise AssertionError("got past the checks")
+
+    real, records.open_run = records.open_run, guard
+    try:
+        with pytest.raises(SystemExit) as e:
+            sb.main(tyro.cli(sb.Args, args=[*map(str, argv), "--output-dir", str(tmp_path / "runs")]))
+    finally:
+        records.open_run = real
+    return e.value.code, capsys.readouterr().err
 
 
 @pytest.mark.parametrize(
@@ -172,43 +178,38 @@ def test_same_seed_same_run(tmp_path):
         (["--batch-size", "512", "--buffer-size", "256"], "--buffer-size 256 must hold a batch (512)"),
         (["--preload-positives", "/nonexistent"], "no such file '/nonexistent'"),
         (["--exp-name", "a/b"], "--exp-name 'a/b' must be a plain name"),
+        (["--task", "no-such-task"], "unknown task 'no-such-task': not a MetaWorld v3 task"),
     ],
 )
-def test_bad_input_fails_fast_in_one_line(tmp_path, args, message):
+def test_bad_input_fails_fast_in_one_line(tmp_path, capsys, args, message):
     start = time.time()
-    proc = run_script("sac_baseline.py", *args, "--output-dir", tmp_path / "runs", timeout=60, check=False)
-    assert proc.returncode == 2
-    assert time.time() - start < 15
-    lines = proc.stderr.strip().splitlines()
-    assert len(lines) == 1 and lines[0].startswith("error:"), proc.stderr
-    assert message in lines[0]
+    code, err = start_in_process(args, tmp_path, capsys)
+    assert code == 2 and time.time() - start < 15
+    lines = err.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith("error:") and message in lines[0], err
     assert not (tmp_path / "runs").exists(), "checked before anything is written"
 
 
-def test_unknown_task_is_refused_by_the_command_line(tmp_path):
-    proc = run_script("sac_baseline.py", "--task", "no-such-task", "--output-dir", tmp_path / "runs", timeout=60, check=False)
-    assert proc.returncode == 2
-    assert "invalid choice 'no-such-task'" in " ".join((proc.stdout + proc.stderr).replace("\u2502", " ").split())  # tyro
-    assert not (tmp_path / "runs").exists()
-    with pytest.raises(SystemExit, match="unknown task 'no-such-task'; choose one of: drawer-open"):
+def test_unknown_task_names_the_closest_ones(tmp_path, capsys):
+    code, err = start_in_process(["--task", "door-opne"], tmp_path, capsys)
+    assert code == 2 and err.startswith("error: unknown task 'door-opne': not a MetaWorld v3 task (closest: door-open")
+    with pytest.raises(SystemExit, match="unknown task 'no-such-task'"):
         sb.check_args(sb.Args(task="no-such-task", output_dir=str(tmp_path / "runs")))  # a caller past the CLI
 
 
-def test_mismatched_positives_file_fails_in_one_line(tmp_path):
+def test_mismatched_positives_file_fails_in_one_line(tmp_path, capsys):
     f = write_positives(tmp_path / "pos.npz", seed=1)
-    proc = run_script("sac_baseline.py", "--preload-positives", f, "--output-dir", tmp_path, timeout=60, check=False)
-    assert proc.returncode != 0
-    lines = proc.stderr.strip().splitlines()
-    assert len(lines) == 1 and lines[0].startswith("error: --preload-positives:") and "seed 1" in lines[0], proc.stderr
+    code, err = start_in_process(["--preload-positives", f], tmp_path, capsys)
+    assert code == 2
+    assert err.strip().splitlines() == [f"error: --preload-positives: {str(f)!r} was made for seed 1, this run has "
+                                        "seed 0"]
 
 
-def test_capture_video(tmp_path):
+@pytest.mark.runs("base_again")
+def test_capture_video(runs):
     from PIL import Image
 
-    run_script(
-        "sac_baseline.py",
-        *("--capture-video", "--video-interval", 1, "--total-timesteps", 600, "--learning-starts", 100),
-        *("--output-dir", tmp_path),
-    )
-    gif = Image.open(only_run_dir(tmp_path) / "videos" / "episode_1.gif")
-    assert gif.size == (192, 192) and gif.n_frames == 500  # one frame after each of the 500 steps
+    run = runs.get("base_again")  # --capture-video --video-interval 2: episodes 1, 3, 5, ...
+    assert sorted(p.name for p in (run.run_dir / "videos").iterdir()) == ["episode_1.gif"]
+    with Image.open(run.run_dir / "videos" / "episode_1.gif") as gif:
+        assert gif.size == (192, 192) and gif.n_frames == 500  # one frame after each of the 500 steps

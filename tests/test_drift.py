@@ -29,8 +29,9 @@ DIRECTIONAL = {
     "head_losses", "shaped_reward", "EmbeddingReplayBuffer", "ranking_buffers", "EpisodeFrames", "store_frame",
     "add_episode_to_ranking_buffers", "EPISODE_FIELDS", "reset_episode", "preload_episodes", "log_episode", "main",
 }  # fmt: skip
-# The one line pair where the baseline's arguments differ: the authors' SAC baseline keeps a 1,000,000 replay buffer.
-BASELINE_BUFFER = ("    buffer_size: int = 1_000_000", "    buffer_size: int = 500_000")
+# The one field whose default differs between the baseline and the VLM scripts: the authors' SAC baseline keeps a
+# 1,000,000 replay buffer, FuRL's scripts 500,000.
+BASELINE_ONLY = "buffer_size"
 
 
 def definitions(path: Path) -> dict:
@@ -61,27 +62,48 @@ def test_fudrl_shares_furl_code():
     assert not drifted, f"sac_fudrl.py drifted from sac_furl.py in {drifted}"
     # every other difference is part of the directional stream
     changed = {n for n in set(furl) | set(fudrl) if furl.get(n) != fudrl.get(n)}
-    assert changed <= DIRECTIONAL, f"sac_fudrl.py differs from sac_furl.py outside the directional stream: {changed - DIRECTIONAL}"
+    outside = changed - DIRECTIONAL
+    assert not outside, f"sac_fudrl.py differs from sac_furl.py outside the directional stream: {outside}"
+
+
+def arg_fields(path: Path) -> list:
+    """(name, annotation, default, help text) of each field of a script's Args, compared as syntax trees: a
+    reformatted line is the same field, another type or default is not."""
+    (args,) = [n for n in ast.parse(path.read_text()).body if isinstance(n, ast.ClassDef) and n.name == "Args"]
+    out, body = [], args.body
+    for node, nxt in zip(body, body[1:] + [None]):
+        if isinstance(node, ast.AnnAssign):
+            doc = nxt.value.value if isinstance(nxt, ast.Expr) and isinstance(nxt.value, ast.Constant) else None
+            out.append((node.target.id, ast.dump(node.annotation), ast.dump(node.value), doc))
+    return out
 
 
 def test_baseline_args_are_shared():
-    """The baseline's fields (SAC and run settings) appear verbatim in the VLM scripts' Args, but for the buffer."""
-    base = definitions(ROOT / "sac_baseline.py")["Args"].splitlines()
+    """The baseline's fields (SAC and run settings) open the VLM scripts' Args, the same in type, default and help,
+    but for the replay buffer's size."""
+    import sac_baseline
+    import sac_fudrl
+    import sac_furl
+
+    base = arg_fields(ROOT / "sac_baseline.py")
     for script in ("sac_furl.py", "sac_fudrl.py"):
-        other = definitions(ROOT / script)["Args"].splitlines()[: len(base)]
-        differ = [(a, b) for a, b in zip(base, other) if a != b]
-        assert len(other) == len(base) and len(differ) == 2, f"{script}'s Args do not start with sac_baseline.py's fields"
-        (buffer, buffer_vlm), (doc, doc_vlm) = differ
-        assert (buffer, buffer_vlm) == BASELINE_BUFFER and "replay memory buffer size" in doc and "replay" in doc_vlm
+        other = arg_fields(ROOT / script)[: len(base)]
+        differ = [name for (name, *rest), (_, *rest_vlm) in zip(base, other) if rest != rest_vlm]
+        assert [f[0] for f in other] == [f[0] for f in base], f"{script}'s Args do not start with sac_baseline.py's"
+        assert differ == [BASELINE_ONLY], f"{script} differs from sac_baseline.py in {differ}"
+    assert sac_baseline.Args().buffer_size == 1_000_000
+    assert sac_furl.Args().buffer_size == sac_fudrl.Args().buffer_size == 500_000
 
 
 def test_furl_args_are_kept_by_fudrl():
-    furl = definitions(ROOT / "sac_furl.py")["Args"].splitlines()
-    fudrl = definitions(ROOT / "sac_fudrl.py")["Args"].splitlines()
-    sm = difflib.SequenceMatcher(a=furl, b=fudrl, autojunk=False)
-    removed = [furl[i] for tag, i1, i2, _, _ in sm.get_opcodes() if tag in ("delete", "replace") for i in range(i1, i2)]
-    # only rho's help text changes, to show lam in the shaped reward
-    assert all("rho" in line or "weight of the VLM reward" in line for line in removed), removed
+    """Every field of sac_furl.py is in sac_fudrl.py with its type and default; only rho's help text changes (to show
+    lam in the shaped reward)."""
+    furl = {name: rest for name, *rest in arg_fields(ROOT / "sac_furl.py")}
+    fudrl = {name: rest for name, *rest in arg_fields(ROOT / "sac_fudrl.py")}
+    assert furl.keys() <= fudrl.keys(), furl.keys() - fudrl.keys()
+    changed = [name for name in furl if furl[name] != fudrl[name]]
+    assert changed == ["rho"] and furl["rho"][:2] == fudrl["rho"][:2], changed
+    assert "lam * r_D" in fudrl["rho"][2]
 
 
 def test_there_are_three_ablations():
@@ -107,22 +129,46 @@ def test_ablation_differs_only_in_marked_lines(path):
     assert changed_lines <= 10, f"{path.name} changes {changed_lines} lines: an ablation should be a handful"
 
 
-def test_ablation_marks_match_the_paper():
-    """Each ablation changes what its table says, and nothing else."""
-    def added(name):
-        parent = (ROOT / "sac_fudrl.py").read_text().splitlines()
-        copy = (ROOT / "ablations" / name).read_text().splitlines()
-        return [line for line in difflib.ndiff(parent, copy) if line.startswith("+ ") and not line.startswith("+ #")]
+def dir_heads_call(module) -> str:
+    """The expression main builds f^D with, as a syntax tree."""
+    main = next(n for n in ast.parse(Path(module.__file__).read_text()).body if getattr(n, "name", "") == "main")
+    assigns = [n for n in ast.walk(main) if isinstance(n, ast.Assign)]
+    (value,) = [n.value for n in assigns if ast.unparse(n.targets[0]) == "dir_heads"]
+    return ast.dump(value)
 
-    generic = added("sac_fudrl_generic_baseline.py")
-    assert len(generic) == 1 and '"robot arm beside table"' in generic[0]
-    no_pos = added("sac_fudrl_no_positional.py")
-    assert any("return r_task + rho * (lam * r_D)" in line for line in no_pos)
-    assert any('"robot arm beside table"' in line for line in no_pos)  # Table V uses the generic l_b
-    dir_only = added("sac_fudrl_dir_only.py")
-    assert any("return F.normalize(delta, dim=-1)" in line for line in dir_only)
-    assert any("RewardHeads(vlm.dim, vlm.dim)" in line for line in dir_only)
-    assert any("lam: float = 30.0" in line for line in dir_only)
+
+def expression(code: str) -> str:
+    return ast.dump(ast.parse(code, mode="eval").body)
+
+
+def test_ablation_marks_match_the_paper():
+    """Each ablation changes what its table says, and nothing else: checked on the code's values and behaviour."""
+    import torch
+    import tyro
+
+    from conftest import load_script
+
+    fudrl = load_script("sac_fudrl.py")
+    generic, no_pos, dir_only = (load_script(f"ablations/sac_fudrl_{name}.py")
+                                 for name in ("generic_baseline", "no_positional", "dir_only"))
+    # Tables IV-VI (and V): the generic l_b for every task, which the command line cannot change
+    assert fudrl.Args().baseline_text is None  # the task's own l_b
+    assert generic.Args().baseline_text == no_pos.Args().baseline_text == "robot arm beside table"
+    for module in (generic, no_pos):
+        with pytest.raises(SystemExit):
+            tyro.cli(module.Args, args=["--baseline-text", "closed door"])
+    # Table V: r = r_task + rho * lam * r_D. By hand: -1 + 0.1 * 2 * 0.25 = -0.95 (with r_P: -1 + 0.1 * 1.0 = -0.9)
+    assert no_pos.shaped_reward(-1.0, 0.5, 0.25, 0.1, 2.0) == pytest.approx(-0.95)
+    assert fudrl.shaped_reward(-1.0, 0.5, 0.25, 0.1, 2.0) == pytest.approx(-0.9)
+    assert generic.shaped_reward(-1.0, 0.5, 0.25, 0.1, 2.0) == pytest.approx(-0.9)
+    # Table VII: x_t = norm(Delta s_t) alone, of width d, at lambda = 30. s = (3, 4), Delta s = (0, 2).
+    s, delta = torch.tensor([[3.0, 4.0]]), torch.tensor([[0.0, 2.0]])
+    torch.testing.assert_close(dir_only.directional_input(s, delta), torch.tensor([[0.0, 1.0]]))
+    torch.testing.assert_close(fudrl.directional_input(s, delta), torch.tensor([[0.6, 0.8, 0.0, 1.0]]))
+    assert (dir_only.Args().lam, fudrl.Args().lam, generic.Args().lam) == (30.0, 80.0, 80.0)
+    assert dir_heads_call(dir_only) == expression("RewardHeads(vlm.dim, vlm.dim).to(device)")
+    both = expression("RewardHeads(2 * vlm.dim, vlm.dim).to(device)")
+    assert dir_heads_call(fudrl) == dir_heads_call(generic) == both
 
 
 def test_ablations_find_the_shared_package():

@@ -1,6 +1,5 @@
 """The environment of every script: fixed hidden goal, 500-step truncation, success at any step, the image."""
 import json
-import typing
 
 import numpy as np
 import pytest
@@ -9,14 +8,14 @@ import sac_baseline as sb
 from conftest import run_python
 from fudrl_utils import checks
 
-TASKS = list(sb.TASK_TEXTS)
+TASKS = list(sb.TASK_TEXTS)[:6]  # the paper's six; the table goes on with FuRL's goal texts of four more tasks
 
 # Printed by a fresh process: the first observation, goal and object positions of every task for seeds 0 and 1.
 SNAPSHOT = """
 import json
 import sac_baseline as sb
 out = {}
-for task in sb.TASK_TEXTS:
+for task in list(sb.TASK_TEXTS)[:6]:
     for seed in (0, 1):
         env = sb.make_env(task, seed)
         obs, _ = env.reset()
@@ -34,13 +33,14 @@ def snapshot(env):
 
 def test_six_tasks_and_bad_name(tmp_path):
     assert TASKS == ["drawer-open", "door-open", "window-open", "window-close", "push", "button-press-topdown"]
-    assert list(typing.get_args(sb.Task)) == TASKS + [f"{task}-v3" for task in TASKS]  # the command line's choices
-    assert checks.resolve_task("door-open-v3", sb.TASK_TEXTS) == "door-open"
+    assert all(sb.TASK_TEXTS[task][1] is not None for task in TASKS)  # each has its task-specific l_b
+    assert checks.resolve_task("door-open-v3") == "door-open"
     args = sb.Args(task="door-open-v3", output_dir=str(tmp_path))
     sb.check_args(args)
     assert args.task == "door-open"  # the run, its folder and its records use the short name
-    with pytest.raises(SystemExit, match="unknown task 'door-close'.*drawer-open, door-open") as exc:
-        checks.resolve_task("door-close", sb.TASK_TEXTS)
+    unknown = r"unknown task 'door-opne': not a MetaWorld v3 task \(closest: door-open"  # MetaWorld's list
+    with pytest.raises(SystemExit, match=unknown) as exc:
+        checks.resolve_task("door-opne")
     assert exc.value.code == 2
 
 
@@ -60,6 +60,7 @@ def test_goal_fixed_across_resets_and_hidden(task):
     assert np.all(next_obs[-3:] == 0.0)
 
 
+@pytest.mark.slow
 def test_goal_same_across_processes_and_differs_across_seeds():
     runs = [run_python("-c", SNAPSHOT, timeout=120) for _ in range(2)]
     for proc in runs:
@@ -126,6 +127,7 @@ np.savez(sys.argv[2], img=img, raw=raw)
 """
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("quality", ["fast", "default"])
 def test_frame_renderer_shape_and_orientation(quality, tmp_path):
     out = tmp_path / "frames.npz"

@@ -12,7 +12,7 @@ import pytest
 import torch
 
 import sac_baseline
-from conftest import load_script, only_run_dir, run_python, run_script
+from conftest import load_script, run_python
 
 EVALUATE = "tools/evaluate.py"
 EVAL_ENV = {"OMP_NUM_THREADS": "1", "MUJOCO_GL": "egl"}
@@ -59,6 +59,7 @@ def gif_run(run_dir):
     return proc, json.loads((run_dir / "eval.json").read_text()), gif
 
 
+@pytest.mark.slow
 def test_eval_json_and_output(gif_run):
     proc, ev, _ = gif_run
     assert "success_rate=" in proc.stdout
@@ -68,7 +69,6 @@ def test_eval_json_and_output(gif_run):
     assert (ev["seed"], ev["global_step"], ev["task"], ev["script"]) == (0, 1234, "door-open", "sac_baseline.py")
     successes = [r["success"] for r in ev["results"]]
     assert all(s in (0, 1) for s in successes)
-    assert 0.0 <= ev["success_rate"] <= 1.0
     assert ev["success_rate"] == pytest.approx(np.mean(successes))
     for r in ev["results"]:
         assert r["length"] == 500  # truncated at 500, never terminated
@@ -77,6 +77,7 @@ def test_eval_json_and_output(gif_run):
     assert ev["mean_steps_to_success"] == (pytest.approx(np.mean(steps)) if steps else None)
 
 
+@pytest.mark.slow
 def test_gif_frames_are_the_vlm_view(gif_run):
     from PIL import Image
 
@@ -89,6 +90,7 @@ def test_gif_frames_are_the_vlm_view(gif_run):
     assert frame.shape == (192, 192, 3) and frame.std() > 5  # a picture, not a blank frame
 
 
+@pytest.mark.slow
 def test_deterministic(run_dir, gif_run):
     """A second evaluation (without the GIF: rendering must not change the rollout either) gives the same results."""
     _, first, _ = gif_run
@@ -149,6 +151,7 @@ def test_bad_inputs_in_process(tmp_path, capsys):
     assert not list(tmp_path.rglob("*eval.json"))
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("case", ["missing path", "text file", "wrong shape"])
 def test_bad_inputs_cli(tmp_path, case):
     proc = evaluate(bad_input_cases(tmp_path)[case], "--episodes", 1)
@@ -158,16 +161,14 @@ def test_bad_inputs_cli(tmp_path, case):
     assert "Traceback" not in proc.stderr
 
 
-def test_evaluates_agent_written_by_a_run(tmp_path):
-    out = tmp_path / "runs"
-    run_script("sac_baseline.py", "--task", "door-open", "--total-timesteps", 1100, "--learning-starts", 1000,
-               "--output-dir", out, timeout=120)
-    rd = only_run_dir(out)
-    if not (rd / "agent.pt").is_file():
-        pytest.skip("sac_baseline.py does not write RUN_DIR/agent.pt yet")
+@pytest.mark.runs("base")
+def test_evaluates_agent_written_by_a_run(runs):
+    rd = runs.get("base").run_dir  # conftest's sac_baseline.py run: 1,000 steps
+    agent = torch.load(rd / "agent.pt", map_location="cpu", weights_only=True)
+    assert (agent["format"], agent["script"], agent["global_step"]) == ("fudrl-agent/1", "sac_baseline.py", 1000)
     proc = evaluate(rd, "--episodes", 1)
     assert proc.returncode == 0, proc.stdout + proc.stderr
     ev = json.loads((rd / "eval.json").read_text())
     assert ev["episodes"] == 1 and len(ev["results"]) == 1
     assert ev["script"] == "sac_baseline.py" and ev["task"] == "door-open" and ev["seed"] == 0
-    assert ev["global_step"] == torch.load(rd / "agent.pt", weights_only=True)["global_step"]
+    assert ev["global_step"] == 1000

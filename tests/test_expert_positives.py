@@ -10,10 +10,11 @@ from conftest import load_script, only_run_dir, read_episodes, run_script
 from fudrl_utils import positives_file, weights
 
 
+@pytest.mark.slow
 def test_expert_file_loads_and_starts_stage2(tmp_path):
     out = tmp_path / "expert.npz"
     proc = run_script("tools/expert_positives.py", "--task", "door-open", "--seed", 0, "--vlm", "random:tiny",
-                      "--render-quality", "fast", "--episodes", 2, "--out", out, timeout=240)  # fmt: skip
+                      "--render-quality", "fast", "--episodes", 1, "--out", out, timeout=240)  # fmt: skip
     assert "RANDOM WEIGHTS" in proc.stdout
     loaded = positives_file.load(str(out), "door-open", 0, None, 500, "random:tiny")
     meta = loaded["meta"]
@@ -21,7 +22,7 @@ def test_expert_file_loads_and_starts_stage2(tmp_path):
     assert meta["image"] == sac_fudrl.image_pipeline(sac_fudrl.Args(render_quality="fast"))
     # the weights' fingerprint: random:tiny with seed 0, as the training run will build it
     assert meta["vlm_fingerprint"] == weights.fingerprint(weights.load_clip("random:tiny", None, 0)[0])
-    assert len(loaded["episodes"]) == 2
+    assert len(loaded["episodes"]) == 1
     for ep in loaded["episodes"]:
         assert len(ep["obs"]) == 500 and ep["success"].any()  # a full MetaWorld episode with a success in it
         assert np.all(ep["obs"][:, -3:] == 0)  # the file keeps the agent's (goal-hidden) observation
@@ -34,15 +35,15 @@ def test_expert_file_loads_and_starts_stage2(tmp_path):
     proc = run_script("sac_fudrl.py", "--vlm", "random:tiny", "--render-quality", "fast", "--preload-positives", out,
                       "--total-timesteps", 600, "--learning-starts", 500, "--batch-size", 32, "--output-dir", runs,
                       timeout=240)  # fmt: skip
-    # every successful episode (no --num-preload), every frame a positive (whole-episode), 2 x 490 valid anchors
-    assert f"preloaded 2 successful episodes of {out} (1000 transitions, 1000 positive frames, 980 valid anchors" in proc.stdout
+    # every successful episode (no --num-preload), every frame a positive (whole-episode), 490 valid anchors
+    assert f"preloaded 1 successful episodes of {out} (500 transitions, 500 positive frames, 490 valid anchors" in proc.stdout
     assert "records no VLM weights fingerprint" not in proc.stdout  # the tool wrote it; the run checked it
-    assert "stage 2, relay on" in proc.stdout  # 1,000 positive frames: below the 2,500 that switch relay off
+    assert "stage 2, relay on" in proc.stdout  # 500 positive frames: below the 2,500 that switch relay off
     run_dir = only_run_dir(runs)
     _, rows = read_episodes(run_dir)
     assert rows and all(r["stage"] == "2" for r in rows)
     summary = json.loads((run_dir / "summary.json").read_text())
-    assert len(rows) == 1 and summary["positive_frames"] + summary["negative_frames"] >= 1000 + 1  # + episode 1's
+    assert len(rows) == 1 and summary["positive_frames"] + summary["negative_frames"] >= 500 + 1  # + episode 1's
 
 
 def test_bad_arguments_are_one_line_before_any_work(tmp_path, capsys):
@@ -50,7 +51,7 @@ def test_bad_arguments_are_one_line_before_any_work(tmp_path, capsys):
     existing = tmp_path / "expert.npz"
     existing.write_bytes(b"keep me")
     for changes, message in [
-        ({"task": "door-close"}, "unknown task 'door-close'"),
+        ({"task": "door-opne"}, "unknown task 'door-opne'"),
         ({"episodes": 0}, "--episodes must be at least 1"),
         ({"noise": float("nan")}, "--noise a finite number >= 0"),
         ({"vlm": "foo"}, "unknown --vlm 'foo'"),

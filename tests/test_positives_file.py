@@ -222,6 +222,7 @@ def test_other_embeddings_are_refused_by_main(module, file_meta, message, tmp_pa
     assert not (tmp_path / "runs").exists()
 
 
+@pytest.mark.slow
 def test_emb_dim_mismatch_is_one_line_on_the_command_line(tmp_path):
     path = write_positives(tmp_path / "pos.npz", emb_dim=8, meta_update={"image": FAST_IMAGE})
     proc = run_script("sac_fudrl.py", "--vlm", "random:tiny", "--render-quality", "fast", "--preload-positives", path,

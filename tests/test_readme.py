@@ -53,6 +53,7 @@ def test_training_commands_parse(script, argv):
     assert isinstance(args, module.Args)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("script", sorted({c[0] for c in COMMANDS if not c[0].startswith(TRAINING)}))
 def test_other_tools_answer_help(script):
     proc = run_python(ROOT / script, "--help", timeout=120)
@@ -60,6 +61,7 @@ def test_other_tools_answer_help(script):
     assert "usage" in proc.stdout.lower()
 
 
+@pytest.mark.slow
 def test_weights_download_command_exists_in_the_installed_hub():
     """`hf download jasonyma/LIV model.pt --local-dir .` (README and the offline error) is a real command here."""
     from fudrl_utils import weights
@@ -73,13 +75,19 @@ def test_weights_download_command_exists_in_the_installed_hub():
     assert "huggingface-cli" not in README
 
 
-def test_every_logged_tag_is_listed():
-    """README lists each TensorBoard tag the scripts write (searched in the scripts and fudrl_utils)."""
-    sources = [ROOT / "sac_fudrl.py", ROOT / "sac_baseline.py", *sorted((ROOT / "fudrl_utils").glob("*.py"))]
-    code = "\n".join(p.read_text() for p in sources)
-    tags = set(re.findall(r'add_scalar\(\s*f?"(?:charts|rewards|losses)/([A-Za-z_{}]+)"', code))
-    tags |= set(re.findall(r'"(r_[PD]_[a-z_]+|episodic_[a-z]+|head_[a-z]+_stage)', code)) & {
-        "r_P_mean", "r_D_mean", "r_D_high_count", "r_D_high_frac", "episodic_success", "episodic_return"}
-    tags |= {"qf_loss", "qf_values", "actor_loss", "alpha_loss", "alpha", "ras", "ttfs", "stage", "relay"}
-    missing = [t for t in tags if "{" not in t and t not in README]
-    assert not missing, f"tags not in README: {missing}"
+LISTED_TAGS = set(re.findall(r"`((?:charts|rewards|losses)/[A-Za-z0-9_]+)`", README))
+
+
+@pytest.mark.runs("base", "furl_scratch", "furl_preload", "fudrl_scratch", "fudrl_preload", "no_positional_preload")
+def test_every_logged_tag_is_listed(runs):
+    """Each scalar tag the runs of each script write is in README as the full tag, and README lists no tag that no
+    run writes (Stage 1 tags from the runs from scratch, Stage 2 tags from the preloading runs; no run succeeds, so
+    charts/ttfs, written from the first success on, is left out of that check)."""
+    written = set()
+    for name in ("base", "furl_scratch", "furl_preload", "fudrl_scratch", "fudrl_preload", "no_positional_preload"):
+        tags = set(runs.get(name).tags())
+        assert not tags - LISTED_TAGS, f"{name} writes tags README does not list: {sorted(tags - LISTED_TAGS)}"
+        written |= tags
+    # charts/ttfs is written from the first successful episode on: no run here has one
+    assert LISTED_TAGS - {"charts/ttfs"} == written, f"README lists tags no run writes: {sorted(LISTED_TAGS - written)}"
+    assert len(LISTED_TAGS) == 22  # 10 of every script, 6 more of the VLM scripts', 6 more of sac_fudrl.py's

@@ -177,6 +177,7 @@ def test_fig6_high_rd_counts_and_threshold(runs_root, text, tmp_path):
     assert "door-open `fudrl_rho0.05_lam80` seed 0" in text
 
 
+@pytest.mark.slow
 def test_compare_prints_paper_numbers(runs_root, tmp_path):
     out = subprocess.run([sys.executable, str(ROOT / "benchmark" / "report.py"), "--runs", str(runs_root),
                           "--out", str(tmp_path), "--window", "2", "--budget", "2000", "--compare", "--no-figures"],
@@ -200,7 +201,10 @@ def test_paper_tables_copy_and_row_mapping():
             if table_id == "table1":
                 assert all(len(ours[key][t]) == 2 for t in report.TASKS)
             else:
-                assert report.paper_entry(ours, key, label, "avg") is not None, (table_id, label)
+                entry = ours[key][label] if label in ours[key] else ours[key]
+                want = entry["avg"] if isinstance(entry, dict) else entry
+                assert isinstance(want, (int, float)), (table_id, label, entry)
+                assert report.paper_entry(ours, key, label, "avg") == want, (table_id, label)
 
 
 def test_no_runs_is_a_clear_error(tmp_path):
@@ -208,6 +212,7 @@ def test_no_runs_is_a_clear_error(tmp_path):
         report.main(["--runs", str(tmp_path), "--out", str(tmp_path / "out")])
 
 
+@pytest.mark.slow
 def test_help_shows_the_defaults():
     out = subprocess.run([sys.executable, str(ROOT / "benchmark" / "report.py"), "--help"], capture_output=True,
                          text=True, check=True).stdout

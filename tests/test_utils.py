@@ -1,6 +1,7 @@
 """fudrl_utils on its own: argument checks, run folders, episode logs, the progress line, checkpoint state, positives
 files' checks and VLM weights. Expected values are worked out by hand in the comments next to them."""
 import csv
+import hashlib
 import json
 import socket
 from dataclasses import dataclass
@@ -108,11 +109,23 @@ def test_check_exp_name_accepts_plain_names(name):
 
 
 def test_resolve_task():
-    tasks = {"door-open": None, "push": None}
-    assert checks.resolve_task("door-open", tasks) == "door-open"
-    assert checks.resolve_task("push-v3", tasks) == "push"
-    with pytest.raises(SystemExit, match="unknown task 'pull'; choose one of: door-open, push"):
-        checks.resolve_task("pull", tasks)
+    """MetaWorld's own list of v3 tasks, short or -v3 names; an unknown one names the closest."""
+    assert checks.resolve_task("door-open") == "door-open"
+    assert checks.resolve_task("push-v3") == "push"
+    assert checks.resolve_task("peg-insert-side-v3") == "peg-insert-side"  # outside the paper's six
+    # difflib's closest three (ratios 0.89, 0.74, 0.67)
+    closest = r"\(closest: door-open, door-close, door-lock\)"
+    with pytest.raises(SystemExit, match=rf"^unknown task 'door-opne': not a MetaWorld v3 task {closest}$"):
+        checks.resolve_task("door-opne")
+
+
+def test_task_text():
+    assert checks.task_text(None, "open a drawer", "drawer-open", "--goal-text") == "open a drawer"
+    assert checks.task_text("shut it", "open a drawer", "drawer-open", "--goal-text") == "shut it"
+    with pytest.raises(SystemExit, match=r"^task 'reach' has no default baseline text l_b .*--baseline-text"):
+        checks.task_text(None, None, "reach", "--baseline-text")
+    with pytest.raises(SystemExit, match=r"^--goal-text must not be empty$"):
+        checks.task_text("", "open a drawer", "drawer-open", "--goal-text")
 
 
 def test_make_run_dir_is_exclusive(tmp_path):
@@ -460,7 +473,12 @@ def test_fingerprint_follows_every_weight():
     torch.manual_seed(0)
     model = torch.nn.Sequential(torch.nn.Linear(3, 4), torch.nn.ReLU(), torch.nn.Linear(4, 2))
     first = weights.fingerprint(model)
-    assert len(first) == 16 and int(first, 16) >= 0  # 16 hex digits
+    # the first 16 hex digits of SHA-256 over each (name, float32 bytes) in name order, worked out here by hand
+    h = hashlib.sha256()
+    for name in ("0.bias", "0.weight", "2.bias", "2.weight"):
+        h.update(name.encode())
+        h.update(model.state_dict()[name].numpy().astype(np.float32).tobytes())
+    assert first == h.hexdigest()[:16]
     twin = torch.nn.Sequential(torch.nn.Linear(3, 4), torch.nn.ReLU(), torch.nn.Linear(4, 2))
     twin.load_state_dict(model.state_dict())
     assert weights.fingerprint(twin) == first  # the weights, not the object
@@ -545,7 +563,8 @@ def test_wrong_shape_state_dict_is_one_error_line(tmp_path, capsys):
     sd = weights.tiny_clip().state_dict()
     good = tmp_path / "good.pt"
     torch.save(sd, good)
-    assert weights.load_clip_weights(str(good), weights.clip_from_openai_state_dict) is not None  # the layout loads
+    loaded = weights.load_clip_weights(str(good), weights.clip_from_openai_state_dict)  # the layout loads
+    assert loaded.state_dict().keys() == sd.keys() and all(torch.equal(loaded.state_dict()[k], v) for k, v in sd.items())
     sd["visual.attnpool.c_proj.bias"] = torch.zeros(63)  # 64 in the model
     bad = tmp_path / "bad.pt"
     torch.save(sd, bad)

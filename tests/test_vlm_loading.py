@@ -249,6 +249,7 @@ def offline_env(tmp_path, **extra):
     return {"HF_HUB_OFFLINE": "1", "HF_HOME": str(tmp_path / "hf_home"), **extra}
 
 
+@pytest.mark.slow
 def test_liv_without_checkpoint_offline_is_one_clear_line(tmp_path):
     start = time.time()
     proc = run_python(ROOT / "sac_furl.py", "--task", "door-open", "--output-dir", tmp_path / "runs",
@@ -263,6 +264,7 @@ def test_liv_without_checkpoint_offline_is_one_clear_line(tmp_path):
     assert not (tmp_path / "runs").exists()  # nothing written for a run that cannot start
 
 
+@pytest.mark.slow
 def test_liv_without_checkpoint_unreachable_hub_is_one_clear_line(tmp_path):
     # Not offline by flag, but the hub's address refuses connections (port 9 on this machine): the quick probe.
     env = {"HF_HOME": str(tmp_path / "hf_home"), "HF_ENDPOINT": "http://127.0.0.1:9", "HF_HUB_OFFLINE": "0"}
@@ -272,6 +274,7 @@ def test_liv_without_checkpoint_unreachable_hub_is_one_clear_line(tmp_path):
     assert "not reachable" in lines[0] and "--vlm-checkpoint" in lines[0] and "random:tiny" in lines[0]
 
 
+@pytest.mark.slow
 def test_openclip_without_network_is_one_clear_line(tmp_path):
     proc = run_python(ROOT / "sac_furl.py", "--vlm", "openclip:ViT-B-32:laion2b_s34b_b79k",
                       "--output-dir", tmp_path / "runs", env=offline_env(tmp_path), timeout=60)  # fmt: skip
@@ -331,6 +334,7 @@ def test_random_vlm_takes_no_checkpoint(tmp_path):
     check_fails(tmp_path, "no such file", vlm="random:tiny", vlm_checkpoint=str(tmp_path / "missing.pt"))
 
 
+@pytest.mark.slow
 def test_bad_vlm_on_the_command_line_is_one_line(tmp_path):
     proc = run_script("sac_furl.py", "--vlm", "foo", "--output-dir", tmp_path / "runs", check=False, timeout=60)
     assert proc.returncode != 0

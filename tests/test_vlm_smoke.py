@@ -1,142 +1,36 @@
-"""End to end: the image pipeline on a real render, and smoke runs of sac_furl.py, sac_fudrl.py and the ablations
-with `--vlm random:tiny` (random weights: the rewards mean nothing, the plumbing is what is tested).
+"""End to end: the image pipeline on a real render, and the session's runs of sac_furl.py, sac_fudrl.py and the
+ablations with `--vlm random:tiny` (random weights: the rewards mean nothing, the plumbing is what is tested).
 
-Each run crosses learning_starts, so head and SAC updates run: 550 steps with updates from step 450 on, the first
-episode ending at step 500 while training. The runs are subprocesses (one MuJoCo renderer per process), started
-together two at a time when the module's first smoke test asks for one, each configuration once. Every script
-getting through its run is also the test of its start-up order: once a MuJoCo EGL context exists, importing triton
+The runs are conftest's RUN_SPECS, shared with the resume, evaluate and README tests: 600 or 1,000 steps (one or two
+failed 500-step episodes), updates from step 400 or 500 on, so head and SAC updates run. Every script getting
+through its run is also the test of its start-up order: once a MuJoCo EGL context exists, importing triton
 (open_clip -> torchvision -> torch._dynamo, or torch's optimizers on their first step) crashes the process on this
 machine's Mesa, so a script that made its renderer before the VLM and the optimizers would not finish.
 
-The configurations: FuRL and FuD-RL from scratch (Stage 1 with relay; FuRL's with --save-positives and
---stop-after-successes that the budget cannot reach, so Stage 1 comes short), FuD-RL from scratch twice on the CPU
-(the same seed gives the same run), and every script preloading a positives file without --num-preload (Stage 2
-from the start, every successful episode of the file). The range checks of the flags are in test_bad_input.py.
+The runs read here: FuRL and FuD-RL from scratch (Stage 1 with relay; FuRL's with --save-positives and
+--stop-after-successes that the budget cannot reach, so Stage 1 comes short), and every script preloading the
+session's positives file without --num-preload (Stage 2 from the start, every successful episode of the file).
+The range checks of the flags are in test_bad_input.py.
 """
 import csv
 import json
 import os
 import re
-import types
-from concurrent.futures import ThreadPoolExecutor
-from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 import pytest
 import torch
 
-from conftest import only_run_dir, read_episodes, read_scalars, run_python, run_script, write_positives
+from conftest import ABLATION_SCRIPTS, LOG_EVERY, PRELOAD_EPISODES, RUN_SPECS, STAGE1_ASKED, run_python
 
-STEPS, LEARNING_STARTS, LOG_EVERY = 550, 450, 50
-SMOKE_ARGS = (
-    "--vlm", "random:tiny", "--render-quality", "fast", "--batch-size", 32, "--log-every", LOG_EVERY,
-    "--total-timesteps", STEPS, "--learning-starts", LEARNING_STARTS,
-)  # fmt: skip
-LOGGED_STEPS = [500, 550]  # updates run at global_step 450..549, logged where global_step + 1 is a multiple of 50
-STAGE1_ASKED = 2  # --stop-after-successes of the FuRL scratch run: a random policy in 550 steps saves none
-
-SCRIPTS = {
-    "furl": "sac_furl.py",
-    "fudrl": "sac_fudrl.py",
-    "dir_only": "ablations/sac_fudrl_dir_only.py",
-    "no_positional": "ablations/sac_fudrl_no_positional.py",
-    "generic_baseline": "ablations/sac_fudrl_generic_baseline.py",
-}
-# configuration name -> (script, preload the positives file?, extra flags; "{root}" is the module's folder)
-CONFIGS = {
-    "furl_scratch": ("sac_furl.py", False, ("--save-positives", "{root}/stage1.npz", "--stop-after-successes", STAGE1_ASKED)),
-    "fudrl_scratch": ("sac_fudrl.py", False, ("--no-cuda",)),
-    "fudrl_scratch_again": ("sac_fudrl.py", False, ("--no-cuda",)),
-    **{f"{name}_preload": (script, True, ()) for name, script in SCRIPTS.items()},
-}
 SCRATCH = ["furl_scratch", "fudrl_scratch"]
-PRELOAD = [f"{name}_preload" for name in SCRIPTS]
-
-# The positives file: 6 successful episodes of 500 steps, successful from step 60 to the end, so every frame is a
-# positive (3,000 positive frames, above the 2,500 at which relay exploration is off), and one failed episode that
-# --num-preload's default (every successful episode of the file) leaves out.
-PRELOAD_EPISODES, PRELOAD_FIRST_SUCCESS = 6, 60
+PRELOAD = ["furl_preload", "fudrl_preload", *(f"{name}_preload" for name in ABLATION_SCRIPTS)]
+CONFIGS = SCRATCH + PRELOAD
 
 
-def write_smoke_positives(path: Path) -> Path:
-    """A positives file in the documented layout, written without the scripts' own writer (conftest)."""
-    image = {"camera": "corner2", "render_size": 256, "crop": [32, 224], "flip": "vertical", "render_quality": "fast"}
-    return write_positives(path, successes=(True,) * PRELOAD_EPISODES + (False,), emb_dim=64,
-                           meta_update={"image": image}, success_steps=(PRELOAD_FIRST_SUCCESS, 500))  # fmt: skip
-
-
-@dataclass
-class Run:
-    stdout: str
-    stderr: str
-    run_dir: Path
-
-    @property
-    def rows(self) -> list:
-        return read_episodes(self.run_dir)[1]
-
-    @property
-    def header(self) -> list:
-        return read_episodes(self.run_dir)[0]
-
-    @property
-    def summary(self) -> dict:
-        return json.loads((self.run_dir / "summary.json").read_text())
-
-    def tags(self) -> list:
-        from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
-
-        acc = EventAccumulator(str(self.run_dir))
-        acc.Reload()
-        return acc.Tags()["scalars"]
-
-
-class SmokeRuns:
-    """Starts the configurations the collected tests of this module use, two processes at a time."""
-
-    def __init__(self, root: Path, names: list):
-        self.root = root
-        self.positives = write_smoke_positives(root / "positives.npz")
-        self.pool = ThreadPoolExecutor(max_workers=2)
-        self.futures = {name: self.pool.submit(self.run, name) for name in names}
-
-    def run(self, name: str) -> Run:
-        script, preload, extra = CONFIGS[name]
-        out = self.root / name
-        extra = tuple(str(a).format(root=self.root) for a in extra)
-        if preload:  # no --num-preload: every successful episode of the file
-            extra += ("--preload-positives", self.positives)
-        proc = run_script(script, *SMOKE_ARGS, *extra, "--output-dir", out, timeout=400)
-        return Run(proc.stdout, proc.stderr, only_run_dir(out))
-
-    def get(self, name: str) -> Run:
-        if name not in self.futures:  # a test outside the collected set asked for it
-            self.futures[name] = self.pool.submit(self.run, name)
-        return self.futures[name].result()
-
-
-@pytest.fixture(scope="module")
-def smoke(request, tmp_path_factory):
-    names = []  # the configurations of this module's collected tests, in test order
-    for item in request.session.items:
-        params = getattr(getattr(item, "callspec", None), "params", {})
-        wanted = [params.get("config")] + list(getattr(item.function, "configs", ()))
-        if getattr(item, "module", None) is request.module:
-            names += [c for c in wanted if c in CONFIGS and c not in names]
-    runs = SmokeRuns(tmp_path_factory.mktemp("smoke"), names)
-    yield runs
-    runs.pool.shutdown(wait=True)
-
-
-def uses(*configs):
-    """Marks a test that reads these configurations without a `config` parameter, so that they start with the rest."""
-
-    def mark(test):
-        test.configs = configs
-        return test
-
-    return mark
+def script_stem(config: str) -> str:
+    return RUN_SPECS[config].script.split("/")[-1][: -len(".py")]
 
 
 def read_trace(path: Path) -> tuple:
@@ -199,6 +93,7 @@ np.savez(sys.argv[1], first=first, goal=goal, again=again, emb=emb, successes=np
 """
 
 
+@pytest.mark.slow
 def test_image_pipeline_goal_frame_and_embeddings(tmp_path):
     out = tmp_path / "pipeline.npz"
     proc = run_python("-c", PIPELINE, out, timeout=180)
@@ -221,14 +116,22 @@ def test_image_pipeline_goal_frame_and_embeddings(tmp_path):
 # Every script gets through its run (which is also the test of its start-up order: see the module docstring)
 
 
-@pytest.mark.parametrize("config", list(CONFIGS))
-def test_every_configuration_runs_to_the_end_cleanly(smoke, config):
-    run = smoke.get(config)
-    for text in (run.stdout, run.stderr):
+@pytest.mark.parametrize("config", CONFIGS)
+def test_every_configuration_runs_to_the_end_cleanly(runs, config):
+    run = runs.get(config)
+    for text in (*run.stdout, *run.stderr):
         assert "Traceback" not in text and "Exception ignored" not in text, text[-3000:]
-    assert re.search(r"^done: ", run.stdout, re.M)
+    assert re.search(r"^done: ", run.stdout[0], re.M)
     assert (run.run_dir / "agent.pt").is_file() and not (run.run_dir / "checkpoint.pt").exists()
-    assert [s for s, _ in read_scalars(run.run_dir, "losses/qf_loss")] == LOGGED_STEPS  # optimizer steps ran
+    assert [s for s, _ in run.scalars("losses/qf_loss")] == run.spec.logged_steps  # optimizer steps ran
+    assert re.fullmatch(rf"door-open__{script_stem(config)}__0__\d+", run.run_dir.name)
+    ends = run.spec.episode_ends  # 500 (and 1,000 for the LONG runs)
+    assert [int(r["global_step"]) for r in run.rows] == ends
+    assert [int(r["episode"]) for r in run.rows] == [1, 2][: len(ends)]
+    assert {r["success"] for r in run.rows} == {"0"}, "a random policy succeeded: the checks assume failures"
+    summary = run.summary
+    assert summary["vlm_dim"] == 64 and summary["ttfs"] is None and summary["ras_at_budget"] == 0.0
+    assert summary["args"]["total_timesteps"] == run.spec.total and summary["args"]["vlm"] == "random:tiny"
 
 
 # ---------------------------------------------------------------------------------------------------------------
@@ -236,58 +139,58 @@ def test_every_configuration_runs_to_the_end_cleanly(smoke, config):
 
 
 @pytest.mark.parametrize("config", SCRATCH)
-def test_scratch_run_is_stage1_with_relay(smoke, config):
-    run = smoke.get(config)
-    assert "stage 1, relay on" in run.stdout
-    assert "RANDOM WEIGHTS" in run.stdout
-    assert re.fullmatch(rf"door-open__{Path(CONFIGS[config][0]).stem}__0__\d+", run.run_dir.name)
-    (row,) = run.rows  # one finished episode in 550 steps
-    assert row["global_step"] == "500" and row["episode"] == "1"
-    assert row["success"] == "0", "a random policy opened the door: the checks below assume a failed episode"
+def test_scratch_run_is_stage1_with_relay(runs, config):
+    run = runs.get(config)
+    assert "stage 1, relay on" in run.stdout[0]
+    assert "RANDOM WEIGHTS" in run.stdout[0]
+    (row,) = run.rows
     assert (row["stage"], row["relay"]) == ("1", "1")
     summary = run.summary
-    assert summary["vlm_dim"] == 64 and summary["ttfs"] is None and summary["ras_at_budget"] == 0.0
-    assert (summary["positive_frames"], summary["negative_frames"]) == (0, 500)  # the failed episode: all negatives
-    assert summary["args"]["total_timesteps"] == STEPS and summary["args"]["vlm"] == "random:tiny"
+    assert (summary["positive_frames"], summary["negative_frames"]) == (0, 500)  # the failed episode: negatives
 
 
 @pytest.mark.parametrize("config", SCRATCH)
-def test_scratch_run_logs_stage1_head_losses(smoke, config):
-    run = smoke.get(config)
+def test_scratch_run_logs_stage1_head_losses(runs, config):
+    run = runs.get(config)
     tags = run.tags()
-    assert [s for s, _ in read_scalars(run.run_dir, "losses/head_positional_stage1")] == LOGGED_STEPS
+    assert [s for s, _ in run.scalars("losses/head_positional_stage1")] == run.spec.logged_steps
     assert "losses/head_positional_stage2" not in tags
     if config == "fudrl_scratch":
-        assert [s for s, _ in read_scalars(run.run_dir, "losses/head_directional_stage1")] == LOGGED_STEPS
+        assert [s for s, _ in run.scalars("losses/head_directional_stage1")] == run.spec.logged_steps
         assert "losses/head_directional_stage2" not in tags
     else:
         assert not any("directional" in t for t in tags)
-    for tag in ("losses/qf_loss", "losses/actor_loss", "losses/alpha", "charts/episodic_success", "charts/ras", "charts/SPS"):
+    for tag in ("losses/qf_loss", "losses/actor_loss", "losses/alpha", "charts/episodic_success", "charts/ras",
+                "charts/SPS"):
         assert tag in tags, tag
-    assert all(np.isfinite(v) for _, v in read_scalars(run.run_dir, "losses/qf_loss"))
+    assert all(np.isfinite(v) for _, v in run.scalars("losses/qf_loss"))
 
 
-@uses("fudrl_scratch", "fudrl_scratch_again")
-def test_same_seed_gives_the_same_run_on_the_cpu(smoke):
-    first, again = smoke.get("fudrl_scratch"), smoke.get("fudrl_scratch_again")
-    assert first.run_dir != again.run_dir
-    drop = lambda rows: [{k: v for k, v in r.items() if k != "wall_time"} for r in rows]  # noqa: E731
-    assert drop(first.rows) == drop(again.rows)
-    for tag in ("losses/qf_loss", "losses/head_positional_stage1", "losses/head_directional_stage1"):
-        assert read_scalars(first.run_dir, tag) == read_scalars(again.run_dir, tag), tag
-    assert (first.run_dir / "traces" / "last_failure.csv").read_text() == (again.run_dir / "traces" / "last_failure.csv").read_text()
+@pytest.mark.runs("fudrl_scratch", "fudrl_scratch_stop")
+def test_same_seed_gives_the_same_run_on_the_cpu(runs):
+    """Two processes with the same seed: the first part of fudrl_scratch_stop (its budget ends it at step 450) logs
+    the losses fudrl_scratch logs at step 450, bit for bit (and test_resume.py: the resumed run is fudrl_scratch)."""
+    first, again = runs.get("fudrl_scratch"), runs.get("fudrl_scratch_stop")
+    assert first.run_dir != again.run_dir and again.rows_at_stop == 0
+    for tag in ("losses/qf_loss", "losses/actor_loss", "losses/head_positional_stage1",
+                "losses/head_directional_stage1", "rewards/r_D_batch_mean"):
+        at_stop = [(s, v) for s, v in first.scalars(tag) if s <= 450]
+        assert [s for s, _ in at_stop] == [450], tag
+        assert [(s, v) for s, v in again.scalars(tag) if s <= 450] == at_stop, tag
 
 
-@uses("furl_scratch")
-def test_stage1_that_comes_short_says_so(smoke):
+@pytest.mark.runs("furl_scratch")
+def test_stage1_that_comes_short_says_so(runs):
     """--save-positives with --stop-after-successes the budget does not reach: a warning line, and the count in the
     summary (a Stage-2 run preloading fewer episodes than asked for would otherwise go unnoticed)."""
-    run = smoke.get("furl_scratch")
-    lines = [line for line in run.stdout.splitlines() if line.startswith("warning: Stage 1 came short")]
-    assert len(lines) == 1 and f"0 of the {STAGE1_ASKED} successful episodes" in lines[0], run.stdout[-2000:]
-    assert "stopping:" not in run.stdout  # the budget ended the run, not --stop-after-successes
+    run = runs.get("furl_scratch")
+    lines = [line for line in run.stdout[0].splitlines() if line.startswith("warning: Stage 1 came short")]
+    assert lines == [f"warning: Stage 1 came short: 0 of the {STAGE1_ASKED} successful episodes asked for were "
+                     "saved: no positives file was written (the budget ran out first)"], run.stdout[0][-2000:]
+    assert "stopping:" not in run.stdout[0]  # the budget ended the run, not --stop-after-successes
     summary = run.summary
     assert (summary["positives_saved"], summary["positives_asked"]) == (0, STAGE1_ASKED)
+    assert not (runs.root / "stage1.npz").exists()
 
 
 # ---------------------------------------------------------------------------------------------------------------
@@ -295,15 +198,15 @@ def test_stage1_that_comes_short_says_so(smoke):
 
 
 PROGRESS = re.compile(
-    r"^step (?P<step>[\d,]+)/550 \((?P<pct>\d+\.\d)%\) \| (?P<sps>\d+\.\d) steps/s \| elapsed \d+:\d\d:\d\d \| "
-    r"ETA \d+:\d\d:\d\d \| success \d\.\d{3} \| stage [12]$"
+    r"^step (?P<step>[\d,]+)/1,000 \((?P<pct>\d+\.\d)%\) \| (?P<sps>\d+\.\d) steps/s \| elapsed \d+:\d\d:\d\d \| "
+    r"(?P<eta>ETA .*?) \| success \d\.\d{3} \| stage [12]$"
 )
 
 
-@uses("fudrl_scratch", "furl_scratch")
-def test_start_block_progress_lines_and_end_line(smoke):
-    run = smoke.get("fudrl_scratch")  # --no-cuda
-    lines = run.stdout.splitlines()
+@pytest.mark.runs("fudrl_scratch", "furl_scratch")
+def test_start_block_progress_lines_and_end_line(runs):
+    run = runs.get("fudrl_scratch")  # --no-cuda
+    lines = run.stdout[0].splitlines()
     assert f"run folder    {run.run_dir}" in lines
     (device,) = [line for line in lines if line.startswith("device ")]
     assert "CPU" in device and "(CUDA)" not in device
@@ -313,22 +216,28 @@ def test_start_block_progress_lines_and_end_line(smoke):
 
     progress = [PROGRESS.match(line) for line in lines if line.startswith("step ")]
     assert all(progress), [line for line in lines if line.startswith("step ")]
-    assert [int(m["step"].replace(",", "")) for m in progress] == list(range(LOG_EVERY, STEPS + 1, LOG_EVERY))
+    assert [int(m["step"].replace(",", "")) for m in progress] == list(range(LOG_EVERY, run.spec.total + 1, LOG_EVERY))
     assert [m["pct"] for m in progress][-1] == "100.0" and all(float(m["sps"]) > 0 for m in progress)
+    # before learning_starts the ETA is the random phase's only; after it, the whole run's at the training speed
+    for m in progress:
+        step = int(m["step"].replace(",", ""))
+        if step < run.spec.learning_starts:
+            assert re.fullmatch(r"ETA random phase \d+:\d\d:\d\d \(training speed not yet known\)", m["eta"]), m[0]
+        elif step > run.spec.learning_starts:
+            assert re.fullmatch(r"ETA \d+:\d\d:\d\d", m["eta"]), m[0]
 
     done = [line for line in lines if line.startswith("done: ")]
-    assert len(done) == 1 and re.fullmatch(
-        rf"done: {re.escape(str(run.run_dir))} ras_at_budget=0\.0 ttfs=None sps=\d+\.\d wall_time=\d+:\d\d:\d\d", done[0]
-    ), done
+    end = rf"done: {re.escape(str(run.run_dir))} ras_at_budget=0\.0 ttfs=None sps=\d+\.\d wall_time=\d+:\d\d:\d\d"
+    assert len(done) == 1 and re.fullmatch(end, done[0]), done
     summary = run.summary
     assert summary["wall_time_s"] > 0 and summary["device"] == "cpu" and summary["device_name"].startswith("CPU")
 
-    asked = smoke.get("furl_scratch")  # CUDA asked for (the default)
+    asked = runs.get("furl_scratch")  # CUDA asked for (the default)
     if not torch.cuda.is_available():
-        assert "CUDA is not available: THIS RUN IS ON THE CPU" in asked.stdout
+        assert "CUDA is not available: THIS RUN IS ON THE CPU" in asked.stdout[0]
         assert asked.summary["device"] == "cpu"
     else:
-        assert "(CUDA)" in asked.stdout and asked.summary["device"] == "cuda"
+        assert "(CUDA)" in asked.stdout[0] and asked.summary["device"] == "cuda"
 
 
 def test_start_block_warns_when_the_load_exceeds_the_cores(monkeypatch, capsys, tmp_path):
@@ -348,41 +257,22 @@ def test_start_block_warns_when_the_load_exceeds_the_cores(monkeypatch, capsys, 
     assert "WARNING" not in out and "CUDA is not available" not in out
 
 
-def test_progress_speed_is_over_a_recent_window(monkeypatch):
-    """The random phase runs far faster than training: the speed and the ETA come from the last marks only."""
-    from fudrl_utils import records
-
-    clock = [100.0]
-    monkeypatch.setattr(records, "time", types.SimpleNamespace(time=lambda: clock[0]))
-    progress = records.Progress(total=10_000, window=2)
-    for step in (1000, 2000, 3000):  # 1,000 steps/s
-        clock[0] += 1
-        progress.mark(step)
-    for step in (3010, 3020):  # then 10 steps/s
-        clock[0] += 1
-        sps = progress.mark(step)
-    assert sps == pytest.approx(10.0)  # the window of the last 2 marks, not 3,020 steps over 5 s
-    assert progress.rate(3020) == pytest.approx(3020 / 5)
-    line = progress.line(3020, sps, success="0.000", stage=1)
-    assert line == "step 3,020/10,000 (30.2%) | 10.0 steps/s | elapsed 0:00:05 | ETA 0:11:38 | success 0.000 | stage 1"
-
-    resumed = records.Progress(total=10_000, start_step=3020, elapsed=3600.0)  # a resumed run: elapsed goes on
-    clock[0] += 10
-    assert resumed.rate(3120) == pytest.approx(10.0) and resumed.line(3120, 10.0).split(" | ")[2] == "elapsed 1:00:10"
-
-
 # ---------------------------------------------------------------------------------------------------------------
 # The agent a run leaves
 
 
-@uses("fudrl_scratch")
-def test_agent_of_a_run_evaluates(smoke):
-    run = smoke.get("fudrl_scratch")
+@pytest.mark.runs("fudrl_scratch")
+def test_agent_of_a_run_evaluates(runs):
+    run = runs.get("fudrl_scratch")
+    agent = torch.load(run.run_dir / "agent.pt", map_location="cpu", weights_only=True)
+    assert (agent["script"], agent["global_step"], agent["emb_dim"]) == ("sac_fudrl.py", run.spec.total, 64)
     proc = run_python("tools/evaluate.py", run.run_dir, "--episodes", 1, "--device", "cpu", timeout=300)
     assert proc.returncode == 0, proc.stdout[-2000:] + proc.stderr[-2000:]
-    assert re.search(r"^success_rate=\d\.\d{3} \(\d/1\)", proc.stdout, re.M), proc.stdout
     result = json.loads((run.run_dir / "eval.json").read_text())
-    assert 0.0 <= result["success_rate"] <= 1.0
+    (episode,) = result["results"]
+    assert re.search(rf"^success_rate={episode['success']:.3f} \({episode['success']}/1\)", proc.stdout, re.M)
+    assert result["success_rate"] == episode["success"] and result["global_step"] == run.spec.total
+    assert episode["length"] == 500 and (episode["first_success_step"] is None) == (episode["success"] == 0)
 
 
 # ---------------------------------------------------------------------------------------------------------------
@@ -390,41 +280,39 @@ def test_agent_of_a_run_evaluates(smoke):
 
 
 @pytest.mark.parametrize("config", PRELOAD)
-def test_preload_run_starts_in_stage2_with_relay_off(smoke, config):
-    run = smoke.get(config)
-    assert re.fullmatch(rf"door-open__{Path(CONFIGS[config][0]).stem}__0__\d+", run.run_dir.name)
+def test_preload_run_starts_in_stage2_with_relay_off(runs, config):
+    run = runs.get(config)
     # no --num-preload: every successful episode of the file (6 of its 7), with a line that says how many
-    (line,) = [line for line in run.stdout.splitlines() if line.startswith("preloaded ")]
-    assert line.startswith(f"preloaded {PRELOAD_EPISODES} successful episodes of {smoke.positives}"), line
-    assert "(3000 transitions, 3000 positive frames" in line
-    assert "stage 2, relay off" in run.stdout
-    (row,) = run.rows
-    assert row["success"] == "0", "a random policy opened the door: the checks below assume a failed episode"
-    assert (row["stage"], row["relay"]) == ("2", "0")
+    (line,) = [line for line in run.stdout[0].splitlines() if line.startswith("preloaded ")]
+    assert line.startswith(f"preloaded {PRELOAD_EPISODES} successful episodes of {runs.positives}"), line
+    # every frame of the 6 whole episodes is a positive (3,000), a valid anchor from in-episode index 10 on
+    assert "(3000 transitions, 3000 positive frames, 2940 valid anchors; rule whole-episode)" in line, line
+    assert "stage 2, relay off" in run.stdout[0]
+    assert {(r["stage"], r["relay"]) for r in run.rows} == {("2", "0")}
     summary = run.summary
-    assert (summary["positive_frames"], summary["negative_frames"]) == (3000, 500)
+    assert (summary["positive_frames"], summary["negative_frames"]) == (3000, 500 * len(run.rows))
     assert summary["args"]["num_preload"] is None
 
 
 @pytest.mark.parametrize("config", PRELOAD)
-def test_preload_run_logs_stage2_head_losses(smoke, config):
-    run = smoke.get(config)
+def test_preload_run_logs_stage2_head_losses(runs, config):
+    run = runs.get(config)
     tags = run.tags()
-    assert [s for s, _ in read_scalars(run.run_dir, "losses/head_positional_stage2")] == LOGGED_STEPS
+    assert [s for s, _ in run.scalars("losses/head_positional_stage2")] == run.spec.logged_steps
     assert "losses/head_positional_stage1" not in tags
     if config == "furl_preload":
         assert not any("directional" in t for t in tags)
     else:
-        assert [s for s, _ in read_scalars(run.run_dir, "losses/head_directional_stage2")] == LOGGED_STEPS
+        assert [s for s, _ in run.scalars("losses/head_directional_stage2")] == run.spec.logged_steps
         assert "losses/head_directional_stage1" not in tags
         for tag in ("rewards/r_D_mean", "rewards/r_D_high_count", "rewards/r_D_high_frac", "rewards/r_D_batch_mean"):
             assert tag in tags, tag
 
 
 @pytest.mark.parametrize("config", PRELOAD + ["fudrl_scratch"])
-def test_episode_row_and_trace_of_the_failed_episode(smoke, config):
-    run = smoke.get(config)
-    (row,) = run.rows
+def test_episode_row_and_trace_of_the_failed_episode(runs, config):
+    run = runs.get(config)
+    row = run.rows[-1]  # the last failed episode: traces/last_failure.csv
     directional = config != "furl_preload"
     columns, trace = read_trace(run.run_dir / "traces" / "last_failure.csv")
     if directional:
@@ -445,10 +333,10 @@ def test_episode_row_and_trace_of_the_failed_episode(smoke, config):
 
 
 @pytest.mark.parametrize("config", PRELOAD)
-def test_episodic_return_is_the_shaped_reward_of_the_script(smoke, config):
+def test_episodic_return_is_the_shaped_reward_of_the_script(runs, config):
     """r = r_task + rho * (r_P + lam * r_D) summed over the episode; no_positional drops r_P, FuRL has no r_D."""
-    run = smoke.get(config)
-    (row,) = run.rows
+    run = runs.get(config)
     args = run.summary["args"]
-    # r_D_mean is logged to 6 decimals: off by 5e-7 at most, times 500 * rho * lam (2,000 for lam = 80) = 1e-3
-    assert float(row["episodic_return"]) == pytest.approx(shaped_return_from_means(config, row, args), abs=2e-3)
+    for row in run.rows:
+        # r_D_mean is logged to 6 decimals: off by 5e-7 at most, times 500 * rho * lam (2,000 for lam = 80) = 1e-3
+        assert float(row["episodic_return"]) == pytest.approx(shaped_return_from_means(config, row, args), abs=2e-3)
