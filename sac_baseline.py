@@ -14,7 +14,7 @@ import math
 import random
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Literal, Optional
+from typing import Optional
 
 import numpy as np
 import torch
@@ -24,7 +24,9 @@ import tyro
 
 from fudrl_utils import checks, positives_file, records, resume
 
-# The six paper tasks: goal text l_g (FuRL code) and task-specific baseline text l_b (authors' code).
+# The default texts of a task (--goal-text and --baseline-text replace them). The paper's six tasks: goal text l_g
+# (FuRL code) and task-specific baseline text l_b (authors' code); then FuRL's goal texts of four more tasks, which
+# have no l_b of their own. Any other MetaWorld v3 task runs with the texts given on the command line.
 TASK_TEXTS = {
     "drawer-open": ("open a drawer", "closed drawer"),
     "door-open": ("open a door with a revolving joint", "closed door with a revolving joint"),
@@ -32,11 +34,11 @@ TASK_TEXTS = {
     "window-close": ("push and close a window", "open window"),
     "push": ("push the puck to a goal", "puck on table not at goal"),
     "button-press-topdown": ("press a button from the top", "unpressed button"),
+    "drawer-close": ("push and close a drawer", None),
+    "reach": ("reach a goal position", None),
+    "pick-place": ("pick and place a puck to a goal", None),
+    "peg-insert-side": ("insert a peg sideways", None),
 }
-Task = Literal[
-    "drawer-open", "door-open", "window-open", "window-close", "push", "button-press-topdown",
-    "drawer-open-v3", "door-open-v3", "window-open-v3", "window-close-v3", "push-v3", "button-press-topdown-v3",
-]
 MAX_EPISODE_STEPS = 500  # MetaWorld's max_path_length: truncation, never termination
 
 
@@ -72,8 +74,8 @@ class Args:
     """continue the run in this run folder from its checkpoint.pt (the budget may change, nothing else)"""
 
     # Algorithm specific arguments
-    task: Task = "door-open"
-    """MetaWorld v3 task"""
+    task: str = "door-open"
+    """MetaWorld v3 task, short (door-open) or full (door-open-v3) name: the paper's six or any other of the 50"""
     total_timesteps: int = 500_000
     """total environment steps of the run (the paper's budget: 500k = 1,000 episodes)"""
     buffer_size: int = 1_000_000
@@ -307,7 +309,6 @@ ARG_RANGES = {  # every float must also be finite
 
 def check_args(args: Args) -> None:
     """Every bad input is one line here, before anything heavy runs or anything is written."""
-    args.task = checks.resolve_task(args.task, TASK_TEXTS)
     checks.check_ranges(args, ARG_RANGES)
     checks.check_exp_name(args.exp_name)
     if args.total_timesteps <= args.learning_starts:
@@ -321,6 +322,7 @@ def check_args(args: Args) -> None:
     checks.check_file(args.preload_positives, "--preload-positives")
     if args.resume is None:
         checks.check_writable_dir(args.output_dir, "--output-dir")
+    args.task = checks.resolve_task(args.task)  # last: it imports MetaWorld for its list of tasks
 
 
 # TRY NOT TO MODIFY: the loop's bookkeeping
@@ -383,7 +385,8 @@ def main(args: Args) -> dict:
         elapsed, obs, ep_success = loop["elapsed"], loop["obs"], loop["ep_success"]
     log = records.EpisodeLog(run_dir / "episodes.csv", EPISODE_FIELDS, keep_rows=ckpt["loop"]["log_rows"] if ckpt else None)
     start_step = ckpt["loop"]["global_step"] if ckpt else 0
-    progress, stop = records.Progress(args.total_timesteps, start_step, elapsed), resume.Preemption()
+    progress = records.Progress(args.total_timesteps, start_step, elapsed, learning_starts=args.learning_starts)
+    stop = resume.Preemption()
     loop_state = lambda: {"elapsed": progress.elapsed(), "obs": obs, "ep_success": ep_success, "log_rows": len(log)}  # noqa: E731
 
     # TRY NOT TO MODIFY: start the game

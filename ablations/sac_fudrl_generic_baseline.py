@@ -27,7 +27,9 @@ import tyro
 
 from fudrl_utils import PROJECT_VERSION, checks, positives_file, records, resume, weights
 
-# The six paper tasks: goal text l_g (FuRL code) and task-specific baseline text l_b (authors' code).
+# The default texts of a task (--goal-text and --baseline-text replace them). The paper's six tasks: goal text l_g
+# (FuRL code) and task-specific baseline text l_b (authors' code); then FuRL's goal texts of four more tasks, which
+# have no l_b of their own. Any other MetaWorld v3 task runs with the texts given on the command line.
 TASK_TEXTS = {
     "drawer-open": ("open a drawer", "closed drawer"),
     "door-open": ("open a door with a revolving joint", "closed door with a revolving joint"),
@@ -35,11 +37,11 @@ TASK_TEXTS = {
     "window-close": ("push and close a window", "open window"),
     "push": ("push the puck to a goal", "puck on table not at goal"),
     "button-press-topdown": ("press a button from the top", "unpressed button"),
+    "drawer-close": ("push and close a drawer", None),
+    "reach": ("reach a goal position", None),
+    "pick-place": ("pick and place a puck to a goal", None),
+    "peg-insert-side": ("insert a peg sideways", None),
 }
-Task = Literal[
-    "drawer-open", "door-open", "window-open", "window-close", "push", "button-press-topdown",
-    "drawer-open-v3", "door-open-v3", "window-open-v3", "window-close-v3", "push-v3", "button-press-topdown-v3",
-]
 MAX_EPISODE_STEPS = 500  # MetaWorld's max_path_length: truncation, never termination
 
 
@@ -75,8 +77,8 @@ class Args:
     """continue the run in this run folder from its checkpoint.pt (the budget may change, nothing else)"""
 
     # Algorithm specific arguments
-    task: Task = "door-open"
-    """MetaWorld v3 task"""
+    task: str = "door-open"
+    """MetaWorld v3 task, short (door-open) or full (door-open-v3) name: the paper's six or any other of the 50"""
     total_timesteps: int = 500_000
     """total environment steps of the run (the paper's budget: 500k = 1,000 episodes)"""
     buffer_size: int = 500_000
@@ -107,6 +109,10 @@ class Args:
     """window w (episodes) of the running average success RAS(e; w)"""
 
     # VLM reward arguments
+    goal_text: Optional[str] = None
+    """goal text l_g (default: the task's in TASK_TEXTS; a task without one needs this flag)"""
+    baseline_text: tyro.conf.Fixed[str] = "robot arm beside table"  # ABLATION: the generic l_b, fixed (Tables IV-VI)
+    """baseline text l_b of d = g - b (Eq. 1); unset: the task's own in TASK_TEXTS (only the paper's six have one)"""
     vlm: str = "liv"
     """VLM: `liv` (the paper's), `openclip:MODEL:PRETRAINED`, `random:tiny` or `random:RN50` (random weights)"""
     vlm_checkpoint: Optional[str] = None
@@ -208,16 +214,27 @@ def image_pipeline(args) -> dict:
             "flip": "vertical", "render_quality": args.render_quality}
 
 
-def goal_frame(env, render: FrameRenderer, task: str) -> np.ndarray:
-    """o_g: the first successful frame of MetaWorld's scripted expert in the training env itself (same seed).
+def expert_policy(task: str):
+    """MetaWorld's scripted expert of a task, by MetaWorld's own map from env names to policies (the class name is not
+    always the task's in title case: peg-insert-side's is SawyerPegInsertionSideV3Policy)."""
+    import metaworld.policies
+
+    if f"{task}-v3" not in metaworld.policies.ENV_POLICY_MAP:
+        checks.fail(f"MetaWorld has no scripted expert for {task}: no goal image o_g")
+    return metaworld.policies.ENV_POLICY_MAP[f"{task}-v3"]()
+
+
+def run_expert(env, task: str) -> None:
+    """Reset the env and roll the task's scripted expert up to its first successful step, where the env is left; an
+    expert that does not succeed within 500 steps with this seed stops the run in one line.
 
     The expert reads the goal from the observation, so it gets the goal-visible observation; the agent never does.
     """
-    import metaworld.policies
+    import mujoco
 
-    policy = getattr(metaworld.policies, "Sawyer" + task.title().replace("-", "") + "V3Policy")()
+    policy = expert_policy(task)
     obs, _ = env.reset()
-    render.after_reset()
+    mujoco.mj_forward(env.unwrapped.model, env.unwrapped.data)  # as FrameRenderer.after_reset
     for _ in range(MAX_EPISODE_STEPS):
         obs_with_goal = obs.copy()
         obs_with_goal[-3:] = env.unwrapped._get_pos_goal()
@@ -226,8 +243,16 @@ def goal_frame(env, render: FrameRenderer, task: str) -> np.ndarray:
             action = np.clip(policy.get_action(obs_with_goal), -1.0, 1.0)
         obs, _, _, _, info = env.step(action)
         if info["success"]:
-            return render()
-    checks.fail(f"the scripted expert of {task} did not succeed within {MAX_EPISODE_STEPS} steps: no goal image o_g")
+            return
+    checks.fail(f"the scripted expert of {task} does not succeed within {MAX_EPISODE_STEPS} steps with this --seed: "
+                "no goal image o_g")
+
+
+def goal_frame(env, render: FrameRenderer, task: str) -> np.ndarray:
+    """o_g: the first successful frame of MetaWorld's scripted expert in the training env itself (same seed)."""
+    run_expert(env, task)
+    return render()
+
 
 
 # TRY NOT TO MODIFY: the VLM, frozen: s = phi_I(o), g = phi_L(l) (weights: fudrl_utils/weights.py)
@@ -655,7 +680,6 @@ ARG_RANGES = {  # every float must also be finite
 
 def check_args(args: Args) -> None:
     """Every bad input is one line here, before anything heavy runs or anything is written."""
-    args.task = checks.resolve_task(args.task, TASK_TEXTS)
     checks.check_ranges(args, ARG_RANGES)
     checks.check_exp_name(args.exp_name)
     if args.total_timesteps <= args.learning_starts:
@@ -673,6 +697,10 @@ def check_args(args: Args) -> None:
     if args.resume is None:
         checks.check_writable_dir(args.output_dir, "--output-dir")
         checks.check_new_file(args.save_positives, "--save-positives", args.overwrite)
+    args.task = checks.resolve_task(args.task)  # last: it imports MetaWorld for its list of tasks
+    goal_text, baseline_text = TASK_TEXTS.get(args.task, (None, None))
+    args.goal_text = checks.task_text(args.goal_text, goal_text, args.task, "--goal-text")
+    args.baseline_text = checks.task_text(args.baseline_text, baseline_text, args.task, "--baseline-text")
 
 
 # TRY NOT TO MODIFY: the loop's bookkeeping
@@ -736,17 +764,20 @@ def main(args: Args) -> dict:
     if args.resume is not None:
         args, ckpt = resume.resume_args(args, Args(), Path(__file__).stem)
     check_args(args)
+    texts = {"goal_text": args.goal_text, "baseline_text": args.baseline_text}  # l_g, l_b
     preload = None
     if args.preload_positives and ckpt is None:  # read and check before any heavy work
         preload = positives_file.load(args.preload_positives, args.task, args.seed, args.num_preload, MAX_EPISODE_STEPS, args.vlm)
         positives_file.check_pipeline(preload["meta"], image_pipeline(args))
+        positives_file.check_texts(preload["meta"], texts)
         positives_file.check_fits(preload, args.buffer_size)
+    run_expert(make_env(args.task, args.seed), args.task)  # o_g's rollout, now: a failing expert writes nothing
     device = records.pick_device(args.cuda)
     vlm = load_vlm(args.vlm, args.vlm_checkpoint, args.seed, device, args.vlm_dtype)  # no weights: one line, in seconds
     if preload is not None:
         positives_file.check_vlm(preload["meta"], vlm.dim, vlm.fingerprint, args.vlm)
     vlm_line = f"{args.vlm} ({vlm.dim}-d, image tower in {str(vlm.dtype).split('.')[-1]})"
-    run_dir, writer, start = records.open_run(args, device, ckpt, {"VLM": vlm_line})
+    run_dir, writer, start = records.open_run(args, device, ckpt, {"VLM": vlm_line, **texts})
 
     # TRY NOT TO MODIFY: seeding
     random.seed(args.seed)
@@ -764,11 +795,9 @@ def main(args: Args) -> dict:
     agent = SAC(obs_dim, act_dim, args, device)  # the VLM agent: evaluated and logged
     relay_agent = SAC(obs_dim, act_dim, args, device) if args.relay else None  # learns from r_task only
     render = FrameRenderer(env, args.render_quality)  # after the optimizers: see FrameRenderer
-    goal_text, baseline_text = TASK_TEXTS[args.task]
-    baseline_text = "robot arm beside table"  # ABLATION: one generic l_b for every task (Tables IV-VI)
     s_g = vlm.encode_images(goal_frame(env, render, args.task)[None])  # (1, d)
-    g = vlm.encode_texts([goal_text])  # (1, d)
-    d = g - vlm.encode_texts([baseline_text])  # Eq. 1: d = g - b, the desired change on the text side
+    g = vlm.encode_texts([args.goal_text])  # (1, d)
+    d = g - vlm.encode_texts([args.baseline_text])  # Eq. 1: d = g - b, the desired change on the text side
     rb = EmbeddingReplayBuffer(args.buffer_size, obs_dim, act_dim, vlm.dim, device, args.k)
     positives, negatives = ranking_buffers(args, vlm.dim, device)
     ep = EpisodeFrames(vlm.dim, device)
@@ -783,7 +812,7 @@ def main(args: Args) -> dict:
     saver = None
     if args.save_positives:
         meta = {"task": args.task, "seed": args.seed, "vlm": args.vlm, "vlm_fingerprint": vlm.fingerprint,
-                "emb_dim": vlm.dim, "image": image_pipeline(args), "project_version": PROJECT_VERSION}
+                "emb_dim": vlm.dim, "image": image_pipeline(args), "project_version": PROJECT_VERSION, **texts}
         saver = positives_file.Writer(args.save_positives, meta)
         if ckpt is None:  # --overwrite: an old file must not outlive a run that saves nothing
             Path(args.save_positives).unlink(missing_ok=True)
@@ -798,7 +827,8 @@ def main(args: Args) -> dict:
             saver.episodes = loop["saved_episodes"]
     log = records.EpisodeLog(run_dir / "episodes.csv", EPISODE_FIELDS, keep_rows=ckpt["loop"]["log_rows"] if ckpt else None)
     start_step = ckpt["loop"]["global_step"] if ckpt else 0
-    progress, stop = records.Progress(args.total_timesteps, start_step, elapsed), resume.Preemption()
+    progress = records.Progress(args.total_timesteps, start_step, elapsed, learning_starts=args.learning_starts)
+    stop = resume.Preemption()
     loop_state = lambda: {"elapsed": progress.elapsed(), "stage": stage, "relay_on": relay_on, "obs": obs,  # noqa: E731
                           "relay_freq": relay_freq, "log_rows": len(log), "saved_episodes": saver and saver.episodes}
     print(f"stage {stage}, relay {'on' if relay_on else 'off'}")

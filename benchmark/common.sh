@@ -7,12 +7,16 @@
 #   --workers N    [WORKERS] run N commands at once on this machine (default 1); with N > 1 each run's
 #                            console output goes to OUTPUT_DIR/logs/
 #   --seeds "0 1"  [SEEDS]   seeds (default "0 1 2 3")
-#   --tasks "..."  [TASKS]   tasks (default: the paper's six)
+#   --tasks "..."  [TASKS]   tasks (default: the paper's six): any MetaWorld v3 task names, short or -v3
 #   --budget N     [BUDGET]  env steps per run (default 500000)
 #   --output-dir D [OUTPUT_DIR] parent folder of the run folders (default runs)
 #   --positives D  [POSITIVES]  folder of the Stage-1 positives files {task}__{seed}.npz (default positives)
 #   --extra "ARGS" [EXTRA]   appended to every command (so it wins over the script's flags),
-#                            e.g. "--vlm random:tiny --render-quality fast"
+#                            e.g. "--vlm random:tiny --render-quality fast"; split into words as a shell
+#                            splits them (quotes group, nothing is expanded), so texts pass through:
+#                            "--goal-text 'close a drawer' --baseline-text 'open drawer'". --goal-text and
+#                            --baseline-text go only to the scripts that take them (not sac_baseline.py; no
+#                            --baseline-text for sac_furl.py and the generic-baseline ablations)
 #   --python PATH  [PYTHON]  interpreter (default .venv/bin/python if it exists, else python)
 #   --skip-done              skip runs whose OUTPUT_DIR/{task}__{exp_name}__{seed}__*/summary.json exists, and
 #                            resume interrupted ones: a run folder with checkpoint.pt and no summary.json (the
@@ -93,6 +97,63 @@ parse_args() {
         echo "error: --workers must be a positive integer, got '$WORKERS'" >&2
         exit 2
     fi
+    split_extra
+    check_tasks
+}
+
+# EXTRA_ARGS: --extra split into words as a shell splits a command line (xargs's quoting: '...' and "..." group
+# words, nothing is expanded or run).
+EXTRA_ARGS=()
+split_extra() {
+    local words
+    [[ -n "${EXTRA//[[:space:]]/}" ]] || return 0
+    if ! words="$(xargs -n 1 printf '%s\n' <<<"$EXTRA" 2>/dev/null)"; then
+        echo "error: --extra has an unmatched quote: $EXTRA" >&2
+        exit 2
+    fi
+    mapfile -t EXTRA_ARGS <<<"$words"
+}
+
+# TASKS as short names (the run folders use them); names outside the paper's six are checked against MetaWorld's
+# list of v3 tasks, one line for an unknown one.
+check_tasks() {
+    local task short=() others=()
+    for task in $TASKS; do
+        short+=("${task%-v3}")
+        [[ " $ALL_TASKS " == *" ${task%-v3} "* ]] || others+=("${task%-v3}")
+    done
+    TASKS="${short[*]}"
+    if ((${#others[@]})); then
+        MUJOCO_GL="${MUJOCO_GL:-egl}" "$PYTHON" -c 'import sys; from fudrl_utils import checks
+for task in sys.argv[1:]: checks.resolve_task(task)' "${others[@]}" >&2 || exit 2
+    fi
+}
+
+# script_extra SCRIPT: the words of --extra for one script, into the caller's `extra`. A --goal-text or
+# --baseline-text goes only to a script whose Args has that field as an optional text (sac_baseline.py has no
+# texts; sac_furl.py and the generic-baseline ablations no settable l_b); the first one held back says so.
+declare -A HELD_BACK=()
+script_extra() {
+    local script="$1" i=0 word flag field n
+    while ((i < ${#EXTRA_ARGS[@]})); do
+        word="${EXTRA_ARGS[i]}"
+        flag="${word%%=*}"
+        if [[ "$flag" == --goal-text || "$flag" == --baseline-text ]]; then
+            field="${flag#--}"
+            if ! grep -q "^    ${field//-/_}: Optional\[str\]" "$script"; then
+                n=2
+                [[ "$word" == *=* ]] && n=1
+                if [[ -z "${HELD_BACK[$script$flag]:-}" ]]; then
+                    echo "note: $flag is not passed to $script, which does not take it" >&2
+                    HELD_BACK[$script$flag]=1
+                fi
+                i=$((i + n))
+                continue
+            fi
+        fi
+        extra+=("$word")
+        i=$((i + 1))
+    done
 }
 
 # The Stage-1 positives file of a task and seed.
@@ -125,7 +186,7 @@ add_run() {
         resume="$(resume_dir "$key")"
     fi
     local extra=()
-    read -ra extra <<<"$EXTRA"
+    script_extra "$script"
     local words=("$PYTHON" "$script" --task "$task" --seed "$seed" --exp-name "$exp_name"
         --total-timesteps "$BUDGET" --output-dir "$OUTPUT_DIR" "$@" "${extra[@]}")
     if [[ -n "$resume" ]]; then

@@ -27,6 +27,8 @@ successful episode, mean ± std over the seeds that succeeded (std with ddof = 0
 paper's, which varies by task (Sec. V-C; the steps of the authors' analysis code: drawer-open 150k, door-open
 200k, window-open 100k, window-close 100k, push 497.5k, button-press-topdown 200k); `--budget run` takes each run's
 --total-timesteps, `--budget N` any number of steps.
+Tasks outside the paper's six get columns of their own, without paper numbers (their `--budget paper` is 500k
+steps, the paper's training budget), after the paper's tasks; an average over them is not compared with the paper's.
 """
 import argparse
 import csv
@@ -294,9 +296,12 @@ def ras_table(title: str, rows: dict, settings: dict, budget, w: int, paper=None
             text = "" if v is None else f"{v:.1f}"
             if v is not None and len(cells) > 1 and round(v, 1) == best[c]:
                 text = f"**{text}**"
-            if c == "avg" and len(values) - 1 < len(TASKS):
+            outside = [t for t in values if t not in TASKS and t != "avg"]  # tasks the paper has no numbers for
+            if c == "avg" and outside:
+                text += f" ({len(values) - 1} tasks, {len(outside)} not in the paper)"
+            elif c == "avg" and len(values) - 1 < len(TASKS):
                 text += f" ({len(values) - 1}/{len(TASKS)} tasks)"
-            p = None if paper is None or v is None else paper_entry(*paper, label, c)
+            p = None if paper is None or v is None or (c == "avg" and outside) else paper_entry(*paper, label, c)
             if p is not None:
                 text += f" vs {p:.1f} ({v - p:+.1f})"
             row.append(text)
@@ -308,7 +313,8 @@ def ras_table(title: str, rows: dict, settings: dict, budget, w: int, paper=None
 
 def ttfs_table(title: str, rows: dict, settings: dict, paper=None) -> str:
     """TTFS mean ± std over the seeds that succeeded; seeds that never did are counted apart."""
-    columns = [t for t in TASKS if any(t in settings.get(e, {}) for e in rows)]
+    found = {t for e in rows for t in settings.get(e, {})}
+    columns = [t for t in TASKS if t in found] + sorted(found - set(TASKS))  # the paper's tasks first
     table = []
     for exp_name, label in rows.items():
         if exp_name not in settings:
@@ -480,18 +486,19 @@ def write_figures(settings: dict, others: dict, run6: Optional[Run], out: Path, 
     import matplotlib
 
     matplotlib.use("Agg")
+    tasks = TASKS + sorted({t for by_task in settings.values() for t in by_task} - set(TASKS))  # the paper's first
     figures = [
-        plot_curves(settings, [FIG3_EXP], TASKS, w, out / "fig3.png",
+        plot_curves(settings, [FIG3_EXP], tasks, w, out / "fig3.png",
                     "Fig. 3: FuRL rho=0.05 from scratch, running-average success and TTFS per seed", per_seed=True),
         plot_curves(settings, FIG4_EXPS, FIG4_TASKS, w, out / "fig4.png",
                     "Fig. 4: FuD-RL (red), FuRL (blue), SAC (green), mean over seeds", max_cols=1),
     ]
     for table_id, (title, _, rows) in TABLES.items():
         if table_id != "table1":
-            figures.append(plot_curves(settings, list(rows), TASKS, w, out / f"curves_{table_id}.png",
+            figures.append(plot_curves(settings, list(rows), tasks, w, out / f"curves_{table_id}.png",
                                        title.split(",")[0]))
     if others:
-        figures.append(plot_curves(settings, list(others), TASKS, w, out / "curves_other.png", "Other settings"))
+        figures.append(plot_curves(settings, list(others), tasks, w, out / "curves_other.png", "Other settings"))
     if run6 is not None:
         figures.append(plot_traces(run6, read_traces(run6), threshold, out / "fig6.png"))
     return "### Figures\n\n" + "\n".join(f"![{f.stem}]({f.name})" for f in figures if f is not None)
@@ -503,7 +510,7 @@ def build_report(runs: dict, out: Path, budget: Optional[int], w: int, threshold
     out.mkdir(parents=True, exist_ok=True)
     settings = by_setting(runs)
     budget_text = {"paper": "the task's budget of the paper (" + ", ".join(f"{t} {b / 1000:g}k" for t, b in
-                   PAPER_BUDGETS.items()) + " steps)", None: "each run's --total-timesteps",
+                   PAPER_BUDGETS.items()) + " steps; 500k for other tasks)", None: "each run's --total-timesteps",
                    "run": "each run's --total-timesteps"}.get(budget, f"{budget} steps")  # fmt: skip
     sections = [f"# FuD-RL reproduction: Section V\n\nRuns: {len(runs)}. RAS at the episode ending closest to "
                 f"{budget_text}, w = {w} episodes; mean over seeds. Best entry of each column in **bold**."

@@ -244,17 +244,20 @@ def instrument(module, prof: Profiler) -> dict:
 
     make_env = module.make_env
     module.make_env = lambda task, seed: prof.timed_env(make_env(task, seed))
-    if hasattr(module, "goal_frame"):
-        goal_frame = module.goal_frame
-
-        def uncounted_goal_frame(*args, **kwargs):
-            prof.counting = False  # the expert's steps are not loop steps
+    def uncounted(fn):
+        @functools.wraps(fn)
+        def wrapper(*args, **kwargs):
+            counting, prof.counting = prof.counting, False  # the expert's steps are not loop steps
             try:
-                return goal_frame(*args, **kwargs)
+                return fn(*args, **kwargs)
             finally:
-                prof.counting = True
+                prof.counting = counting
 
-        module.goal_frame = uncounted_goal_frame
+        return wrapper
+
+    for name in ("goal_frame", "run_expert"):  # the goal image, and its rollout at start-up
+        if hasattr(module, name):
+            setattr(module, name, uncounted(getattr(module, name)))
 
     def keep(cls, key):
         init = cls.__init__

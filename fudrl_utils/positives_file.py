@@ -3,8 +3,9 @@
 One `.npz` (format "fudrl-positives/1"): per transition `obs`, `actions`, `next_obs`, `success` and the frame's
 embedding `emb` (float16, the frame after the step); per episode `reset_emb` (the reset frame o_0) and
 `episode_ends` (cumulative transition counts); and `meta` (JSON): task, seed, VLM id, the VLM weights'
-fingerprint, embedding dim, image pipeline, project version. A file made for another task, seed, VLM or
-pipeline is refused, never mixed in silently.
+fingerprint, embedding dim, image pipeline, project version, and the texts of the run that made it (`goal_text`,
+`baseline_text`). A file made for another task, seed, VLM or pipeline is refused, never mixed in silently; one
+made with other texts is used, and the run says so (its frames and embeddings do not depend on the texts).
 """
 import json
 import os
@@ -88,6 +89,16 @@ def check_pipeline(meta: dict, pipeline: dict) -> None:
             print(f"warning: positives file rendered with quality {image.get(key)!r}, this run uses {want!r}")
         elif image.get(key) != want:
             fail(f"--preload-positives: file made with image {key} {image.get(key)!r}, this run has {want!r}")
+
+
+def check_texts(meta: dict, texts: dict) -> None:
+    """The texts the file records against this run's (`{"goal_text": ..., "baseline_text": ...}`): other texts are
+    allowed, since the frames and their embeddings do not depend on them, and said in one line."""
+    differ = [f"{key} {meta[key]!r} (this run: {text!r})" for key, text in texts.items()
+              if meta.get(key) is not None and meta[key] != text]
+    if differ:
+        print(f"note: the positives file was made with {', '.join(differ)}; it is used all the same (its frames "
+              "do not depend on the texts)")
 
 
 def check_vlm(meta: dict, emb_dim: int, fingerprint: str, vlm: str) -> None:

@@ -53,17 +53,19 @@ class Args:
     """allow --out to replace an existing file"""
     cuda: bool = True
     """use the GPU for the VLM when there is one"""
-
-
-def expert_policy(task: str):
-    """MetaWorld's scripted policy of the task (the one sac_furl.py's goal_frame uses for o_g)."""
-    import metaworld.policies
-
-    return getattr(metaworld.policies, "Sawyer" + task.title().replace("-", "") + "V3Policy")()
+    goal_text: Optional[str] = None
+    """goal text l_g written into the file's metadata (default: the task's in TASK_TEXTS, if it has one); the frames
+    do not depend on it: a run with another l_g loads the file and says so"""
+    baseline_text: Optional[str] = None
+    """baseline text l_b written into the file's metadata (default: the task's in TASK_TEXTS, if it has one)"""
 
 
 def main(args: Args) -> Path:
-    args.task = checks.resolve_task(args.task, furl.TASK_TEXTS)
+    args.task = checks.resolve_task(args.task)
+    policy = furl.expert_policy(args.task)  # MetaWorld's scripted expert, the one sac_furl.py's goal_frame uses
+    goal_text, baseline_text = furl.TASK_TEXTS.get(args.task, (None, None))  # recorded only: see --goal-text
+    texts = (goal_text if args.goal_text is None else args.goal_text,
+             baseline_text if args.baseline_text is None else args.baseline_text)
     if args.episodes < 1 or not np.isfinite(args.noise) or args.noise < 0:
         checks.fail("--episodes must be at least 1 and --noise a finite number >= 0")
     checks.check_file(args.vlm_checkpoint, "--vlm-checkpoint")
@@ -76,9 +78,9 @@ def main(args: Args) -> Path:
     vlm = furl.load_vlm(args.vlm, args.vlm_checkpoint, args.seed, device, args.vlm_dtype)
     env = furl.make_env(args.task, args.seed)
     render = furl.FrameRenderer(env, args.render_quality)
-    policy = expert_policy(args.task)
     meta = {"task": args.task, "seed": args.seed, "vlm": args.vlm, "vlm_fingerprint": vlm.fingerprint, "emb_dim": vlm.dim,
-            "image": furl.image_pipeline(args), "project_version": PROJECT_VERSION, "source": "scripted expert"}  # fmt: skip
+            "image": furl.image_pipeline(args), "project_version": PROJECT_VERSION, "source": "scripted expert",
+            "goal_text": texts[0], "baseline_text": texts[1]}  # fmt: skip
     writer = positives_file.Writer(args.out, meta)
     rng = np.random.default_rng(args.seed)
     written, tried = 0, 0

@@ -1,0 +1,334 @@
+"""Any MetaWorld v3 task, with the user's texts: task names, texts, goal images, records, positives, the kit.
+
+The paper's six tasks keep their texts (SPEC section 4, written out here by hand); FuRL's goal texts of four more
+tasks are the defaults there; every other task needs --goal-text (and --baseline-text for the directional stream).
+"""
+import csv
+import importlib.util
+import json
+import re
+import shlex
+import subprocess
+from dataclasses import fields
+
+import pytest
+import torch
+
+import sac_furl as sf
+from conftest import ROOT, load_script, only_run_dir, read_episodes, read_scalars, run_python, run_script
+from fudrl_utils import checks, positives_file, resume
+
+TINY = ("--vlm", "random:tiny", "--render-quality", "fast", "--no-cuda", "--batch-size", 32)
+SMOKE = (*TINY, "--total-timesteps", 1100, "--learning-starts", 1000, "--log-every", 100)  # two episodes, 100 updates
+# door-close is in neither the paper nor FuRL's text table: both texts come from the command line
+OUTSIDE, OUTSIDE_GOAL, OUTSIDE_BASELINE = "door-close", "close a door", "open door"
+SPEC_TEXTS = {  # SPEC section 4 (FuRL code, authors' code)
+    "drawer-open": ("open a drawer", "closed drawer"),
+    "door-open": ("open a door with a revolving joint", "closed door with a revolving joint"),
+    "window-open": ("push and open a window", "closed window"),
+    "window-close": ("push and close a window", "open window"),
+    "push": ("push the puck to a goal", "puck on table not at goal"),
+    "button-press-topdown": ("press a button from the top", "unpressed button"),
+}
+FURL_GOALS = {  # FuRL's goal texts of tasks outside the paper (issue 17)
+    "drawer-close": "push and close a drawer", "reach": "reach a goal position",
+    "pick-place": "pick and place a puck to a goal", "peg-insert-side": "insert a peg sideways",
+}
+GENERIC = ("ablations/sac_fudrl_generic_baseline.py", "ablations/sac_fudrl_no_positional.py")
+
+
+def checked(script: str, tmp_path, **changes):
+    """The script's Args after its check_args (which resolves the task's name and texts in place)."""
+    module = load_script(script)
+    tiny = {"vlm": "random:tiny"} if "vlm" in {f.name for f in fields(module.Args)} else {}  # sac_baseline: no VLM
+    args = module.Args(output_dir=str(tmp_path / "runs"), **tiny, **changes)
+    module.check_args(args)
+    return args
+
+
+def refused(script: str, tmp_path, capsys, **changes) -> str:
+    """The one `error:` line of a check_args that refuses the arguments."""
+    with pytest.raises(checks.UsageError) as exc:
+        checked(script, tmp_path, **changes)
+    assert exc.value.code == 2
+    lines = capsys.readouterr().err.splitlines()
+    assert lines == [f"error: {exc.value}"]
+    return lines[0]
+
+
+# Task names and texts: in-process, through each script's check_args
+
+
+def test_texts_default_to_the_paper_and_furl_tables(tmp_path):
+    for task, (goal, baseline) in SPEC_TEXTS.items():
+        args = checked("sac_fudrl.py", tmp_path, task=f"{task}-v3")
+        assert (args.task, args.goal_text, args.baseline_text) == (task, goal, baseline)
+    for task, goal in FURL_GOALS.items():
+        args = checked("sac_furl.py", tmp_path, task=task)
+        assert (args.task, args.goal_text) == (task, goal) and not hasattr(args, "baseline_text")
+        args = checked("sac_fudrl.py", tmp_path, task=task, baseline_text="robot arm beside table")
+        assert (args.goal_text, args.baseline_text) == (goal, "robot arm beside table")
+    args = checked("sac_fudrl.py", tmp_path, task="door-open", goal_text="open it", baseline_text="shut")
+    assert (args.goal_text, args.baseline_text) == ("open it", "shut")  # given texts win over the table
+    args = checked("sac_fudrl.py", tmp_path, task=OUTSIDE, goal_text=OUTSIDE_GOAL, baseline_text=OUTSIDE_BASELINE)
+    assert (args.task, args.goal_text, args.baseline_text) == (OUTSIDE, OUTSIDE_GOAL, OUTSIDE_BASELINE)
+    assert checked("sac_baseline.py", tmp_path, task="peg-insert-side-v3").task == "peg-insert-side"  # no texts
+
+
+@pytest.mark.parametrize("script,changes,flag", [
+    ("sac_fudrl.py", {"task": "drawer-close"}, "--baseline-text"),  # FuRL's l_g, no l_b
+    ("sac_fudrl.py", {"task": OUTSIDE, "baseline_text": OUTSIDE_BASELINE}, "--goal-text"),
+    ("sac_furl.py", {"task": OUTSIDE}, "--goal-text"),
+    ("ablations/sac_fudrl_dir_only.py", {"task": "reach"}, "--baseline-text"),
+    ("ablations/sac_fudrl_generic_baseline.py", {"task": OUTSIDE}, "--goal-text"),
+])
+def test_a_missing_text_is_one_line_that_names_its_flag(script, changes, flag, tmp_path, capsys):
+    line = refused(script, tmp_path, capsys, **changes)
+    what = "goal text l_g" if flag == "--goal-text" else "baseline text l_b"
+    assert line.startswith(f"error: task '{changes['task']}' has no default {what}") and line.endswith(f'{flag} "..."')
+
+
+def test_an_empty_text_is_refused(tmp_path, capsys):
+    line = refused("sac_fudrl.py", tmp_path, capsys, task="door-open", baseline_text=" ")
+    assert line == "error: --baseline-text must not be empty"
+
+
+@pytest.mark.parametrize("script", ["sac_baseline.py", "sac_furl.py", "sac_fudrl.py"])
+def test_an_unknown_task_is_one_line_that_names_the_closest(script, tmp_path, capsys):
+    line = refused(script, tmp_path, capsys, task="door-opne")
+    assert line.startswith("error: unknown task 'door-opne': not a MetaWorld v3 task (closest: door-open")
+
+
+def test_an_unknown_task_on_the_command_line(tmp_path):
+    proc = run_script("sac_fudrl.py", "--task", "bogus", *TINY, "--output-dir", tmp_path / "runs", check=False,
+                      timeout=120)
+    lines = proc.stderr.strip().splitlines()
+    assert proc.returncode == 2 and len(lines) == 1, proc.stderr
+    # nothing is close to "bogus": the line lists all 50, sorted
+    assert lines[0].startswith("error: unknown task 'bogus': not a MetaWorld v3 task (the 50: assembly, basketball, ")
+    assert lines[0].endswith("window-close, window-open)")
+    assert not (tmp_path / "runs").exists()
+
+
+def test_metaworld_list_and_experts():
+    names = checks.metaworld_tasks()
+    assert len(names) == 50 and len(set(names)) == 50
+    assert {*SPEC_TEXTS, *FURL_GOALS, OUTSIDE} <= set(names)
+    import metaworld.policies
+
+    # the policy's class name is not always the title case of the task's name: MetaWorld's own map finds it
+    assert type(sf.expert_policy("peg-insert-side")).__name__ == "SawyerPegInsertionSideV3Policy"
+    assert not hasattr(metaworld.policies, "SawyerPegInsertSideV3Policy")
+    for task in SPEC_TEXTS:  # the paper's six: the same class as the title-case lookup the scripts used before
+        before = getattr(metaworld.policies, "Sawyer" + task.title().replace("-", "") + "V3Policy")
+        assert type(sf.expert_policy(task)) is before
+    assert all(f"{task}-v3" in metaworld.policies.ENV_POLICY_MAP for task in names)  # every task has an expert
+
+
+def test_generic_baseline_ablations_keep_their_fixed_l_b(tmp_path):
+    for script in GENERIC:
+        args = checked(script, tmp_path, task="reach")
+        assert (args.goal_text, args.baseline_text) == ("reach a goal position", "robot arm beside table")
+    proc = run_script(GENERIC[0], "--baseline-text", "closed door", "--output-dir", tmp_path / "runs", check=False,
+                      timeout=120)
+    assert proc.returncode == 2 and "Traceback" not in proc.stderr and not (tmp_path / "runs").exists()
+    assert "baseline-text" in proc.stderr
+
+
+# Goal images: the scripted expert of a representative set of tasks, without rendering (the smoke runs below render
+# theirs). GOAL_STEPS: the first successful step with seed 0, from an independent rollout of MetaWorld's own policies.
+GOAL_STEPS = {
+    "drawer-open": 87, "door-open": 75, "window-open": 86, "window-close": 79, "push": 63, "button-press-topdown": 64,
+    "drawer-close": 79, "reach": 51, "pick-place": 52, "peg-insert-side": 95, "door-close": 70, "assembly": 93,
+    "bin-picking": 129, "handle-press": 19,
+}  # all 50 succeed with seed 0 (in 19 to 129 steps); box-close does not with seed 2, pick-place-wall with seed 4
+NO_GOAL_IMAGE = [("box-close", 2)]
+
+
+@pytest.mark.parametrize("task", sorted(GOAL_STEPS))
+def test_the_expert_reaches_the_goal_image(task):
+    env = sf.make_env(task, 0)
+    sf.run_expert(env, task)
+    assert env.unwrapped.curr_path_length == GOAL_STEPS[task]
+
+
+@pytest.mark.parametrize("task,seed", NO_GOAL_IMAGE)
+def test_a_task_whose_expert_fails_is_one_line(task, seed, tmp_path, capsys):
+    with pytest.raises(checks.UsageError):
+        sf.run_expert(sf.make_env(task, seed), task)
+    assert capsys.readouterr().err.splitlines() == [
+        f"error: the scripted expert of {task} does not succeed within 500 steps with this --seed: no goal image o_g"]
+    # and a run stops with it before anything is written
+    args = sf.Args(task=task, seed=seed, goal_text="x", vlm="random:tiny", output_dir=str(tmp_path / "runs"))
+    with pytest.raises(checks.UsageError):
+        sf.main(args)
+    assert not (tmp_path / "runs").exists()
+
+
+# Runs on tasks outside the paper (end to end in subprocesses: marked slow)
+
+
+@pytest.mark.slow
+def test_fudrl_runs_a_task_outside_the_paper_with_both_texts(tmp_path):
+    out = tmp_path / "runs"
+    proc = run_script("sac_fudrl.py", "--task", f"{OUTSIDE}-v3", "--goal-text", OUTSIDE_GOAL, "--baseline-text",
+                      OUTSIDE_BASELINE, *SMOKE, "--keep-checkpoint", "--output-dir", out, timeout=600)
+    run_dir = only_run_dir(out)
+    assert re.fullmatch(rf"{OUTSIDE}__sac_fudrl__0__\d+", run_dir.name)
+    assert f"goal_text     {OUTSIDE_GOAL}" in proc.stdout and f"baseline_text {OUTSIDE_BASELINE}" in proc.stdout
+    _, rows = read_episodes(run_dir)
+    assert [r["global_step"] for r in rows] == ["500", "1000"]
+    logged = [s for stage in (1, 2) for s, _ in read_scalars(run_dir, f"losses/head_directional_stage{stage}")]
+    assert logged == [1100]  # the heads were updated, in the stage of the time
+    summary = json.loads((run_dir / "summary.json").read_text())
+    assert summary["args"]["task"] == OUTSIDE
+    assert (summary["args"]["goal_text"], summary["args"]["baseline_text"]) == (OUTSIDE_GOAL, OUTSIDE_BASELINE)
+    assert summary["paper_budget"] is None and summary["ras_at_paper_budget"] is None  # the paper has no budget
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+    acc = EventAccumulator(str(run_dir))
+    acc.Reload()
+    table = acc.Tensors("hyperparameters/text_summary")[0].tensor_proto.string_val[0].decode()
+    assert f"|goal_text|{OUTSIDE_GOAL}|" in table and f"|baseline_text|{OUTSIDE_BASELINE}|" in table
+    for name in ("agent.pt", "checkpoint.pt"):
+        saved = torch.load(run_dir / name, map_location="cpu", weights_only=False)["args"]
+        assert (saved["goal_text"], saved["baseline_text"]) == (OUTSIDE_GOAL, OUTSIDE_BASELINE), name
+
+    # --resume refuses other texts (they change the results) and keeps the run's when none are given
+    sd = load_script("sac_fudrl.py")
+    for flag, other in (("baseline_text", "a door ajar"), ("goal_text", "shut the door")):
+        with pytest.raises(checks.UsageError, match=f"--{flag.replace('_', '-')} '{other}' differs from the run's"):
+            resume.resume_args(sd.Args(resume=str(run_dir), **{flag: other}), sd.Args(), "sac_fudrl")
+    merged, _ = resume.resume_args(sd.Args(resume=str(run_dir), total_timesteps=1200), sd.Args(), "sac_fudrl")
+    assert (merged.task, merged.goal_text, merged.baseline_text) == (OUTSIDE, OUTSIDE_GOAL, OUTSIDE_BASELINE)
+
+    # the trained agent evaluates on the run's task
+    proc = run_python("tools/evaluate.py", run_dir, "--episodes", 1, "--device", "cpu", timeout=300)
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    assert json.loads((run_dir / "eval.json").read_text())["task"] == OUTSIDE
+
+
+@pytest.mark.slow
+def test_furl_runs_a_furl_task_with_its_default_goal_text(tmp_path):
+    out = tmp_path / "runs"
+    proc = run_script("sac_furl.py", "--task", "reach", *SMOKE, "--output-dir", out, timeout=600)
+    run_dir = only_run_dir(out)
+    assert "goal_text     reach a goal position" in proc.stdout
+    _, rows = read_episodes(run_dir)
+    assert [r["global_step"] for r in rows] == ["500", "1000"]
+    assert [s for s, _ in read_scalars(run_dir, "losses/qf_loss")] == [1100]
+    args = json.loads((run_dir / "summary.json").read_text())["args"]
+    assert args["task"] == "reach" and args["goal_text"] == "reach a goal position" and "baseline_text" not in args
+
+
+@pytest.mark.slow
+def test_expert_positives_and_stage2_on_a_task_outside_the_paper(tmp_path, capsys):
+    task, made_with, run_with = "drawer-close", "open drawer", "drawer pulled out"
+    path = tmp_path / "expert.npz"
+    run_script("tools/expert_positives.py", "--task", task, "--vlm", "random:tiny", "--render-quality", "fast",
+               "--episodes", 2, "--baseline-text", made_with, "--no-cuda", "--out", path, timeout=300)
+    meta = positives_file.load(str(path), task, 0, None, 500, "random:tiny")["meta"]
+    assert (meta["goal_text"], meta["baseline_text"]) == (FURL_GOALS[task], made_with)
+
+    out = tmp_path / "runs"
+    proc = run_script("sac_fudrl.py", "--task", task, "--baseline-text", run_with, "--preload-positives", path, *TINY,
+                      "--total-timesteps", 600, "--learning-starts", 500, "--output-dir", out, timeout=600)
+    notes = [line for line in proc.stdout.splitlines() if line.startswith("note: the positives file")]
+    assert notes == [f"note: the positives file was made with baseline_text '{made_with}' (this run: '{run_with}'); "
+                     "it is used all the same (its frames do not depend on the texts)"]
+    assert f"preloaded 2 successful episodes of {path} (1000 transitions, 1000 positive frames" in proc.stdout
+    assert "stage 2, relay on" in proc.stdout
+    _, rows = read_episodes(only_run_dir(out))
+    assert [(r["global_step"], r["stage"]) for r in rows] == [("500", "2")]
+
+    # sac_furl.py checks l_g only, the same here: no note; and the SAC baseline preloads the file's states
+    capsys.readouterr()
+    positives_file.check_texts(meta, {"goal_text": FURL_GOALS[task]})
+    assert capsys.readouterr().out == ""
+    proc = run_script("sac_baseline.py", "--task", task, "--preload-positives", path, "--no-cuda", "--batch-size", 32,
+                      "--total-timesteps", 600, "--learning-starts", 500, "--output-dir", tmp_path / "sac", timeout=300)
+    assert json.loads((only_run_dir(tmp_path / "sac") / "summary.json").read_text())["args"]["task"] == task
+
+
+# The benchmark scripts and the report
+
+
+def bench(name: str, *args) -> subprocess.CompletedProcess:
+    return subprocess.run(["bash", str(ROOT / "benchmark" / f"{name}.sh"), *map(str, args)], capture_output=True,
+                          text=True, timeout=120, cwd=ROOT)
+
+
+def test_benchmark_scripts_take_any_task_and_pass_the_texts(tmp_path):
+    texts = f"--goal-text '{OUTSIDE_GOAL}' --baseline-text '{OUTSIDE_BASELINE}'"
+    proc = bench("table3", "--dry-run", "--tasks", f"{OUTSIDE}-v3", "--seeds", 0, "--output-dir", tmp_path,
+                 "--extra", texts)
+    assert proc.returncode == 0, proc.stderr
+    commands = [shlex.split(line) for line in proc.stdout.splitlines()]
+    assert len(commands) == 5  # sac, furl rho=1, fudrl lam 30, 80, 150
+    for words in commands:
+        flags = dict(zip(words[2::2], words[3::2]))
+        assert flags["--task"] == OUTSIDE
+        script = words[1]
+        assert flags.get("--goal-text") == (None if script == "sac_baseline.py" else OUTSIDE_GOAL), script
+        assert flags.get("--baseline-text") == (OUTSIDE_BASELINE if script == "sac_fudrl.py" else None), script
+    assert proc.stderr.splitlines() == [
+        "note: --goal-text is not passed to sac_baseline.py, which does not take it",
+        "note: --baseline-text is not passed to sac_baseline.py, which does not take it",
+        "note: --baseline-text is not passed to sac_furl.py, which does not take it",
+    ]
+    proc = bench("table4", "--dry-run", "--tasks", OUTSIDE, "--seeds", 0, "--extra", texts)
+    (words,) = [shlex.split(line) for line in proc.stdout.splitlines()]
+    assert words[1] == "ablations/sac_fudrl_generic_baseline.py" and "--baseline-text" not in words
+    assert words[words.index("--goal-text") + 1] == OUTSIDE_GOAL
+
+
+def test_benchmark_scripts_refuse_an_unknown_task_and_an_unmatched_quote():
+    proc = bench("table1", "--dry-run", "--tasks", "push door-opne", "--seeds", 0)
+    assert proc.returncode == 2 and proc.stdout == ""
+    assert len(proc.stderr.splitlines()) == 1
+    assert proc.stderr.startswith("error: unknown task 'door-opne': not a MetaWorld v3 task (closest: door-open")
+    proc = bench("table1", "--dry-run", "--tasks", "push", "--extra", "--goal-text 'push it")
+    assert proc.returncode == 2 and proc.stderr == "error: --extra has an unmatched quote: --goal-text 'push it\n"
+
+
+def load_report():
+    spec = importlib.util.spec_from_file_location("report_any_task", ROOT / "benchmark" / "report.py")
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+def write_run(root, task: str, exp_name: str, successes: list, budget: int = 2000, w: int = 2) -> None:
+    """A finished run folder of 500-step episodes, as the scripts write it (the fields report.py reads)."""
+    run_dir = root / f"{task}__{exp_name}__0__1700000000"
+    run_dir.mkdir(parents=True)
+    with open(run_dir / "episodes.csv", "w", newline="") as f:
+        writer = csv.writer(f)
+        writer.writerow(["global_step", "episode", "success", "first_success_step", "episodic_return", "wall_time"])
+        for i, z in enumerate(successes):
+            writer.writerow([(i + 1) * 500, i + 1, z, 7 if z else "", -493.0 if z else -500.0, i])
+    ras = sum(successes[-w:]) / w  # the last episode ends at the budget
+    ttfs = next((i + 1 for i, z in enumerate(successes) if z), None)
+    summary = {"args": {"task": task, "seed": 0, "exp_name": exp_name, "total_timesteps": budget},
+               "episodes": len(successes), "ras_at_budget": ras, "ras_window": w, "ttfs": ttfs, "sps": 100.0}
+    (run_dir / "summary.json").write_text(json.dumps(summary))
+
+
+def test_report_has_a_column_per_task_and_paper_numbers_only_where_the_paper_has_them(tmp_path):
+    runs = tmp_path / "runs"
+    write_run(runs, "door-open", "sac", [0, 1, 1, 0])  # RAS (w=2) at 2000: (1 + 0) / 2 = 50%
+    write_run(runs, "reach", "sac", [1, 1, 0, 0])  # (0 + 0) / 2 = 0%
+    write_run(runs, "door-open", "furl_scratch_rho0.05", [0, 1, 0, 0])  # TTFS 2
+    write_run(runs, "reach", "furl_scratch_rho0.05", [0, 0, 1, 0])  # TTFS 3
+    report = load_report()
+    text = report.main(["--runs", str(runs), "--out", str(tmp_path / "out"), "--window", "2", "--budget", "2000",
+                        "--compare", "--no-figures"])
+    table3 = text.split("### Table III")[1].split("###")[0]
+    assert "| Setting | door-open | reach | Avg | seeds |" in table3
+    # the paper's SAC door-open: 35.2; no paper number for reach, nor for an average over a task outside the paper
+    assert "| SAC (`sac`) | 50.0 vs 35.2 (+14.8) | 0.0 | 25.0 (2 tasks, 1 not in the paper) | 1 |" in table3
+    table1 = text.split("### Table I.")[1].split("###")[0]
+    assert "| Setting | door-open | reach |" in table1
+    assert "| FuRL rho=0.05 (`furl_scratch_rho0.05`) | 2 ± 0 vs 420 ± 335 (-418) | 3 ± 0 |" in table1
+    report.main(["--runs", str(runs), "--out", str(tmp_path / "figures"), "--window", "2"])
+    assert (tmp_path / "figures" / "curves_table3.png").is_file() and (tmp_path / "figures" / "fig3.png").is_file()
