@@ -12,6 +12,7 @@ os.environ.setdefault("MUJOCO_GL", "egl")  # headless rendering: must be set bef
 import atexit
 import math
 import random
+import time
 import warnings
 from dataclasses import dataclass
 from pathlib import Path
@@ -247,7 +248,13 @@ def goal_frame(env, render: FrameRenderer, task: str) -> np.ndarray:
 
 # TRY NOT TO MODIFY: the VLM, frozen: s = phi_I(o), g = phi_L(l) (weights: fudrl_utils/weights.py)
 class VLM:
-    """Raw (unnormalised) embeddings, as FuRL uses them, under no_grad; the image tower runs under autocast."""
+    """Raw (unnormalised) embeddings, as FuRL uses them, under no_grad.
+
+    float32: the image tower as built. Half precision: under autocast, in channels_last (the layout the CPU's AMX
+    units and the GPU's tensor cores take without a copy per layer); on a CPU the one-frame tower is also traced and
+    frozen once at start (the casts of the weights folded into constants): about twice as fast, same embeddings to
+    rounding. The weights stay float32.
+    """
 
     def __init__(self, model, tokenizer, vlm_id: str, device, dtype: torch.dtype, resize: str = "bilinear"):
         cfg = getattr(model.visual, "preprocess_cfg", {})
@@ -258,14 +265,27 @@ class VLM:
         self.tokenizer, self.id, self.device, self.dtype, self.resize = tokenizer, vlm_id, device, dtype, resize
         self.fingerprint = weights.fingerprint(model)
         self.dim = int(self.encode_texts(["a robot arm"]).shape[-1])
+        self.tower, self.frame_tower, self.trace_seconds = self.model.visual, None, 0.0  # encode_image, unnormalised
+        if dtype != torch.float32:
+            self.tower = self.tower.to(memory_format=torch.channels_last)
+            if device.type == "cpu":
+                t0, one = time.time(), torch.zeros(1, 3, *self.image_size).contiguous(memory_format=torch.channels_last)
+                with torch.no_grad(), torch.autocast("cpu", dtype=dtype), warnings.catch_warnings():
+                    warnings.simplefilter("ignore")  # the tracer's notes on the Python values it fixes (shapes)
+                    self.frame_tower = torch.jit.freeze(torch.jit.trace(self.tower, one))
+                self.trace_seconds = time.time() - t0
 
     @torch.no_grad()
     def encode_images(self, frames: np.ndarray) -> torch.Tensor:
         """(N, 192, 192, 3) uint8 RGB frames -> (N, d) float32: resize to 224 (LIV: bilinear), mean/std, image tower."""
         x = torch.as_tensor(frames, device=self.device).permute(0, 3, 1, 2).float() / 255
         x = F.interpolate(x, size=self.image_size, mode=self.resize, align_corners=False, antialias=True).clamp(0, 1)
-        with torch.autocast(self.device.type, dtype=self.dtype, enabled=self.dtype != torch.float32):
-            return self.model.encode_image((x - self.mean) / self.std).float()
+        x = (x - self.mean) / self.std
+        if self.dtype == torch.float32:
+            return self.tower(x).float()
+        tower = self.frame_tower if self.frame_tower is not None and len(x) == 1 else self.tower
+        with torch.autocast(self.device.type, dtype=self.dtype):
+            return tower(x.contiguous(memory_format=torch.channels_last)).float()
 
     @torch.no_grad()
     def encode_texts(self, texts: list) -> torch.Tensor:
@@ -330,13 +350,15 @@ def positional_loss_stage2(r_pos, r_lag, r_neg, delta: float):
 
 
 def head_losses(stage: int, pos_heads, batch: dict, positives, negatives, g, args):
-    """The ranking loss of the current stage (Algorithm 1)."""
+    """The ranking loss of the current stage (Algorithm 1), and the replay batch's r_P where the loss computed it (Stage
+    1 ranks the batch itself: the SAC reward takes it from there, as FuRL takes it from the loss's output), else None."""
     if stage == 1:  # Stage 1: the replay batch itself
-        return positional_loss_stage1(pos_heads(batch["s"], g), batch["dist_to_goal"], args.l2_margin, args.rank_margin)  # Eq. 3
+        r_P = pos_heads(batch["s"], g)
+        return positional_loss_stage1(r_P, batch["dist_to_goal"], args.l2_margin, args.rank_margin), r_P  # Eq. 3
     pos = positives.sample(args.batch_size)  # anchors: valid positives only (in-episode index >= lag_gap)
     neg = negatives.sample(args.batch_size) if len(negatives) > 0 else None
     r_neg = pos_heads(neg["s"], g) if neg is not None else None
-    return positional_loss_stage2(pos_heads(pos["s"], g), pos_heads(pos["lag"], g), r_neg, args.rank_margin)  # Eq. 5
+    return positional_loss_stage2(pos_heads(pos["s"], g), pos_heads(pos["lag"], g), r_neg, args.rank_margin), None  # Eq. 5
 
 
 def shaped_reward(r_task, r_P, rho: float):
@@ -801,10 +823,10 @@ def main(args: Args) -> dict:
         # ALGO LOGIC: training: one head update and one SAC update per env step
         if global_step >= args.learning_starts:
             batch = rb.sample(args.batch_size)
+            loss_P, r_P = head_losses(stage, pos_heads, batch, positives, negatives, g, args)
             with torch.no_grad():  # the SAC reward from the stored embeddings, with the heads before this step's update
-                r_P = pos_heads(batch["s"], g)
+                r_P = pos_heads(batch["s"], g) if r_P is None else r_P.detach()  # Stage 1: the loss's own forward
                 rewards = shaped_reward(batch["r_task"], r_P, args.rho)
-            loss_P = head_losses(stage, pos_heads, batch, positives, negatives, g, args)
             head_optimizer.zero_grad()
             loss_P.backward()
             head_optimizer.step()

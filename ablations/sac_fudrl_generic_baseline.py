@@ -14,6 +14,7 @@ os.environ.setdefault("MUJOCO_GL", "egl")  # headless rendering: must be set bef
 import atexit
 import math
 import random
+import time
 import warnings
 from dataclasses import dataclass
 from pathlib import Path
@@ -257,7 +258,13 @@ def goal_frame(env, render: FrameRenderer, task: str) -> np.ndarray:
 
 # TRY NOT TO MODIFY: the VLM, frozen: s = phi_I(o), g = phi_L(l) (weights: fudrl_utils/weights.py)
 class VLM:
-    """Raw (unnormalised) embeddings, as FuRL uses them, under no_grad; the image tower runs under autocast."""
+    """Raw (unnormalised) embeddings, as FuRL uses them, under no_grad.
+
+    float32: the image tower as built. Half precision: under autocast, in channels_last (the layout the CPU's AMX
+    units and the GPU's tensor cores take without a copy per layer); on a CPU the one-frame tower is also traced and
+    frozen once at start (the casts of the weights folded into constants): about twice as fast, same embeddings to
+    rounding. The weights stay float32.
+    """
 
     def __init__(self, model, tokenizer, vlm_id: str, device, dtype: torch.dtype, resize: str = "bilinear"):
         cfg = getattr(model.visual, "preprocess_cfg", {})
@@ -268,14 +275,27 @@ class VLM:
         self.tokenizer, self.id, self.device, self.dtype, self.resize = tokenizer, vlm_id, device, dtype, resize
         self.fingerprint = weights.fingerprint(model)
         self.dim = int(self.encode_texts(["a robot arm"]).shape[-1])
+        self.tower, self.frame_tower, self.trace_seconds = self.model.visual, None, 0.0  # encode_image, unnormalised
+        if dtype != torch.float32:
+            self.tower = self.tower.to(memory_format=torch.channels_last)
+            if device.type == "cpu":
+                t0, one = time.time(), torch.zeros(1, 3, *self.image_size).contiguous(memory_format=torch.channels_last)
+                with torch.no_grad(), torch.autocast("cpu", dtype=dtype), warnings.catch_warnings():
+                    warnings.simplefilter("ignore")  # the tracer's notes on the Python values it fixes (shapes)
+                    self.frame_tower = torch.jit.freeze(torch.jit.trace(self.tower, one))
+                self.trace_seconds = time.time() - t0
 
     @torch.no_grad()
     def encode_images(self, frames: np.ndarray) -> torch.Tensor:
         """(N, 192, 192, 3) uint8 RGB frames -> (N, d) float32: resize to 224 (LIV: bilinear), mean/std, image tower."""
         x = torch.as_tensor(frames, device=self.device).permute(0, 3, 1, 2).float() / 255
         x = F.interpolate(x, size=self.image_size, mode=self.resize, align_corners=False, antialias=True).clamp(0, 1)
-        with torch.autocast(self.device.type, dtype=self.dtype, enabled=self.dtype != torch.float32):
-            return self.model.encode_image((x - self.mean) / self.std).float()
+        x = (x - self.mean) / self.std
+        if self.dtype == torch.float32:
+            return self.tower(x).float()
+        tower = self.frame_tower if self.frame_tower is not None and len(x) == 1 else self.tower
+        with torch.autocast(self.device.type, dtype=self.dtype):
+            return tower(x.contiguous(memory_format=torch.channels_last)).float()
 
     @torch.no_grad()
     def encode_texts(self, texts: list) -> torch.Tensor:
@@ -344,12 +364,14 @@ def directional_input(s, delta):
     return torch.cat([F.normalize(s, dim=-1), F.normalize(delta, dim=-1)], dim=-1)
 
 
-def directional_loss_negative(r_D, s, s_k, s_g, d):
+def directional_loss_negative(r_D, s, s_k, s_g, d, with_observed: bool = False):
     """Eq. 4: mean(r_D(s (+) norm(s - s_{t-k})) - r_D(s (+) norm(s_g - s))): at the same s, the goal-ward proxy must
-    outscore the observed (unsuccessful) change. Raw differences, no hinge (paper and authors' code)."""
+    outscore the observed (unsuccessful) change. Raw differences, no hinge (paper and authors' code). `with_observed`:
+    also return r_D of the observed changes (in Stage 1 they are the SAC reward's)."""
     both = torch.cat([directional_input(s, s - s_k), directional_input(s, s_g - s)])  # one call of the heads
     observed, goalward = r_D(both, d).chunk(2)
-    return (observed - goalward).mean()
+    loss = (observed - goalward).mean()
+    return (loss, observed) if with_observed else loss
 
 
 def directional_loss_positive(r_D, s, s_k, d):
@@ -361,11 +383,14 @@ def directional_loss_positive(r_D, s, s_k, d):
 
 
 def head_losses(stage: int, pos_heads, dir_heads, batch: dict, positives, negatives, s_g, g, d, args):
-    """The ranking losses of the current stage, one per stream (L = L^P + L^D, Algorithm 1)."""
+    """The ranking losses of the current stage, one per stream (L = L^P + L^D, Algorithm 1), and the replay batch's
+    (r_P, r_D) where the losses computed them (Stage 1 ranks the batch itself: the SAC reward takes them from there,
+    as the authors' code takes them from the loss's output), else None."""
     if stage == 1:  # Stage 1: the replay batch itself
-        loss_P = positional_loss_stage1(pos_heads(batch["s"], g), batch["dist_to_goal"], args.l2_margin, args.rank_margin)  # Eq. 3
-        loss_D = directional_loss_negative(dir_heads, batch["s"], batch["s_k"], s_g, d)  # Eq. 4
-        return loss_P, loss_D
+        r_P = pos_heads(batch["s"], g)
+        loss_P = positional_loss_stage1(r_P, batch["dist_to_goal"], args.l2_margin, args.rank_margin)  # Eq. 3
+        loss_D, r_D = directional_loss_negative(dir_heads, batch["s"], batch["s_k"], s_g, d, with_observed=True)  # Eq. 4
+        return loss_P, loss_D, (r_P, r_D)
     pos = positives.sample(args.batch_size)  # anchors: valid positives only (in-episode index >= lag_gap)
     neg = negatives.sample(args.batch_size) if len(negatives) > 0 else None
     r_neg = pos_heads(neg["s"], g) if neg is not None else None
@@ -373,7 +398,7 @@ def head_losses(stage: int, pos_heads, dir_heads, batch: dict, positives, negati
     loss_D = directional_loss_positive(dir_heads, pos["s"], pos["s_k"], d)  # Eq. 7
     if neg is not None:
         loss_D = loss_D + directional_loss_negative(dir_heads, neg["s"], neg["s_k"], s_g, d)  # Eq. 4 on the negatives
-    return loss_P, loss_D
+    return loss_P, loss_D, None
 
 
 def shaped_reward(r_task, r_P, r_D, rho: float, lam: float):
@@ -880,11 +905,14 @@ def main(args: Args) -> dict:
         # ALGO LOGIC: training: one head update and one SAC update per env step
         if global_step >= args.learning_starts:
             batch = rb.sample(args.batch_size)
+            loss_P, loss_D, batch_r = head_losses(stage, pos_heads, dir_heads, batch, positives, negatives, s_g, g, d, args)
             with torch.no_grad():  # the SAC reward from the stored embeddings, with the heads before this step's update
-                r_P = pos_heads(batch["s"], g)
-                r_D = dir_heads(directional_input(batch["s"], batch["s"] - batch["s_k"]), d)  # Eq. 2
+                if batch_r is None:
+                    r_P = pos_heads(batch["s"], g)
+                    r_D = dir_heads(directional_input(batch["s"], batch["s"] - batch["s_k"]), d)  # Eq. 2
+                else:  # Stage 1: the losses' own forward of the batch
+                    r_P, r_D = (r.detach() for r in batch_r)
                 rewards = shaped_reward(batch["r_task"], r_P, r_D, args.rho, args.lam)
-            loss_P, loss_D = head_losses(stage, pos_heads, dir_heads, batch, positives, negatives, s_g, g, d, args)
             head_optimizer.zero_grad()
             (loss_P + loss_D).backward()  # L = L^P + L^D
             head_optimizer.step()

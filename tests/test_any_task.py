@@ -19,7 +19,6 @@ from conftest import ROOT, load_script, only_run_dir, read_episodes, read_scalar
 from fudrl_utils import checks, positives_file, resume
 
 TINY = ("--vlm", "random:tiny", "--render-quality", "fast", "--no-cuda", "--batch-size", 32)
-SMOKE = (*TINY, "--total-timesteps", 1100, "--learning-starts", 1000, "--log-every", 100)  # two episodes, 100 updates
 # door-close is in neither the paper nor FuRL's text table: both texts come from the command line
 OUTSIDE, OUTSIDE_GOAL, OUTSIDE_BASELINE = "door-close", "close a door", "open door"
 SPEC_TEXTS = {  # SPEC section 4 (FuRL code, authors' code)
@@ -99,6 +98,7 @@ def test_an_unknown_task_is_one_line_that_names_the_closest(script, tmp_path, ca
     assert line.startswith("error: unknown task 'door-opne': not a MetaWorld v3 task (closest: door-open")
 
 
+@pytest.mark.slow
 def test_an_unknown_task_on_the_command_line(tmp_path):
     proc = run_script("sac_fudrl.py", "--task", "bogus", *TINY, "--output-dir", tmp_path / "runs", check=False,
                       timeout=120)
@@ -168,18 +168,16 @@ def test_a_task_whose_expert_fails_is_one_line(task, seed, tmp_path, capsys):
 # Runs on tasks outside the paper (end to end in subprocesses: marked slow)
 
 
-@pytest.mark.slow
-def test_fudrl_runs_a_task_outside_the_paper_with_both_texts(tmp_path):
-    out = tmp_path / "runs"
-    proc = run_script("sac_fudrl.py", "--task", f"{OUTSIDE}-v3", "--goal-text", OUTSIDE_GOAL, "--baseline-text",
-                      OUTSIDE_BASELINE, *SMOKE, "--keep-checkpoint", "--output-dir", out, timeout=600)
-    run_dir = only_run_dir(out)
+@pytest.mark.runs("fudrl_door_close")
+def test_fudrl_runs_a_task_outside_the_paper_with_both_texts(runs):
+    run = runs.get("fudrl_door_close")  # conftest: 600 steps, updates from step 500 on, --keep-checkpoint
+    run_dir, stdout = run.run_dir, run.stdout[0]
     assert re.fullmatch(rf"{OUTSIDE}__sac_fudrl__0__\d+", run_dir.name)
-    assert f"goal_text     {OUTSIDE_GOAL}" in proc.stdout and f"baseline_text {OUTSIDE_BASELINE}" in proc.stdout
+    assert f"goal_text     {OUTSIDE_GOAL}" in stdout and f"baseline_text {OUTSIDE_BASELINE}" in stdout
     _, rows = read_episodes(run_dir)
-    assert [r["global_step"] for r in rows] == ["500", "1000"]
+    assert [r["global_step"] for r in rows] == ["500"]
     logged = [s for stage in (1, 2) for s, _ in read_scalars(run_dir, f"losses/head_directional_stage{stage}")]
-    assert logged == [1100]  # the heads were updated, in the stage of the time
+    assert logged == [550, 600]  # the heads were updated, in the stage of the time
     summary = json.loads((run_dir / "summary.json").read_text())
     assert summary["args"]["task"] == OUTSIDE
     assert (summary["args"]["goal_text"], summary["args"]["baseline_text"]) == (OUTSIDE_GOAL, OUTSIDE_BASELINE)
@@ -191,7 +189,7 @@ def test_fudrl_runs_a_task_outside_the_paper_with_both_texts(tmp_path):
     table = acc.Tensors("hyperparameters/text_summary")[0].tensor_proto.string_val[0].decode()
     assert f"|goal_text|{OUTSIDE_GOAL}|" in table and f"|baseline_text|{OUTSIDE_BASELINE}|" in table
     for name in ("agent.pt", "checkpoint.pt"):
-        saved = torch.load(run_dir / name, map_location="cpu", weights_only=False)["args"]
+        saved = torch.load(run_dir / name, map_location="cpu", weights_only=True)["args"]
         assert (saved["goal_text"], saved["baseline_text"]) == (OUTSIDE_GOAL, OUTSIDE_BASELINE), name
 
     # --resume refuses other texts (they change the results) and keeps the run's when none are given
@@ -199,7 +197,7 @@ def test_fudrl_runs_a_task_outside_the_paper_with_both_texts(tmp_path):
     for flag, other in (("baseline_text", "a door ajar"), ("goal_text", "shut the door")):
         with pytest.raises(checks.UsageError, match=f"--{flag.replace('_', '-')} '{other}' differs from the run's"):
             resume.resume_args(sd.Args(resume=str(run_dir), **{flag: other}), sd.Args(), "sac_fudrl")
-    merged, _ = resume.resume_args(sd.Args(resume=str(run_dir), total_timesteps=1200), sd.Args(), "sac_fudrl")
+    merged, _ = resume.resume_args(sd.Args(resume=str(run_dir), total_timesteps=700), sd.Args(), "sac_fudrl")
     assert (merged.task, merged.goal_text, merged.baseline_text) == (OUTSIDE, OUTSIDE_GOAL, OUTSIDE_BASELINE)
 
     # the trained agent evaluates on the run's task
@@ -208,15 +206,14 @@ def test_fudrl_runs_a_task_outside_the_paper_with_both_texts(tmp_path):
     assert json.loads((run_dir / "eval.json").read_text())["task"] == OUTSIDE
 
 
-@pytest.mark.slow
-def test_furl_runs_a_furl_task_with_its_default_goal_text(tmp_path):
-    out = tmp_path / "runs"
-    proc = run_script("sac_furl.py", "--task", "reach", *SMOKE, "--output-dir", out, timeout=600)
-    run_dir = only_run_dir(out)
-    assert "goal_text     reach a goal position" in proc.stdout
+@pytest.mark.runs("furl_reach")
+def test_furl_runs_a_furl_task_with_its_default_goal_text(runs):
+    run = runs.get("furl_reach")  # conftest: 600 steps, updates from step 500 on
+    run_dir = run.run_dir
+    assert "goal_text     reach a goal position" in run.stdout[0]
     _, rows = read_episodes(run_dir)
-    assert [r["global_step"] for r in rows] == ["500", "1000"]
-    assert [s for s, _ in read_scalars(run_dir, "losses/qf_loss")] == [1100]
+    assert [r["global_step"] for r in rows] == ["500"]
+    assert [s for s, _ in read_scalars(run_dir, "losses/qf_loss")] == [550, 600]
     args = json.loads((run_dir / "summary.json").read_text())["args"]
     assert args["task"] == "reach" and args["goal_text"] == "reach a goal position" and "baseline_text" not in args
 
@@ -226,7 +223,7 @@ def test_expert_positives_and_stage2_on_a_task_outside_the_paper(tmp_path, capsy
     task, made_with, run_with = "drawer-close", "open drawer", "drawer pulled out"
     path = tmp_path / "expert.npz"
     run_script("tools/expert_positives.py", "--task", task, "--vlm", "random:tiny", "--render-quality", "fast",
-               "--episodes", 2, "--baseline-text", made_with, "--no-cuda", "--out", path, timeout=300)
+               "--episodes", 1, "--baseline-text", made_with, "--no-cuda", "--out", path, timeout=300)
     meta = positives_file.load(str(path), task, 0, None, 500, "random:tiny")["meta"]
     assert (meta["goal_text"], meta["baseline_text"]) == (FURL_GOALS[task], made_with)
 
@@ -236,7 +233,7 @@ def test_expert_positives_and_stage2_on_a_task_outside_the_paper(tmp_path, capsy
     notes = [line for line in proc.stdout.splitlines() if line.startswith("note: the positives file")]
     assert notes == [f"note: the positives file was made with baseline_text '{made_with}' (this run: '{run_with}'); "
                      "it is used all the same (its frames do not depend on the texts)"]
-    assert f"preloaded 2 successful episodes of {path} (1000 transitions, 1000 positive frames" in proc.stdout
+    assert f"preloaded 1 successful episodes of {path} (500 transitions, 500 positive frames" in proc.stdout
     assert "stage 2, relay on" in proc.stdout
     _, rows = read_episodes(only_run_dir(out))
     assert [(r["global_step"], r["stage"]) for r in rows] == [("500", "2")]

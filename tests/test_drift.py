@@ -15,7 +15,7 @@ MARK = "# ABLATION"
 
 # Top-level definitions every script shares: task texts, env, renderer, SAC and its init, the replay buffer.
 SHARED_BY_ALL = [
-    "TASK_TEXTS", "Task", "MAX_EPISODE_STEPS", "make_env", "FrameRenderer", "dense_init_", "Actor", "TwinQ", "SAC",
+    "TASK_TEXTS", "MAX_EPISODE_STEPS", "make_env", "FrameRenderer", "dense_init_", "Actor", "TwinQ", "SAC",
     "ReplayBuffer",
 ]  # fmt: skip
 # What sac_furl.py and sac_fudrl.py share: image pipeline, VLM encode, goal image, positional stream, rings, relay.

@@ -222,8 +222,29 @@ def test_head_losses_stage1_on_the_replay_batch():
     # The Eq. 4 example's S, S_K, S_G; r_P = first component = (1, 0). dist (0.5, 0.1): pair (1, 0) is ranked
     # (0.1 - 0.5 = -0.4 < -0.2): relu(0.25 - (0 - 1)) = 1.25 in row 1, so Eq. 3 = 1.25 / 2 = 0.625; L^D = Eq. 4
     batch = {"s": S, "s_k": S_K, "dist_to_goal": torch.tensor([0.5, 0.1])}
-    loss_P, loss_D = sd.head_losses(1, first_component, first_of_change, batch, None, None, S_G, None, TEXT_D, HEAD_ARGS)
+    loss_P, loss_D, (r_P, r_D) = sd.head_losses(1, first_component, first_of_change, batch, None, None, S_G, None,
+                                                 TEXT_D, HEAD_ARGS)
     assert (loss_P.item(), loss_D.item()) == pytest.approx((0.625, EQ4), abs=1e-6)
+    # the batch's rewards of that forward: r_P = (1, 0); r_D of the observed changes (1, 0) and (0, -1): (1, 0)
+    assert r_P.tolist() == [1.0, 0.0] and r_D.tolist() == [1.0, 0.0]
+
+
+def test_stage1_rewards_from_the_losses_forward_are_the_separate_computation():
+    """Stage 1 takes the SAC reward's r_P and r_D from the losses' own forward of the replay batch: the same values,
+    to float32 rounding, as the heads run on the batch alone (the directional heads see it concatenated with the
+    goal-ward inputs there), and they carry gradients until main detaches them."""
+    torch.manual_seed(0)
+    dim, n = 16, 64
+    pos_heads, dir_heads = sd.RewardHeads(dim, dim), sd.RewardHeads(2 * dim, dim)
+    batch = {"s": torch.randn(n, dim), "s_k": torch.randn(n, dim), "dist_to_goal": torch.rand(n)}
+    s_g, g, d = torch.randn(1, dim), torch.randn(1, dim), torch.randn(1, dim)
+    _, _, (r_P, r_D) = sd.head_losses(1, pos_heads, dir_heads, batch, None, None, s_g, g, d, HEAD_ARGS)
+    assert r_P.requires_grad and r_D.requires_grad
+    with torch.no_grad():
+        want_P = pos_heads(batch["s"], g)
+        want_D = dir_heads(sd.directional_input(batch["s"], batch["s"] - batch["s_k"]), d)
+    assert torch.equal(r_P.detach(), want_P)  # the very same call
+    torch.testing.assert_close(r_D.detach(), want_D, rtol=0, atol=1e-6)
 
 
 def test_head_losses_stage2_on_the_rings():
@@ -235,12 +256,15 @@ def test_head_losses_stage2_on_the_rings():
                   s_k=torch.tensor([[0.0, 0.0], [0.0, 1.0]]), valid=torch.tensor([True, False]))  # fmt: skip
     # no negative yet: Eq. 5's lag term relu(0.875 - 1 + 0.25) = 0.125;
     # Eq. 7: reverse norm(0 - (1, 0)) -> -1, observed (1, 0) -> 1: -1 - 1 = -2
-    loss_P, loss_D = sd.head_losses(2, first_component, first_of_change, None, positives, negatives, S_G, None, TEXT_D, HEAD_ARGS)
+    loss_P, loss_D, batch_r = sd.head_losses(2, first_component, first_of_change, None, positives, negatives, S_G,
+                                             None, TEXT_D, HEAD_ARGS)
     assert (loss_P.item(), loss_D.item()) == pytest.approx((0.125, -2.0), abs=1e-6)
+    assert batch_r is None  # Stage 2 ranks the rings: the SAC reward needs its own forward of the batch
     negatives.add(s=torch.tensor([[1.0, 1.0]]), s_k=torch.tensor([[1.0, 0.0]]))
     # + Eq. 5's negative term relu(1 - 1 + 0.25) = 0.25: L^P = 0.375
     # + Eq. 4 on the negative: observed (0, 1) -> 0; goal-ward s_g - s = (-1, 2) -> -1/sqrt(5): 0 + 1/sqrt(5)
-    loss_P, loss_D = sd.head_losses(2, first_component, first_of_change, None, positives, negatives, S_G, None, TEXT_D, HEAD_ARGS)
+    loss_P, loss_D, _ = sd.head_losses(2, first_component, first_of_change, None, positives, negatives, S_G, None,
+                                       TEXT_D, HEAD_ARGS)
     assert (loss_P.item(), loss_D.item()) == pytest.approx((0.375, -2 + 1 / math.sqrt(5)), abs=1e-6)
 
 

@@ -349,7 +349,7 @@ def test_capture_restore_a_module_and_its_optimizer(tmp_path):
 
     net2 = torch.nn.Linear(3, 2)
     opt2 = torch.optim.Adam(net2.parameters(), lr=0.1)
-    resume.restore({"net": net2, "opt": opt2}, torch.load(tmp_path / "state.pt", weights_only=False))
+    resume.restore({"net": net2, "opt": opt2}, torch.load(tmp_path / "state.pt", weights_only=True))
     step(net2, opt2)  # Adam's moments came back too: the same second step, to the bit
     assert torch.equal(net2.weight, net.weight) and torch.equal(net2.bias, net.bias)
 

@@ -341,3 +341,44 @@ def test_bad_vlm_on_the_command_line_is_one_line(tmp_path):
     assert proc.stderr.strip().splitlines() == [
         "error: unknown --vlm 'foo'; use liv, openclip:MODEL:PRETRAINED, random:tiny or random:RN50"
     ]
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# The image tower's fast path: channels_last under autocast, and on a CPU the one-frame tower traced and frozen
+
+
+def plain_tower_input(vlm, frames):
+    """The tower's input, computed here as the docstring of encode_images says (resize, clamp, mean/std)."""
+    x = torch.as_tensor(frames).permute(0, 3, 1, 2).float() / 255
+    x = torch.nn.functional.interpolate(x, size=vlm.image_size, mode=vlm.resize, align_corners=False,
+                                        antialias=True).clamp(0, 1)
+    return (x - vlm.mean) / vlm.std
+
+
+@pytest.mark.parametrize("name", ["random:tiny", pytest.param("random:RN50", marks=pytest.mark.slow)])
+def test_float32_tower_is_the_model_as_built(name):
+    """--vlm-dtype float32 computes exactly open_clip's encode_image of the preprocessed frames: no layout change,
+    no trace."""
+    frames = random_frames(2)
+    vlm = sf.load_vlm(name, None, 0, CPU, dtype="float32")
+    assert vlm.frame_tower is None and vlm.trace_seconds == 0.0
+    assert torch.equal(vlm.encode_images(frames), vlm.model.encode_image(plain_tower_input(vlm, frames)))
+
+
+@pytest.mark.parametrize("name", ["random:tiny", pytest.param("random:RN50", marks=pytest.mark.slow)])
+def test_fast_tower_agrees_with_float32_one_frame_and_a_batch(name):
+    """bfloat16 on the CPU: one frame through the traced, frozen tower, a batch through the channels_last tower;
+    both within cosine 0.999 of float32 (measured: 0.999995), and the weights stay float32."""
+    frames = random_frames(3)
+    full = sf.load_vlm(name, None, 0, CPU, dtype="float32")
+    fast = sf.load_vlm(name, None, 0, CPU, dtype="bfloat16")
+    assert isinstance(fast.frame_tower, torch.jit.ScriptModule) and fast.trace_seconds > 0
+    want = full.encode_images(frames)
+    one = torch.cat([fast.encode_images(frames[i : i + 1]) for i in range(3)])
+    batch = fast.encode_images(frames)
+    for got in (one, batch):
+        assert got.dtype == torch.float32 and got.shape == want.shape
+        assert torch.nn.functional.cosine_similarity(got, want, dim=-1).min().item() >= 0.999
+        assert not torch.equal(got, want)  # it really ran in bfloat16
+    torch.testing.assert_close(one, batch, rtol=0, atol=1e-2 * want.abs().max().item())  # two paths, one tower
+    assert all(p.dtype == torch.float32 for p in fast.model.parameters())
