@@ -202,7 +202,8 @@ class TwinQ(nn.Module):
         self.biases = nn.ParameterList()
         for d_in, d_out in zip(dims[:-1], dims[1:]):
             std = math.sqrt(1.0 / d_in) / 0.87962566103423978  # Flax Dense's LeCun-normal, per critic (dense_init_)
-            self.weights.append(nn.Parameter(nn.init.trunc_normal_(torch.empty(n, d_in, d_out), std=std, a=-2 * std, b=2 * std)))
+            w = nn.init.trunc_normal_(torch.empty(n, d_in, d_out), std=std, a=-2 * std, b=2 * std)
+            self.weights.append(nn.Parameter(w))
             self.biases.append(nn.Parameter(torch.zeros(n, 1, d_out)))
 
     def forward(self, obs, actions):
@@ -244,7 +245,8 @@ class SAC:
 
         pi, log_pi, _ = self.actor.get_action(obs)
         actor_loss = (alpha * log_pi - self.qf(obs, pi).min(0).values).mean()
-        alpha_loss = (-self.log_alpha.exp() * (log_pi.detach() + self.target_entropy)).mean()  # FuRL: -alpha (log pi + H)
+        # FuRL: -alpha (log pi + H)
+        alpha_loss = (-self.log_alpha.exp() * (log_pi.detach() + self.target_entropy)).mean()
         self.actor_optimizer.zero_grad()
         self.a_optimizer.zero_grad()
         (actor_loss + alpha_loss).backward()  # the critics' gradients from this loss are cleared below
@@ -300,7 +302,8 @@ class ReplayBuffer:
 
 # TRY NOT TO MODIFY: argument checks (fudrl_utils/checks.py)
 ARG_RANGES = {  # every float must also be finite
-    "seed": "[0, 4294967295]", "video_interval": "[1, inf)", "checkpoint_every": "[0, inf)", "total_timesteps": "[1, inf)",
+    "seed": "[0, 4294967295]", "video_interval": "[1, inf)", "checkpoint_every": "[0, inf)",
+    "total_timesteps": "[1, inf)",
     "buffer_size": "[1, inf)", "gamma": "[0, 1]", "tau": "(0, 1]", "batch_size": "[1, inf)",
     "learning_starts": "[0, inf)", "policy_lr": "(0, inf)", "q_lr": "(0, inf)", "alpha_lr": "(0, inf)",
     "target_entropy_scale": "[0, inf)", "num_preload": "[1, inf)", "log_every": "[1, inf)", "ras_window": "[1, inf)",
@@ -312,7 +315,8 @@ def check_args(args: Args) -> None:
     checks.check_ranges(args, ARG_RANGES)
     checks.check_exp_name(args.exp_name)
     if args.total_timesteps <= args.learning_starts:
-        checks.fail(f"--total-timesteps ({args.total_timesteps}) must exceed --learning-starts ({args.learning_starts}): "
+        checks.fail(f"--total-timesteps ({args.total_timesteps}) must exceed --learning-starts "
+                    f"({args.learning_starts}): "
                     "no update would ever run")
     if args.buffer_size < args.batch_size:
         checks.fail(f"--buffer-size {args.buffer_size} must hold a batch ({args.batch_size})")
@@ -329,7 +333,8 @@ def check_args(args: Args) -> None:
 EPISODE_FIELDS = ["global_step", "episode", "success", "first_success_step", "episodic_return", "wall_time"]
 
 
-def log_episode(writer, log, run_dir: Path, args, success: list, global_step: int, elapsed: float, frames: list) -> dict:
+def log_episode(writer, log, run_dir: Path, args, success: list, global_step: int, elapsed: float,
+                frames: list) -> dict:
     """One finished episode: its row of episodes.csv."""
     success = np.asarray(success, dtype=bool)
     row = {
@@ -378,16 +383,19 @@ def main(args: Args) -> dict:
     ep_success, frames, elapsed = [], [], 0.0
 
     # TRY NOT TO MODIFY: checkpoints, resume
-    saves = resume.Checkpointer(run_dir, __file__, args, env, dims=(obs_dim, act_dim, None), nets={"agent": agent, "rb": rb},
+    saves = resume.Checkpointer(run_dir, __file__, args, env, dims=(obs_dim, act_dim, None),
+                                nets={"agent": agent, "rb": rb},
                                 agent={"actor": agent.actor, "qf": agent.qf})
     if ckpt is not None:  # the state of the step boundary the checkpoint was written at
         loop = saves.restore(ckpt)
         elapsed, obs, ep_success = loop["elapsed"], loop["obs"], loop["ep_success"]
-    log = records.EpisodeLog(run_dir / "episodes.csv", EPISODE_FIELDS, keep_rows=ckpt["loop"]["log_rows"] if ckpt else None)
+    keep_rows = ckpt["loop"]["log_rows"] if ckpt else None
+    log = records.EpisodeLog(run_dir / "episodes.csv", EPISODE_FIELDS, keep_rows=keep_rows)
     start_step = ckpt["loop"]["global_step"] if ckpt else 0
     progress = records.Progress(args.total_timesteps, start_step, elapsed, learning_starts=args.learning_starts)
     stop = resume.Preemption()
-    loop_state = lambda: {"elapsed": progress.elapsed(), "obs": obs, "ep_success": ep_success, "log_rows": len(log)}  # noqa: E731
+    loop_state = lambda: {"elapsed": progress.elapsed(), "obs": obs, "ep_success": ep_success,  # noqa: E731
+                          "log_rows": len(log)}
 
     # TRY NOT TO MODIFY: start the game
     if render is not None:

@@ -350,15 +350,17 @@ def positional_loss_stage2(r_pos, r_lag, r_neg, delta: float):
 
 
 def head_losses(stage: int, pos_heads, batch: dict, positives, negatives, g, args):
-    """The ranking loss of the current stage (Algorithm 1), and the replay batch's r_P where the loss computed it (Stage
-    1 ranks the batch itself: the SAC reward takes it from there, as FuRL takes it from the loss's output), else None."""
+    """The ranking loss of the current stage (Algorithm 1), and the replay batch's r_P where the loss computed it
+    (Stage 1 ranks the batch itself: the SAC reward takes it from there, as FuRL takes it from the loss's output),
+    else None."""
     if stage == 1:  # Stage 1: the replay batch itself
         r_P = pos_heads(batch["s"], g)
         return positional_loss_stage1(r_P, batch["dist_to_goal"], args.l2_margin, args.rank_margin), r_P  # Eq. 3
     pos = positives.sample(args.batch_size)  # anchors: valid positives only (in-episode index >= lag_gap)
     neg = negatives.sample(args.batch_size) if len(negatives) > 0 else None
     r_neg = pos_heads(neg["s"], g) if neg is not None else None
-    return positional_loss_stage2(pos_heads(pos["s"], g), pos_heads(pos["lag"], g), r_neg, args.rank_margin), None  # Eq. 5
+    loss_P = positional_loss_stage2(pos_heads(pos["s"], g), pos_heads(pos["lag"], g), r_neg, args.rank_margin)  # Eq. 5
+    return loss_P, None
 
 
 def shaped_reward(r_task, r_P, rho: float):
@@ -400,7 +402,8 @@ class TwinQ(nn.Module):
         self.biases = nn.ParameterList()
         for d_in, d_out in zip(dims[:-1], dims[1:]):
             std = math.sqrt(1.0 / d_in) / 0.87962566103423978  # Flax Dense's LeCun-normal, per critic (dense_init_)
-            self.weights.append(nn.Parameter(nn.init.trunc_normal_(torch.empty(n, d_in, d_out), std=std, a=-2 * std, b=2 * std)))
+            w = nn.init.trunc_normal_(torch.empty(n, d_in, d_out), std=std, a=-2 * std, b=2 * std)
+            self.weights.append(nn.Parameter(w))
             self.biases.append(nn.Parameter(torch.zeros(n, 1, d_out)))
 
     def forward(self, obs, actions):
@@ -442,7 +445,8 @@ class SAC:
 
         pi, log_pi, _ = self.actor.get_action(obs)
         actor_loss = (alpha * log_pi - self.qf(obs, pi).min(0).values).mean()
-        alpha_loss = (-self.log_alpha.exp() * (log_pi.detach() + self.target_entropy)).mean()  # FuRL: -alpha (log pi + H)
+        # FuRL: -alpha (log pi + H)
+        alpha_loss = (-self.log_alpha.exp() * (log_pi.detach() + self.target_entropy)).mean()
         self.actor_optimizer.zero_grad()
         self.a_optimizer.zero_grad()
         (actor_loss + alpha_loss).backward()  # the critics' gradients from this loss are cleared below
@@ -521,7 +525,8 @@ class RankingBuffer:
 
     def __init__(self, size: int, fields: dict, device):
         self.size, self.ptr, self.count, self.device = size, 0, 0, device
-        self.data = {name: torch.zeros((size, *shape), dtype=dtype, device=device) for name, (shape, dtype) in fields.items()}
+        self.data = {name: torch.zeros((size, *shape), dtype=dtype, device=device)
+                     for name, (shape, dtype) in fields.items()}
         self.valid_rows = torch.zeros(0, dtype=torch.long, device=device)
 
     def __len__(self) -> int:
@@ -550,7 +555,8 @@ class RankingBuffer:
 
 def ranking_buffers(args, emb_dim: int, device):
     f16, d = torch.float16, (emb_dim,)
-    positives = RankingBuffer(args.ranking_buffer_size, {"s": (d, f16), "lag": (d, f16), "valid": ((), torch.bool)}, device)
+    fields = {"s": (d, f16), "lag": (d, f16), "valid": ((), torch.bool)}
+    positives = RankingBuffer(args.ranking_buffer_size, fields, device)
     negatives = RankingBuffer(args.ranking_buffer_size, {"s": (d, f16)}, device)
     return positives, negatives
 
@@ -620,11 +626,13 @@ def relay_acts(t: int, relay_freq: int, episode: int) -> bool:
 
 # TRY NOT TO MODIFY: argument checks (fudrl_utils/checks.py)
 ARG_RANGES = {  # every float must also be finite
-    "seed": "[0, 4294967295]", "video_interval": "[1, inf)", "checkpoint_every": "[0, inf)", "total_timesteps": "[1, inf)",
+    "seed": "[0, 4294967295]", "video_interval": "[1, inf)", "checkpoint_every": "[0, inf)",
+    "total_timesteps": "[1, inf)",
     "buffer_size": "[1, inf)", "gamma": "[0, 1]", "tau": "(0, 1]", "batch_size": "[1, inf)",
     "learning_starts": "[0, inf)", "policy_lr": "(0, inf)", "q_lr": "(0, inf)", "alpha_lr": "(0, inf)",
     "target_entropy_scale": "[0, inf)", "num_preload": "[1, inf)", "log_every": "[1, inf)", "ras_window": "[1, inf)",
-    "rho": "[0, inf)", "head_lr": "(0, inf)", "l2_margin": "[0, inf)", "rank_margin": "[0, inf)", "lag_gap": f"[1, {MAX_EPISODE_STEPS - 1}]",
+    "rho": "[0, inf)", "head_lr": "(0, inf)", "l2_margin": "[0, inf)", "rank_margin": "[0, inf)",
+    "lag_gap": f"[1, {MAX_EPISODE_STEPS - 1}]",
     "ranking_buffer_size": "[1, inf)", "relay_off_positives": "[1, inf)", "relay_noise": "[0, inf)",
     "stop_after_successes": "[1, inf)",
 }
@@ -635,7 +643,8 @@ def check_args(args: Args) -> None:
     checks.check_ranges(args, ARG_RANGES)
     checks.check_exp_name(args.exp_name)
     if args.total_timesteps <= args.learning_starts:
-        checks.fail(f"--total-timesteps ({args.total_timesteps}) must exceed --learning-starts ({args.learning_starts}): "
+        checks.fail(f"--total-timesteps ({args.total_timesteps}) must exceed --learning-starts "
+                    f"({args.learning_starts}): "
                     "no update would ever run")
     if args.buffer_size < max(args.batch_size, MAX_EPISODE_STEPS):
         checks.fail(f"--buffer-size {args.buffer_size} must hold a batch ({args.batch_size}) and an episode")
@@ -712,7 +721,8 @@ def main(args: Args) -> dict:
     texts = {"goal_text": args.goal_text}  # l_g
     preload = None
     if args.preload_positives and ckpt is None:  # read and check before any heavy work
-        preload = positives_file.load(args.preload_positives, args.task, args.seed, args.num_preload, MAX_EPISODE_STEPS, args.vlm)
+        preload = positives_file.load(args.preload_positives, args.task, args.seed, args.num_preload,
+                                      MAX_EPISODE_STEPS, args.vlm)
         positives_file.check_pipeline(preload["meta"], image_pipeline(args))
         positives_file.check_texts(preload["meta"], texts)
         positives_file.check_fits(preload, args.buffer_size)
@@ -765,10 +775,12 @@ def main(args: Args) -> dict:
         agent={"actor": agent.actor, "qf": agent.qf, "pos_heads": pos_heads})
     if ckpt is not None:  # the state of the step boundary the checkpoint was written at
         loop = saves.restore(ckpt)
-        elapsed, stage, relay_on, obs, relay_freq = (loop[k] for k in ("elapsed", "stage", "relay_on", "obs", "relay_freq"))
+        elapsed, stage, relay_on, obs, relay_freq = (loop[k] for k in ("elapsed", "stage", "relay_on", "obs",
+                                                                       "relay_freq"))
         if saver is not None:
             saver.episodes = loop["saved_episodes"]
-    log = records.EpisodeLog(run_dir / "episodes.csv", EPISODE_FIELDS, keep_rows=ckpt["loop"]["log_rows"] if ckpt else None)
+    keep_rows = ckpt["loop"]["log_rows"] if ckpt else None
+    log = records.EpisodeLog(run_dir / "episodes.csv", EPISODE_FIELDS, keep_rows=keep_rows)
     start_step = ckpt["loop"]["global_step"] if ckpt else 0
     progress = records.Progress(args.total_timesteps, start_step, elapsed, learning_starts=args.learning_starts)
     stop = resume.Preemption()
@@ -812,7 +824,8 @@ def main(args: Args) -> dict:
             relay_on = relay_on and len(positives) < args.relay_off_positives
 
             # TRY NOT TO MODIFY: record the episode, then start the next one
-            row = log_episode(writer, log, run_dir, args, ep, global_step + 1, stage, relay_on, progress.elapsed(), frames)
+            row = log_episode(writer, log, run_dir, args, ep, global_step + 1, stage, relay_on, progress.elapsed(),
+                              frames)
             if row["success"] and saver is not None:
                 saver.add(ep.transitions, ep.emb[: ep.t + 1])
             if args.stop_after_successes is not None and sum(log.successes) >= args.stop_after_successes:
@@ -857,7 +870,8 @@ def main(args: Args) -> dict:
     saves.finish(steps_done, loop_state())
     render.close()
     wall_time, sps = progress.elapsed(), progress.rate(steps_done)
-    extra = {**start, "vlm_dim": vlm.dim, "vlm_dtype": str(vlm.dtype).split(".")[-1], "vlm_fingerprint": vlm.fingerprint,
+    extra = {**start, "vlm_dim": vlm.dim, "vlm_dtype": str(vlm.dtype).split(".")[-1],
+             "vlm_fingerprint": vlm.fingerprint,
              "positive_frames": len(positives), "negative_frames": len(negatives)}
     if saver is not None:
         extra.update(positives_saved=len(saver.episodes), positives_asked=args.stop_after_successes)

@@ -390,7 +390,8 @@ def head_losses(stage: int, pos_heads, dir_heads, batch: dict, positives, negati
     if stage == 1:  # Stage 1: the replay batch itself
         r_P = pos_heads(batch["s"], g)
         loss_P = positional_loss_stage1(r_P, batch["dist_to_goal"], args.l2_margin, args.rank_margin)  # Eq. 3
-        loss_D, r_D = directional_loss_negative(dir_heads, batch["s"], batch["s_k"], s_g, d, with_observed=True)  # Eq. 4
+        loss_D, r_D = directional_loss_negative(dir_heads, batch["s"], batch["s_k"], s_g, d,  # Eq. 4
+                                                with_observed=True)
         return loss_P, loss_D, (r_P, r_D)
     pos = positives.sample(args.batch_size)  # anchors: valid positives only (in-episode index >= lag_gap)
     neg = negatives.sample(args.batch_size) if len(negatives) > 0 else None
@@ -441,7 +442,8 @@ class TwinQ(nn.Module):
         self.biases = nn.ParameterList()
         for d_in, d_out in zip(dims[:-1], dims[1:]):
             std = math.sqrt(1.0 / d_in) / 0.87962566103423978  # Flax Dense's LeCun-normal, per critic (dense_init_)
-            self.weights.append(nn.Parameter(nn.init.trunc_normal_(torch.empty(n, d_in, d_out), std=std, a=-2 * std, b=2 * std)))
+            w = nn.init.trunc_normal_(torch.empty(n, d_in, d_out), std=std, a=-2 * std, b=2 * std)
+            self.weights.append(nn.Parameter(w))
             self.biases.append(nn.Parameter(torch.zeros(n, 1, d_out)))
 
     def forward(self, obs, actions):
@@ -483,7 +485,8 @@ class SAC:
 
         pi, log_pi, _ = self.actor.get_action(obs)
         actor_loss = (alpha * log_pi - self.qf(obs, pi).min(0).values).mean()
-        alpha_loss = (-self.log_alpha.exp() * (log_pi.detach() + self.target_entropy)).mean()  # FuRL: -alpha (log pi + H)
+        # FuRL: -alpha (log pi + H)
+        alpha_loss = (-self.log_alpha.exp() * (log_pi.detach() + self.target_entropy)).mean()
         self.actor_optimizer.zero_grad()
         self.a_optimizer.zero_grad()
         (actor_loss + alpha_loss).backward()  # the critics' gradients from this loss are cleared below
@@ -572,7 +575,8 @@ class EmbeddingReplayBuffer(ReplayBuffer):
     def sample(self, batch_size: int) -> dict:
         batch = super().sample(batch_size)
         idx = batch["idx"]
-        return {**batch, "s": self.emb[idx].float(), "s_k": self.emb_k(idx).float(), "dist_to_goal": self.dist_to_goal[idx]}
+        return {**batch, "s": self.emb[idx].float(), "s_k": self.emb_k(idx).float(),
+                "dist_to_goal": self.dist_to_goal[idx]}
 
 
 class RankingBuffer:
@@ -583,7 +587,8 @@ class RankingBuffer:
 
     def __init__(self, size: int, fields: dict, device):
         self.size, self.ptr, self.count, self.device = size, 0, 0, device
-        self.data = {name: torch.zeros((size, *shape), dtype=dtype, device=device) for name, (shape, dtype) in fields.items()}
+        self.data = {name: torch.zeros((size, *shape), dtype=dtype, device=device)
+                     for name, (shape, dtype) in fields.items()}
         self.valid_rows = torch.zeros(0, dtype=torch.long, device=device)
 
     def __len__(self) -> int:
@@ -693,12 +698,14 @@ def relay_acts(t: int, relay_freq: int, episode: int) -> bool:
 
 # TRY NOT TO MODIFY: argument checks (fudrl_utils/checks.py)
 ARG_RANGES = {  # every float must also be finite
-    "seed": "[0, 4294967295]", "video_interval": "[1, inf)", "checkpoint_every": "[0, inf)", "total_timesteps": "[1, inf)",
+    "seed": "[0, 4294967295]", "video_interval": "[1, inf)", "checkpoint_every": "[0, inf)",
+    "total_timesteps": "[1, inf)",
     "buffer_size": "[1, inf)", "gamma": "[0, 1]", "tau": "(0, 1]", "batch_size": "[1, inf)",
     "learning_starts": "[0, inf)", "policy_lr": "(0, inf)", "q_lr": "(0, inf)", "alpha_lr": "(0, inf)",
     "target_entropy_scale": "[0, inf)", "num_preload": "[1, inf)", "log_every": "[1, inf)", "ras_window": "[1, inf)",
     "rho": "[0, inf)", "lam": "[0, inf)", "k": f"[1, {MAX_EPISODE_STEPS - 1}]", "rd_high_threshold": "[-1, 1]",
-    "head_lr": "(0, inf)", "l2_margin": "[0, inf)", "rank_margin": "[0, inf)", "lag_gap": f"[1, {MAX_EPISODE_STEPS - 1}]",
+    "head_lr": "(0, inf)", "l2_margin": "[0, inf)", "rank_margin": "[0, inf)",
+    "lag_gap": f"[1, {MAX_EPISODE_STEPS - 1}]",
     "ranking_buffer_size": "[1, inf)", "relay_off_positives": "[1, inf)", "relay_noise": "[0, inf)",
     "stop_after_successes": "[1, inf)",
 }
@@ -709,7 +716,8 @@ def check_args(args: Args) -> None:
     checks.check_ranges(args, ARG_RANGES)
     checks.check_exp_name(args.exp_name)
     if args.total_timesteps <= args.learning_starts:
-        checks.fail(f"--total-timesteps ({args.total_timesteps}) must exceed --learning-starts ({args.learning_starts}): "
+        checks.fail(f"--total-timesteps ({args.total_timesteps}) must exceed --learning-starts "
+                    f"({args.learning_starts}): "
                     "no update would ever run")
     if args.buffer_size < max(args.batch_size, MAX_EPISODE_STEPS + args.k):
         checks.fail(f"--buffer-size {args.buffer_size} must hold a batch ({args.batch_size}) and an episode plus k")
@@ -754,7 +762,8 @@ def preload_episodes(preload: dict, rb, ep, positives, negatives, s_g, args) -> 
             i = rb.add(e["obs"][t], e["actions"][t], float(e["success"][t]) - 1.0, e["next_obs"][t], False)
             store_frame(rb, ep, i, emb[t], s_g[0], args.k)
             ep.add(i, emb[t], bool(e["success"][t]), 0.0, 0.0)
-        add_episode_to_ranking_buffers(ep, positives, negatives, args.lag_gap, args.k, args.preload_rule == "whole-episode")
+        whole = args.preload_rule == "whole-episode"
+        add_episode_to_ranking_buffers(ep, positives, negatives, args.lag_gap, args.k, whole)
     print(f"preloaded {len(preload['episodes'])} successful episodes of {preload['path']} ({len(rb)} transitions, "
           f"{len(positives)} positive frames, {positives.num_valid()} valid anchors; rule {args.preload_rule})")
 
@@ -770,7 +779,8 @@ def log_episode(writer, log, run_dir: Path, args, ep: EpisodeFrames, global_step
         "episode": len(log) + 1,
         "success": int(success.any()),  # success at any step (authors' code)
         "first_success_step": int(np.argmax(success)) + 1 if success.any() else "",
-        "episodic_return": round(float(shaped_reward(success.sum() - ep.t, r_P.sum(), r_D.sum(), args.rho, args.lam)), 4),
+        "episodic_return": round(float(shaped_reward(success.sum() - ep.t, r_P.sum(), r_D.sum(), args.rho,
+                                                     args.lam)), 4),
         "r_P_mean": round(float(r_P.mean()), 6),
         "r_D_mean": round(float(r_D.mean()), 6),
         "r_D_high_count": r_D_high,
@@ -779,7 +789,8 @@ def log_episode(writer, log, run_dir: Path, args, ep: EpisodeFrames, global_step
         "relay": int(relay_on),
         "wall_time": round(elapsed, 2),
     }
-    records.log_episode(writer, log, run_dir, row, args.ras_window, {"r_P": r_P, "r_D": r_D, "success": success}, frames,
+    trace = {"r_P": r_P, "r_D": r_D, "success": success}
+    records.log_episode(writer, log, run_dir, row, args.ras_window, trace, frames,
                         charts=("stage", "relay"), rewards=("r_P_mean", "r_D_mean", "r_D_high_count", "r_D_high_frac"))
     return row
 
@@ -793,7 +804,8 @@ def main(args: Args) -> dict:
     texts = {"goal_text": args.goal_text, "baseline_text": args.baseline_text}  # l_g, l_b
     preload = None
     if args.preload_positives and ckpt is None:  # read and check before any heavy work
-        preload = positives_file.load(args.preload_positives, args.task, args.seed, args.num_preload, MAX_EPISODE_STEPS, args.vlm)
+        preload = positives_file.load(args.preload_positives, args.task, args.seed, args.num_preload,
+                                      MAX_EPISODE_STEPS, args.vlm)
         positives_file.check_pipeline(preload["meta"], image_pipeline(args))
         positives_file.check_texts(preload["meta"], texts)
         positives_file.check_fits(preload, args.buffer_size)
@@ -848,10 +860,12 @@ def main(args: Args) -> dict:
         agent={"actor": agent.actor, "qf": agent.qf, "pos_heads": pos_heads, "dir_heads": dir_heads})
     if ckpt is not None:  # the state of the step boundary the checkpoint was written at
         loop = saves.restore(ckpt)
-        elapsed, stage, relay_on, obs, relay_freq = (loop[k] for k in ("elapsed", "stage", "relay_on", "obs", "relay_freq"))
+        elapsed, stage, relay_on, obs, relay_freq = (loop[k] for k in ("elapsed", "stage", "relay_on", "obs",
+                                                                       "relay_freq"))
         if saver is not None:
             saver.episodes = loop["saved_episodes"]
-    log = records.EpisodeLog(run_dir / "episodes.csv", EPISODE_FIELDS, keep_rows=ckpt["loop"]["log_rows"] if ckpt else None)
+    keep_rows = ckpt["loop"]["log_rows"] if ckpt else None
+    log = records.EpisodeLog(run_dir / "episodes.csv", EPISODE_FIELDS, keep_rows=keep_rows)
     start_step = ckpt["loop"]["global_step"] if ckpt else 0
     progress = records.Progress(args.total_timesteps, start_step, elapsed, learning_starts=args.learning_starts)
     stop = resume.Preemption()
@@ -895,7 +909,8 @@ def main(args: Args) -> dict:
             relay_on = relay_on and len(positives) < args.relay_off_positives
 
             # TRY NOT TO MODIFY: record the episode, then start the next one
-            row = log_episode(writer, log, run_dir, args, ep, global_step + 1, stage, relay_on, progress.elapsed(), frames)
+            row = log_episode(writer, log, run_dir, args, ep, global_step + 1, stage, relay_on, progress.elapsed(),
+                              frames)
             if row["success"] and saver is not None:
                 saver.add(ep.transitions, ep.emb[: ep.t + 1])
             if args.stop_after_successes is not None and sum(log.successes) >= args.stop_after_successes:
@@ -906,7 +921,8 @@ def main(args: Args) -> dict:
         # ALGO LOGIC: training: one head update and one SAC update per env step
         if global_step >= args.learning_starts:
             batch = rb.sample(args.batch_size)
-            loss_P, loss_D, batch_r = head_losses(stage, pos_heads, dir_heads, batch, positives, negatives, s_g, g, d, args)
+            loss_P, loss_D, batch_r = head_losses(stage, pos_heads, dir_heads, batch, positives, negatives, s_g, g, d,
+                                                  args)
             with torch.no_grad():  # the SAC reward from the stored embeddings, with the heads before this step's update
                 if batch_r is None:
                     r_P = pos_heads(batch["s"], g)
@@ -945,7 +961,8 @@ def main(args: Args) -> dict:
     saves.finish(steps_done, loop_state())
     render.close()
     wall_time, sps = progress.elapsed(), progress.rate(steps_done)
-    extra = {**start, "vlm_dim": vlm.dim, "vlm_dtype": str(vlm.dtype).split(".")[-1], "vlm_fingerprint": vlm.fingerprint,
+    extra = {**start, "vlm_dim": vlm.dim, "vlm_dtype": str(vlm.dtype).split(".")[-1],
+             "vlm_fingerprint": vlm.fingerprint,
              "positive_frames": len(positives), "negative_frames": len(negatives)}
     if saver is not None:
         extra.update(positives_saved=len(saver.episodes), positives_asked=args.stop_after_successes)

@@ -393,7 +393,8 @@ def run_children(opts, jobs: list, out_dir: Path) -> list:
         cmd = [sys.executable, str(Path(__file__).resolve()), "--one", name, "--device", device,
                "--steps", str(opts.steps[device]), "--warmup", str(opts.warmup),
                "--learning-starts", str(opts.learning_starts), "--output-dir", str(folder),
-               "--result", str(result_path), "--vlm-dtype", opts.vlm_dtype] + (["--preload"] if opts.preload else [])  # fmt: skip
+               "--result", str(result_path), "--vlm-dtype", opts.vlm_dtype]
+        cmd += ["--preload"] if opts.preload else []
         sys.stdout.flush()
         print(f"running {name} on {device} ...", end=" ", file=sys.stderr, flush=True)
         t0 = time.time()

@@ -57,7 +57,8 @@ def load(path: str, task: str, seed: int, num_episodes: Optional[int], episode_s
             fail(f"{what}: {key} has shape {data[key].shape}, expected {shape} (from episode_ends and emb_dim)")
     starts = np.concatenate([[0], ends[:-1]])
     if ends[-1] != T or np.any(ends - starts != episode_steps):  # MetaWorld episodes always run 500 steps
-        fail(f"{what} holds episodes that are not {episode_steps} steps long, or episode_ends disagrees with its arrays")
+        fail(f"{what} holds episodes that are not {episode_steps} steps long, or episode_ends disagrees with its "
+             "arrays")
     success = data["success"].astype(bool)
     chosen = [e for e in range(len(ends)) if success[starts[e] : ends[e]].any()]
     if num_episodes is not None:
@@ -106,7 +107,8 @@ def check_vlm(meta: dict, emb_dim: int, fingerprint: str, vlm: str) -> None:
     if meta.get("emb_dim") != emb_dim:
         fail(f"--preload-positives: embeddings of dim {meta.get('emb_dim')}, --vlm {vlm} gives {emb_dim}")
     if "vlm_fingerprint" not in meta:
-        print("warning: the positives file records no VLM weights fingerprint: cannot check it was made with these weights")
+        print("warning: the positives file records no VLM weights fingerprint: cannot check it was made with these "
+              "weights")
     elif meta["vlm_fingerprint"] != fingerprint:
         fail(f"--preload-positives: file made with other weights under --vlm {vlm} (fingerprint "
              f"{meta['vlm_fingerprint']}, this run's {fingerprint})")
@@ -120,7 +122,8 @@ class Writer:
         self.path.parent.mkdir(parents=True, exist_ok=True)
 
     def add(self, transitions: list, frames: torch.Tensor) -> None:
-        """`transitions`: [(obs, action, next_obs, success)] of one episode; `frames`: its T + 1 embeddings, o_0 first."""
+        """`transitions`: [(obs, action, next_obs, success)] of one episode; `frames`: its T + 1 embeddings, o_0
+        first."""
         obs, actions, next_obs, success = (np.asarray(x) for x in zip(*transitions))
         frames = frames.to(torch.float16).cpu().numpy()
         self.episodes.append((obs, actions, next_obs, success.astype(bool), frames[1:], frames[0]))

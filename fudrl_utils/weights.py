@@ -35,7 +35,8 @@ def check_vlm_name(name: str, checkpoint: Optional[str]) -> None:
 
     model, _, pretrained = rest.partition(":")
     if model not in open_clip.list_models():
-        fail(f"--vlm {name!r}: open_clip has no model {model!r} (`python -c 'import open_clip; print(open_clip.list_models())'`)")
+        fail(f"--vlm {name!r}: open_clip has no model {model!r} "
+             "(`python -c 'import open_clip; print(open_clip.list_models())'`)")
     if not pretrained and checkpoint is None:
         fail(f"--vlm {name!r} names no pretrained weights: use openclip:{model}:TAG (tags: "
              f"{', '.join(open_clip.list_pretrained_tags_by_model(model)) or 'none'}) or pass --vlm-checkpoint")
@@ -116,7 +117,8 @@ def load_clip_weights(path: str, build):
     except Exception as e:  # a missing key, a wrong shape, or a layout open_clip cannot size (ZeroDivisionError)
         lines = [line.strip() for line in str(e).strip().splitlines() if line.strip()] or [type(e).__name__]
         first = next((line for line in lines if "size mismatch" in line or "Missing key" in line), lines[0])
-        fail(f"--vlm-checkpoint: {path!r} does not hold the CLIP weights this --vlm needs ({type(e).__name__}: {first[:200]})")
+        fail(f"--vlm-checkpoint: {path!r} does not hold the CLIP weights this --vlm needs "
+             f"({type(e).__name__}: {first[:200]})")
 
 
 def hub_reachable(timeout: float = 3.0) -> bool:

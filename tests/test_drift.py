@@ -185,3 +185,17 @@ def test_scripts_import_the_plumbing_in_one_line(script):
     assert len(imports) == 1, imports
     copied = {"fail", "clip_state_dict", "download_liv", "load_positives", "EpisodeLog", "write_summary", "git_commit"}
     assert not copied & set(definitions(ROOT / script)), copied & set(definitions(ROOT / script))
+
+
+CODE = [*MAIN_SCRIPTS, *(f"ablations/{p.name}" for p in ABLATIONS), "fudrl_utils", "tools", "benchmark"]
+
+
+@pytest.mark.parametrize("where", CODE)
+def test_lines_are_at_most_120_characters(where):
+    """The project's style: no line of the scripts, the ablations, fudrl_utils/, tools/ or benchmark/ is longer than
+    120 characters."""
+    path = ROOT / where
+    files = [path] if path.is_file() else sorted(path.glob("*.py"))
+    long = [f"{f.relative_to(ROOT)}:{i}" for f in files for i, line in enumerate(f.read_text().splitlines(), 1)
+            if len(line) > 120]
+    assert files and not long, f"lines over 120 characters: {long}"

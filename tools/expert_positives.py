@@ -78,7 +78,8 @@ def main(args: Args) -> Path:
     vlm = furl.load_vlm(args.vlm, args.vlm_checkpoint, args.seed, device, args.vlm_dtype)
     env = furl.make_env(args.task, args.seed)
     render = furl.FrameRenderer(env, args.render_quality)
-    meta = {"task": args.task, "seed": args.seed, "vlm": args.vlm, "vlm_fingerprint": vlm.fingerprint, "emb_dim": vlm.dim,
+    meta = {"task": args.task, "seed": args.seed, "vlm": args.vlm, "vlm_fingerprint": vlm.fingerprint,
+            "emb_dim": vlm.dim,
             "image": furl.image_pipeline(args), "project_version": PROJECT_VERSION, "source": "scripted expert",
             "goal_text": texts[0], "baseline_text": texts[1]}  # fmt: skip
     writer = positives_file.Writer(args.out, meta)
