@@ -342,7 +342,9 @@ class SessionRuns:
     def get(self, name: str) -> Run:
         return self.future(name).result()
 
-    def run(self, name: str) -> Run:
+    def run(self, name: str):
+        if name in JOBS:
+            return JOBS[name](self.root)
         spec = RUN_SPECS[name]
         out = self.root / name
         flags = [str(a).format(positives=self.positives, root=self.root) for a in spec.flags]
@@ -412,10 +414,69 @@ class SessionRuns:
         return Run(name, run_dir, [first[0], second[0]], [first[1], second[1]], rows)
 
 
+# Other work of the slow tests that keeps a process busy for a minute or more: started with the runs, in their pool
+# (`@pytest.mark.runs("device_check_dry_run")`, `runs.get(...)`), so that it overlaps the rest.
+JOBS = {}
+
+
+def job(function):
+    JOBS[function.__name__] = function
+    return function
+
+
+@job
+def device_check_dry_run(root: Path) -> tuple:
+    """benchmark/device_check.sh's CPU dry run: (process, output folder)."""
+    out = root / "device_check"
+    clean = {k: v for k, v in os.environ.items() if k not in ("OUT", "PYTHON", "DEVICE_WHEELS")}
+    proc = subprocess.run(["bash", str(ROOT / "benchmark" / "device_check.sh"), "--device", "cpu", "--steps", "50",
+                           "--output-dir", str(out)], cwd="/", env={**clean, "OMP_NUM_THREADS": "1"},
+                          capture_output=True, text=True, timeout=900)
+    return proc, out
+
+
+def _expert_then_runs(root: Path, name: str, task: str, tool_flags: tuple, runs: dict) -> dict:
+    """tools/expert_positives.py (one episode, random:tiny, fast rendering), then scripts preloading its file."""
+    path = root / name / "expert.npz"
+    path.parent.mkdir(parents=True)
+    out = {"path": path, "tool": run_script("tools/expert_positives.py", "--task", task, "--seed", 0, "--vlm",
+                                            "random:tiny", "--render-quality", "fast", "--episodes", 1, *tool_flags,
+                                            "--out", path, timeout=600)}
+    for key, (script, *flags) in runs.items():
+        out[key] = run_script(script, "--task", task, "--preload-positives", path, "--total-timesteps", 600,
+                              "--learning-starts", 500, "--batch-size", 32, "--no-cuda", *flags, "--output-dir",
+                              root / name / key, timeout=600)
+        out[f"{key}_dir"] = only_run_dir(root / name / key)
+    return out
+
+
+@job
+def expert_door_open(root: Path) -> dict:
+    return _expert_then_runs(root, "expert_door_open", "door-open", (), {"fudrl": ("sac_fudrl.py", *TINY)})
+
+
+@job
+def expert_drawer_close(root: Path) -> dict:
+    """drawer-close (a FuRL task outside the paper): the file made with l_b "open drawer", then FuD-RL with l_b
+    "drawer pulled out" and the SAC baseline."""
+    return _expert_then_runs(root, "expert_drawer_close", "drawer-close", ("--baseline-text", "open drawer",
+                                                                           "--no-cuda"),
+                             {"fudrl": ("sac_fudrl.py", *TINY, "--baseline-text", "drawer pulled out"),
+                              "sac": ("sac_baseline.py",)})
+
+
+def _cost(name: str) -> int:
+    """Start order: the longest first, so that the pool's two processes end together."""
+    if name in JOBS:
+        return 0
+    spec = RUN_SPECS[name]
+    return 1 if spec.stop else 2 if spec.total > 600 else 3
+
+
 def _runs_of(item) -> list:
     names = [n for m in item.iter_markers("runs") for n in m.args]
     params = getattr(getattr(item, "callspec", None), "params", {})
-    names += [v for v in params.values() if isinstance(v, str) and v in RUN_SPECS]
+    names += [v for v in params.values() if isinstance(v, str) and (v in RUN_SPECS or v in JOBS)]
     for name in list(names):
         if name in REFERENCE:
             names.append(REFERENCE[name])
@@ -438,7 +499,7 @@ def runs(request, tmp_path_factory):
     names = []
     for item in request.session.items:
         names += [n for n in _runs_of(item) if n not in names]
-    session_runs = SessionRuns(tmp_path_factory.mktemp("runs"), names)
+    session_runs = SessionRuns(tmp_path_factory.mktemp("runs"), sorted(names, key=_cost))
     yield session_runs
     session_runs.pool.shutdown(wait=True, cancel_futures=True)
 

@@ -218,33 +218,30 @@ def test_furl_runs_a_furl_task_with_its_default_goal_text(runs):
     assert args["task"] == "reach" and args["goal_text"] == "reach a goal position" and "baseline_text" not in args
 
 
-@pytest.mark.slow
-def test_expert_positives_and_stage2_on_a_task_outside_the_paper(tmp_path, capsys):
+@pytest.mark.runs("expert_drawer_close")
+def test_expert_positives_and_stage2_on_a_task_outside_the_paper(runs, capsys):
+    """conftest's job: the tool's file of drawer-close made with l_b "open drawer", then sac_fudrl.py with l_b
+    "drawer pulled out" and sac_baseline.py preloading it (600 steps each, updates from step 500 on)."""
     task, made_with, run_with = "drawer-close", "open drawer", "drawer pulled out"
-    path = tmp_path / "expert.npz"
-    run_script("tools/expert_positives.py", "--task", task, "--vlm", "random:tiny", "--render-quality", "fast",
-               "--episodes", 1, "--baseline-text", made_with, "--no-cuda", "--out", path, timeout=300)
+    job = runs.get("expert_drawer_close")
+    path = job["path"]
     meta = positives_file.load(str(path), task, 0, None, 500, "random:tiny")["meta"]
     assert (meta["goal_text"], meta["baseline_text"]) == (FURL_GOALS[task], made_with)
 
-    out = tmp_path / "runs"
-    proc = run_script("sac_fudrl.py", "--task", task, "--baseline-text", run_with, "--preload-positives", path, *TINY,
-                      "--total-timesteps", 600, "--learning-starts", 500, "--output-dir", out, timeout=600)
+    proc = job["fudrl"]
     notes = [line for line in proc.stdout.splitlines() if line.startswith("note: the positives file")]
     assert notes == [f"note: the positives file was made with baseline_text '{made_with}' (this run: '{run_with}'); "
                      "it is used all the same (its frames do not depend on the texts)"]
     assert f"preloaded 1 successful episodes of {path} (500 transitions, 500 positive frames" in proc.stdout
     assert "stage 2, relay on" in proc.stdout
-    _, rows = read_episodes(only_run_dir(out))
+    _, rows = read_episodes(job["fudrl_dir"])
     assert [(r["global_step"], r["stage"]) for r in rows] == [("500", "2")]
 
     # sac_furl.py checks l_g only, the same here: no note; and the SAC baseline preloads the file's states
     capsys.readouterr()
     positives_file.check_texts(meta, {"goal_text": FURL_GOALS[task]})
     assert capsys.readouterr().out == ""
-    proc = run_script("sac_baseline.py", "--task", task, "--preload-positives", path, "--no-cuda", "--batch-size", 32,
-                      "--total-timesteps", 600, "--learning-starts", 500, "--output-dir", tmp_path / "sac", timeout=300)
-    assert json.loads((only_run_dir(tmp_path / "sac") / "summary.json").read_text())["args"]["task"] == task
+    assert json.loads((job["sac_dir"] / "summary.json").read_text())["args"]["task"] == task
 
 
 # The benchmark scripts and the report

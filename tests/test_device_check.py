@@ -21,13 +21,13 @@ def device_check(*args, env: dict = None, timeout: float = 600) -> subprocess.Co
                           timeout=timeout)  # fmt: skip
 
 
-@pytest.fixture(scope="module")
-def dry_run(tmp_path_factory):
-    out = tmp_path_factory.mktemp("device_check")
-    proc = device_check("--device", "cpu", "--steps", 50, "--output-dir", out)
-    return proc, out
+@pytest.fixture
+def dry_run(runs):
+    """conftest's job: `bash benchmark/device_check.sh --device cpu --steps 50 --output-dir DIR`, once a session."""
+    return runs.get("device_check_dry_run")
 
 
+@pytest.mark.runs("device_check_dry_run")
 def test_cpu_dry_run_writes_one_result_file_naming_every_step(dry_run):
     proc, out = dry_run
     assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
@@ -44,6 +44,7 @@ def test_cpu_dry_run_writes_one_result_file_naming_every_step(dry_run):
     assert "all 9 steps ok" in proc.stdout
 
 
+@pytest.mark.runs("device_check_dry_run")
 def test_smoke_runs_crossed_learning_starts(dry_run):
     proc, out = dry_run
     md = (out / "device_check.md").read_text()
@@ -55,6 +56,7 @@ def test_smoke_runs_crossed_learning_starts(dry_run):
         assert json.loads((run / "summary.json").read_text())["args"]["learning_starts"] == 450
 
 
+@pytest.mark.runs("device_check_dry_run")
 def test_throughput_and_embeddings_results(dry_run):
     proc, out = dry_run
     figures = json.loads((out / "throughput.json").read_text())

@@ -10,12 +10,11 @@ from conftest import load_script, only_run_dir, read_episodes, run_script
 from fudrl_utils import positives_file, weights
 
 
-@pytest.mark.slow
-def test_expert_file_loads_and_starts_stage2(tmp_path):
-    out = tmp_path / "expert.npz"
-    proc = run_script("tools/expert_positives.py", "--task", "door-open", "--seed", 0, "--vlm", "random:tiny",
-                      "--render-quality", "fast", "--episodes", 1, "--out", out, timeout=240)  # fmt: skip
-    assert "RANDOM WEIGHTS" in proc.stdout
+@pytest.mark.runs("expert_door_open")
+def test_expert_file_loads_and_starts_stage2(runs):
+    job = runs.get("expert_door_open")  # conftest: the tool's file (one episode), then sac_fudrl.py preloading it
+    out = job["path"]
+    assert "RANDOM WEIGHTS" in job["tool"].stdout
     loaded = positives_file.load(str(out), "door-open", 0, None, 500, "random:tiny")
     meta = loaded["meta"]
     assert meta["source"] == "scripted expert" and meta["emb_dim"] == 64 and meta["format"] == "fudrl-positives/1"
@@ -31,15 +30,12 @@ def test_expert_file_loads_and_starts_stage2(tmp_path):
         assert ep["emb"].shape == (500, 64) and ep["reset_emb"].shape == (64,) and np.isfinite(ep["emb"]).all()
         assert len({row.tobytes() for row in ep["emb"]}) > 1  # frames after different steps, not one frame repeated
 
-    runs = tmp_path / "runs"
-    proc = run_script("sac_fudrl.py", "--vlm", "random:tiny", "--render-quality", "fast", "--preload-positives", out,
-                      "--total-timesteps", 600, "--learning-starts", 500, "--batch-size", 32, "--output-dir", runs,
-                      timeout=240)  # fmt: skip
+    proc = job["fudrl"]  # 600 steps, updates from step 500 on
     # every successful episode (no --num-preload), every frame a positive (whole-episode), 490 valid anchors
     assert f"preloaded 1 successful episodes of {out} (500 transitions, 500 positive frames, 490 valid anchors" in proc.stdout
     assert "records no VLM weights fingerprint" not in proc.stdout  # the tool wrote it; the run checked it
     assert "stage 2, relay on" in proc.stdout  # 500 positive frames: below the 2,500 that switch relay off
-    run_dir = only_run_dir(runs)
+    run_dir = job["fudrl_dir"]
     _, rows = read_episodes(run_dir)
     assert rows and all(r["stage"] == "2" for r in rows)
     summary = json.loads((run_dir / "summary.json").read_text())

@@ -198,7 +198,8 @@ def test_stage1_that_comes_short_says_so(runs):
 
 
 PROGRESS = re.compile(
-    r"^step (?P<step>[\d,]+)/1,000 \((?P<pct>\d+\.\d)%\) \| (?P<sps>\d+\.\d) steps/s \| elapsed \d+:\d\d:\d\d \| "
+    r"^step (?P<step>[\d,]+)/(?P<total>[\d,]+) \((?P<pct>\d+\.\d)%\) \| (?P<sps>\d+\.\d) steps/s \| "
+    r"elapsed \d+:\d\d:\d\d \| "
     r"(?P<eta>ETA .*?) \| success \d\.\d{3} \| stage [12]$"
 )
 
