@@ -241,8 +241,10 @@ RUN_SPECS = {
     "generic_baseline_preload_stop": RunSpec(ABLATION_SCRIPTS["generic_baseline"], ("--no-cuda", *PRELOAD), **EARLY,
                                              stop="budget", stop_at=450),
     # tasks outside the paper: door-close with both texts from the command line, reach with FuRL's goal text
+    # (and it saves positives over an existing file, --overwrite, as furl_scratch does)
     "fudrl_door_close": RunSpec("sac_fudrl.py", ("--no-cuda", "--task", "door-close-v3", "--goal-text", "close a door",
-                                                 "--baseline-text", "open door", "--keep-checkpoint")),
+                                                 "--baseline-text", "open door", "--keep-checkpoint",
+                                                 "--save-positives", "{root}/door_close.npz", "--overwrite")),
     "furl_reach": RunSpec("sac_furl.py", ("--no-cuda", "--task", "reach")),
 }
 # the uninterrupted run each stopped run must equal

@@ -512,42 +512,19 @@ def test_case_count(count):
 # What the failing cases must not break: the valid neighbours
 
 
-@pytest.fixture(scope="module")
-def overwrite_runs(tmp_path_factory):
-    """A short run per VLM script with --save-positives on an existing file and --overwrite (it saves nothing)."""
-    made = {}
-
-    def get(script: str):
-        if script not in made:
-            d = tmp_path_factory.mktemp(Path(script).stem)
-            target = write_positives(d / "positives.npz")
-            old = target.read_bytes()
-            proc = subprocess.run([sys.executable, str(ROOT / script), *TINY, "--save-positives", str(target),
-                                   "--overwrite", "--total-timesteps", "3", "--learning-starts", "1", "--no-cuda",
-                                   "--output-dir", str(d / "runs")], cwd=d, capture_output=True, text=True,
-                                  timeout=300, env=SUBPROCESS_ENV)
-            made[script] = (proc, d, target, old)
-        return made[script]
-
-    return get
+OVERWRITE_RUNS = {"sac_furl.py": "furl_scratch", "sac_fudrl.py": "fudrl_door_close"}  # conftest's RUN_SPECS
 
 
-@pytest.mark.slow
+@pytest.mark.runs(*OVERWRITE_RUNS.values())
 @pytest.mark.parametrize("script", VLM_SCRIPTS)
-def test_overwrite_accepts_an_existing_save_positives_file(script, overwrite_runs):
-    proc, d, target, _ = overwrite_runs(script)
-    assert proc.returncode == 0, proc.stdout[-2000:] + proc.stderr[-2000:]
-    assert "done: " in proc.stdout
-    (run_dir,) = (d / "runs").iterdir()
-    summary = json.loads((run_dir / "summary.json").read_text())
-    assert summary["args"]["save_positives"] == str(target) and summary["positives_saved"] == 0
-
-
-@pytest.mark.slow
-def test_overwrite_replaces_the_old_file_even_when_nothing_is_saved(overwrite_runs):
-    proc, _, target, old = overwrite_runs("sac_furl.py")
-    assert proc.returncode == 0
-    assert not target.exists(), "the old positives file outlived a run that saved nothing"
+def test_overwrite_accepts_an_existing_save_positives_file(script, runs):
+    """The session's runs of each VLM script that pass --save-positives on an existing file with --overwrite: they
+    run, save nothing (no success), and the old file does not outlive them."""
+    run = runs.get(OVERWRITE_RUNS[script])
+    assert "done: " in run.stdout[0]
+    target = run.summary["args"]["save_positives"]
+    assert run.summary["args"]["overwrite"] is True and run.summary["positives_saved"] == 0
+    assert not Path(target).exists(), "the old positives file outlived a run that saved nothing"
 
 
 def test_two_runs_started_in_the_same_second_get_two_folders(tmp_path):
