@@ -255,7 +255,6 @@ def goal_frame(env, render: FrameRenderer, task: str) -> np.ndarray:
     return render()
 
 
-
 # TRY NOT TO MODIFY: the VLM, frozen: s = phi_I(o), g = phi_L(l) (weights: fudrl_utils/weights.py)
 class VLM:
     """Raw (unnormalised) embeddings, as FuRL uses them, under no_grad.

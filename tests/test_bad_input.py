@@ -37,7 +37,7 @@ import numpy as np
 import pytest
 import tyro
 
-from conftest import FAST_IMAGE, ROOT, load_script, rewrite_npz, write_positives
+from conftest import FAST_IMAGE, ROOT, SUBPROCESS_ENV, load_script, rewrite_npz, write_positives
 
 EXPECTED_CASES = 344  # in process
 EXPECTED_PROCESS_CASES = 15
@@ -46,7 +46,6 @@ VLM_SCRIPTS = ("sac_furl.py", "sac_fudrl.py")
 ABLATIONS = ("ablations/sac_fudrl_dir_only.py", "ablations/sac_fudrl_no_positional.py",
              "ablations/sac_fudrl_generic_baseline.py")
 TINY = ("--vlm", "random:tiny", "--render-quality", "fast")  # positives cases: the file's VLM and pipeline
-SUBPROCESS_ENV = {**os.environ, "OMP_NUM_THREADS": "1", "MUJOCO_GL": os.environ.get("MUJOCO_GL", "egl")}
 
 
 @dataclass
