@@ -178,6 +178,9 @@ class FrameRenderer:
         self.mujoco, self.env, self.camera = mujoco, env.unwrapped, camera
         if quality == "fast":
             self.env.model.vis.quality.offsamples = 0  # read when the GL context is made
+            # Mesa's software rasteriser draws in the calling thread: on this small frame without MSAA its worker
+            # threads cost more than they save (same pixels). Read when the GL context is made; GPU drivers ignore it.
+            os.environ.setdefault("LP_NUM_THREADS", "0")
         self.renderer = mujoco.Renderer(self.env.model, self.size, self.size)
         atexit.register(self.close)  # also when the run ends in an error: see close()
         if quality == "fast":

@@ -142,3 +142,32 @@ def test_frame_renderer_shape_and_orientation(quality, tmp_path):
     assert not np.array_equal(img, raw[32:224, 32:224])
     # Upright: the light floor is at the top, the dark table legs and robot pedestal at the bottom.
     assert img[:40].mean() > img[-40:].mean() + 20
+
+
+RENDER_THREADS = """
+import os, sys
+import numpy as np
+import sac_baseline as sb
+env = sb.make_env("door-open", 0)
+env.reset()
+r = sb.FrameRenderer(env, "fast")
+r.after_reset()
+np.savez(sys.argv[1], img=r(), lp=os.environ.get("LP_NUM_THREADS", "unset"))
+r.close()
+"""
+
+
+@pytest.mark.slow
+def test_fast_rendering_draws_in_the_calling_thread_with_the_same_pixels(tmp_path):
+    """`fast` asks Mesa's software rasteriser for no worker threads (LP_NUM_THREADS=0) unless the user set it: the
+    frame is the one two worker threads draw, pixel for pixel."""
+    frames = {}
+    for setting in ("default", "2"):
+        env = {"LP_NUM_THREADS": setting} if setting != "default" else {}
+        out = tmp_path / f"{setting}.npz"
+        proc = run_python("-c", RENDER_THREADS, out, env=env, fresh=True, timeout=120)
+        assert proc.returncode == 0, proc.stderr
+        frames[setting] = np.load(out)
+    assert str(frames["default"]["lp"]) == "0" and str(frames["2"]["lp"]) == "2"  # setdefault: the user's wins
+    assert frames["default"]["img"].std() > 10
+    assert np.array_equal(frames["default"]["img"], frames["2"]["img"])
