@@ -15,6 +15,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+import script_process
 
 os.environ.setdefault("MUJOCO_GL", "egl")  # before anything imports mujoco
 
@@ -23,18 +24,21 @@ if str(ROOT) not in sys.path:
     sys.path.insert(0, str(ROOT))  # so that tests can `import sac_baseline`
 
 
-def run_python(*args, timeout: float = 300, env: dict = None) -> subprocess.CompletedProcess:
-    """`python ARGS...` in a fresh process at the repo root, output captured as text."""
-    return subprocess.run(
-        [sys.executable, *map(str, args)],
-        cwd=ROOT,
-        capture_output=True,
-        text=True,
-        timeout=timeout,
-        # One torch thread unless told otherwise: the nets are small, and on a busy 2-core machine two spinning
-        # OpenMP threads per process make a run several times slower.
-        env={"OMP_NUM_THREADS": "1", **os.environ, **(env or {})},
-    )
+SUBPROCESS_ENV = {**os.environ, "OMP_NUM_THREADS": "1"}
+
+
+def run_python(*args, timeout: float = 300, env: dict = None, fresh: bool = False) -> subprocess.CompletedProcess:
+    """`python ARGS...` at the repo root, output captured as text. A script with no environment of its own runs in a
+    process forked from the session's warm interpreter (tests/script_process.py); `-c CODE`, an `env` or `fresh`
+    start a fresh interpreter."""
+    # One torch thread: the nets are small, and on a busy 2-core machine two spinning OpenMP threads per process
+    # make a run several times slower.
+    if env is None and not fresh and str(args[0]).endswith(".py"):
+        proc = script_process.start(ROOT / args[0], args[1:], SUBPROCESS_ENV)
+        out, err = proc.communicate(timeout)
+        return subprocess.CompletedProcess([args[0], *args[1:]], proc.returncode, out, err)
+    return subprocess.run([sys.executable, *map(str, args)], cwd=ROOT, capture_output=True, text=True,
+                          timeout=timeout, env={**SUBPROCESS_ENV, **(env or {})})
 
 
 def run_script(script: str, *args, timeout: float = 300, check: bool = True) -> subprocess.CompletedProcess:
@@ -199,6 +203,7 @@ class RunSpec:
     learning_starts: int = 500
     stop: str = ""  # "": one process; "budget": --total-timesteps stop_at, then --resume; "SIGTERM", "SIGKILL"; "purge"
     stop_at: int = 0  # the budget of the first process; for SIGTERM the step whose progress line triggers the signal
+    fresh: bool = False  # `python SCRIPT ...` in a fresh interpreter, not forked from the warm one
 
     @property
     def vlm(self) -> bool:
@@ -217,7 +222,7 @@ class RunSpec:
 LONG, EARLY = {"total": 1000}, {"learning_starts": 400}
 RUN_SPECS = {
     # sac_baseline.py from scratch (cheap: no rendering), and preloading the positives file
-    "base": RunSpec("sac_baseline.py", ("--no-cuda", "--checkpoint-every", 0), **LONG),
+    "base": RunSpec("sac_baseline.py", ("--no-cuda", "--checkpoint-every", 0), **LONG, fresh=True),
     "base_again": RunSpec("sac_baseline.py", ("--no-cuda", "--capture-video", "--video-interval", 2), **LONG),
     "base_seed1": RunSpec("sac_baseline.py", ("--no-cuda", "--seed", 1)),
     "base_sigterm": RunSpec("sac_baseline.py", ("--no-cuda", "--checkpoint-every", 1), **LONG, stop="SIGTERM",
@@ -227,7 +232,7 @@ RUN_SPECS = {
     # Stage 1 from scratch, relay on. FuRL's asks for CUDA (the loud CPU line) and saves positives over an existing
     # file (--overwrite) with --stop-after-successes that the budget cannot reach, so Stage 1 comes short.
     "furl_scratch": RunSpec("sac_furl.py", ("--save-positives", "{root}/stage1.npz", "--overwrite",
-                                            "--stop-after-successes", STAGE1_ASKED)),
+                                            "--stop-after-successes", STAGE1_ASKED), fresh=True),
     "fudrl_scratch": RunSpec("sac_fudrl.py", ("--no-cuda",), **EARLY),
     "fudrl_scratch_stop": RunSpec("sac_fudrl.py", ("--no-cuda",), **EARLY, stop="budget", stop_at=450),
     # Stage 2 from the session's positives file, every script
@@ -296,18 +301,22 @@ class Run:
         return read_scalars(self.run_dir, tag)
 
 
-SUBPROCESS_ENV = {**os.environ, "OMP_NUM_THREADS": "1"}
+def start_process(script: str, *args, fresh: bool = False):
+    """A script run in a process of its own, its output going to files: forked from the session's warm interpreter
+    (tests/script_process.py), or `fresh`: `python SCRIPT ARGS` as a user starts it."""
+    return script_process.start(ROOT / script, args, SUBPROCESS_ENV, fresh)
 
 
-def start_process(script: str, *args) -> subprocess.Popen:
-    return subprocess.Popen([sys.executable, str(ROOT / script), *map(str, args)], cwd=ROOT, env=SUBPROCESS_ENV,
-                            text=True, stdout=subprocess.PIPE, stderr=subprocess.PIPE)
-
-
-def finish_process(proc: subprocess.Popen, expect: int = 0, timeout: float = 600) -> tuple:
+def finish_process(proc, expect: int = 0, timeout: float = 600) -> tuple:
     out, err = proc.communicate(timeout=timeout)
     assert proc.returncode == expect, f"exit {proc.returncode}\n--- stdout\n{out[-3000:]}\n--- stderr\n{err[-3000:]}"
     return out, err
+
+
+def completed(proc, expect: int = 0) -> subprocess.CompletedProcess:
+    """finish_process's result as run_script's."""
+    out, err = finish_process(proc, expect)
+    return subprocess.CompletedProcess(proc.pid, proc.returncode, out, err)
 
 
 def count_rows(path: Path) -> int:
@@ -332,6 +341,7 @@ class SessionRuns:
     def __init__(self, root: Path, names: list):
         self.root, self.positives = root, write_session_positives(root / "positives.npz")
         self.pool, self.futures, self.lock = ThreadPoolExecutor(max_workers=2), {}, threading.Lock()
+        script_process.warm_up()  # the forkserver's imports, while the first runs are being set up
         for name in names:
             self.future(name)
 
@@ -356,7 +366,7 @@ class SessionRuns:
         if "--overwrite" in flags:  # an old file for --save-positives to replace
             write_positives(flags[flags.index("--save-positives") + 1])
         if spec.stop == "":
-            stdout, stderr = finish_process(start_process(spec.script, *flags))
+            stdout, stderr = finish_process(start_process(spec.script, *flags, fresh=spec.fresh))
             return Run(name, only_run_dir(out), [stdout], [stderr])
         if spec.stop in ("budget", "purge"):
             return self.stopped_by_budget(name, spec, flags, out)
@@ -391,11 +401,8 @@ class SessionRuns:
         handler runs). Then `--resume DIR` alone."""
         periodic = ("--checkpoint-every", 1) if spec.stop == "SIGKILL" or "--checkpoint-every" in flags else ()
         proc = start_process(spec.script, *flags, *periodic)
-        lines = []
-        reader = threading.Thread(target=lambda: lines.extend(iter(proc.stdout.readline, "")), daemon=True)
-        reader.start()
         if spec.stop == "SIGTERM":
-            wait_for(proc, lambda: any(line.startswith(f"step {spec.stop_at}/") for line in lines),
+            wait_for(proc, lambda: any(line.startswith(f"step {spec.stop_at}/") for line in proc.output().splitlines()),
                      f"step {spec.stop_at}")
             proc.send_signal(signal.SIGTERM)
             expect = 143
@@ -405,10 +412,7 @@ class SessionRuns:
             assert proc.poll() is None, "the run ended before SIGKILL"
             proc.send_signal(signal.SIGKILL)
             expect = -signal.SIGKILL
-        proc.wait(timeout=120)
-        reader.join(timeout=60)
-        first = ("".join(lines), proc.stderr.read())
-        assert proc.returncode == expect, f"exit {proc.returncode}\n{first[0][-2000:]}\n{first[1][-2000:]}"
+        first = finish_process(proc, expect, timeout=120)
         run_dir = only_run_dir(out)
         rows = count_rows(run_dir / "episodes.csv")
         self.checkpoint_at_stop(name).write_bytes((run_dir / "checkpoint.pt").read_bytes())
@@ -441,13 +445,13 @@ def _expert_then_runs(root: Path, name: str, task: str, tool_flags: tuple, runs:
     """tools/expert_positives.py (one episode, random:tiny, fast rendering), then scripts preloading its file."""
     path = root / name / "expert.npz"
     path.parent.mkdir(parents=True)
-    out = {"path": path, "tool": run_script("tools/expert_positives.py", "--task", task, "--seed", 0, "--vlm",
-                                            "random:tiny", "--render-quality", "fast", "--episodes", 1, *tool_flags,
-                                            "--out", path, timeout=600)}
+    out = {"path": path, "tool": completed(start_process(
+        "tools/expert_positives.py", "--task", task, "--seed", 0, "--vlm", "random:tiny", "--render-quality", "fast",
+        "--episodes", 1, *tool_flags, "--out", path))}
     for key, (script, *flags) in runs.items():
-        out[key] = run_script(script, "--task", task, "--preload-positives", path, "--total-timesteps", 600,
-                              "--learning-starts", 500, "--batch-size", 32, "--no-cuda", *flags, "--output-dir",
-                              root / name / key, timeout=600)
+        out[key] = completed(start_process(
+            script, "--task", task, "--preload-positives", path, "--total-timesteps", 600, "--learning-starts", 500,
+            "--batch-size", 32, "--no-cuda", *flags, "--output-dir", root / name / key))
         out[f"{key}_dir"] = only_run_dir(root / name / key)
     return out
 

@@ -1,0 +1,151 @@
+"""The repo's scripts in processes forked from one warm interpreter (multiprocessing's forkserver), for the session's
+runs: every `python script.py` pays about 5 s of imports (torch, open_clip with torchvision, MetaWorld) and 1-2 s of
+interpreter teardown, which the 30-odd runs of a session would pay again and again.
+
+A forked run is a process of its own, with its own pid, GL context, signal handlers and exit status: it runs the
+script as `python SCRIPT ARGS` would (`runpy` with `__name__ == "__main__"`, the script's folder first on sys.path,
+the same argv, the repo root as working directory), writes its stdout and stderr to files, runs the atexit handlers,
+and exits with the script's status (143 after the script's own SIGTERM handler, -9 when SIGKILLed). What it skips is
+the imports (already done in the server, before any GL context or torch thread exists) and the teardown. Tests of
+start-up itself (import order, the first lines of a fresh interpreter) run `python` as a subprocess instead.
+"""
+import atexit
+import multiprocessing
+import os
+import runpy
+import signal
+import subprocess
+import sys
+import tempfile
+import threading
+import time
+import traceback
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+# what every script imports before its first line of work; torch threads are fixed here (OMP_NUM_THREADS=1)
+PRELOAD = ["numpy", "torch", "torch.nn.functional", "torch.utils.tensorboard", "open_clip", "metaworld",
+           "metaworld.policies", "mujoco", "gymnasium", "tyro"]
+_CONTEXT, _LOCK, _LOG_DIR = None, threading.Lock(), []
+
+
+def warm_up():
+    """The forkserver, started once with one torch thread per process (OpenMP reads it when torch loads)."""
+    global _CONTEXT
+    with _LOCK:
+        if _CONTEXT is None:
+            ctx = multiprocessing.get_context("forkserver")
+            ctx.set_forkserver_preload(PRELOAD)
+            saved = os.environ.get("OMP_NUM_THREADS")
+            os.environ["OMP_NUM_THREADS"] = "1"
+            try:
+                from multiprocessing import forkserver
+
+                forkserver.ensure_running()
+            finally:
+                if saved is None:
+                    os.environ.pop("OMP_NUM_THREADS")
+                else:
+                    os.environ["OMP_NUM_THREADS"] = saved
+            _CONTEXT = ctx
+        return _CONTEXT
+
+
+def log_dir() -> Path:
+    """The session's folder of run outputs (each run's stdout and stderr)."""
+    with _LOCK:
+        if not _LOG_DIR:
+            _LOG_DIR.append(Path(tempfile.mkdtemp(prefix="fudrl-test-output-")))
+        return _LOG_DIR[0]
+
+
+def _run_script(script: str, args: list, stdout: str, stderr: str, env: dict) -> None:
+    """The child: stdout and stderr to their files, then the script as __main__; SystemExit as Python's own."""
+    for fd, path in ((1, stdout), (2, stderr)):
+        target = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o644)
+        os.dup2(target, fd)
+        os.close(target)
+    os.environ.update(env)
+    os.chdir(ROOT)
+    sys.argv = [script, *args]
+    sys.path[0] = str(Path(script).parent)
+    code = 0
+    try:
+        runpy.run_path(script, run_name="__main__")
+    except SystemExit as e:
+        code = 0 if e.code is None else e.code if isinstance(e.code, int) else 1
+        if not isinstance(e.code, (int, type(None))):
+            print(e.code, file=sys.stderr)
+    except BaseException:
+        traceback.print_exc()
+        code = 1
+    try:
+        atexit._run_exitfuncs()
+    finally:
+        sys.stdout.flush()
+        sys.stderr.flush()
+        os._exit(code)
+
+
+class ScriptProcess:
+    """A forked script run with `subprocess.Popen`'s API (pid, poll, wait, send_signal, kill, communicate), and
+    `output()`: its stdout so far."""
+
+    def __init__(self, script: Path, args: list, env: dict, fresh: bool = False):
+        stem = log_dir() / f"{Path(script).stem}.{time.monotonic_ns()}"
+        self.stdout_path, self.stderr_path = Path(f"{stem}.stdout"), Path(f"{stem}.stderr")
+        self.fresh, args = fresh, [str(a) for a in args]
+        if fresh:
+            with open(self.stdout_path, "w") as out, open(self.stderr_path, "w") as err:
+                self.process = subprocess.Popen([sys.executable, str(script), *args], cwd=ROOT, env=env, stdout=out,
+                                                stderr=err, stdin=subprocess.DEVNULL)
+        else:
+            self.process = warm_up().Process(target=_run_script, args=(str(script), args, str(self.stdout_path),
+                                                                          str(self.stderr_path), env))
+            self.process.start()
+        self.pid, self.returncode = self.process.pid, None
+
+    def poll(self):
+        if self.returncode is None:
+            if self.fresh:
+                self.returncode = self.process.poll()
+            elif not self.process.is_alive():
+                self.process.join()
+                self.returncode = self.process.exitcode
+        return self.returncode
+
+    def wait(self, timeout: float = None) -> int:
+        if self.fresh:
+            try:
+                self.process.wait(timeout)
+            except subprocess.TimeoutExpired:
+                pass
+        else:
+            self.process.join(timeout)
+        if self.poll() is None:
+            raise TimeoutError(f"pid {self.pid} still runs after {timeout} s")
+        return self.returncode
+
+    def send_signal(self, sig: int) -> None:
+        if self.poll() is None:
+            os.kill(self.pid, sig)
+
+    def kill(self) -> None:
+        self.send_signal(signal.SIGKILL)
+
+    def output(self) -> str:
+        return self.stdout_path.read_text() if self.stdout_path.exists() else ""  # "": the child has not started yet
+
+    def communicate(self, timeout: float = None) -> tuple:
+        """(stdout, stderr) once the run ends; killed if it outlives `timeout`."""
+        try:
+            self.wait(timeout)
+        except TimeoutError:
+            self.kill()
+            self.wait()
+            raise
+        return self.output(), self.stderr_path.read_text()
+
+
+def start(script: Path, args, env: dict, fresh: bool = False) -> ScriptProcess:
+    return ScriptProcess(script, list(args), env, fresh)
