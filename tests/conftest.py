@@ -495,9 +495,13 @@ def pytest_configure(config):
 
 
 def pytest_collection_modifyitems(config, items):
+    """Tests that read the session's runs are marked slow and go last, the other slow tests before them: the
+    in-process tests run while the runs' two processes work, and nothing waits for a run that early."""
+    reads_runs = {item.nodeid for item in items if "runs" in getattr(item, "fixturenames", ()) or _runs_of(item)}
     for item in items:
-        if "runs" in getattr(item, "fixturenames", ()) or _runs_of(item):
+        if item.nodeid in reads_runs:
             item.add_marker(pytest.mark.slow)
+    items.sort(key=lambda item: 2 if item.nodeid in reads_runs else 1 if item.get_closest_marker("slow") else 0)
 
 
 @pytest.fixture(scope="session")
