@@ -344,19 +344,6 @@ class RewardHeads(nn.Module):
         return F.cosine_similarity(self.f_I(x), self.f_L(text), dim=-1)
 
 
-class DirectionalHeads(RewardHeads):
-    """f^D_I, f^D_L, and `paired`: the two sides of Eqs. 4 and 7 in one call."""
-
-    def paired(self, x_a, x_b, text, shared: int):
-        """(forward(x_a, text), forward(x_b, text)) for inputs equal in their first `shared` columns (both sides of
-        Eqs. 4 and 7 have norm(s_t) there): of the first layer W = [W_s | W_Delta], W_s x[:, :shared] is taken once
-        for both. The same values to float32 rounding, a quarter fewer FLOPs in that layer."""
-        first, rest = self.f_I.net[0], self.f_I.net[1:]
-        common = F.linear(x_a[:, :shared], first.weight[:, :shared], first.bias)
-        h = torch.cat([common + F.linear(x[:, shared:], first.weight[:, shared:]) for x in (x_a, x_b)])
-        return F.cosine_similarity(rest(h), self.f_L(text), dim=-1).chunk(2)
-
-
 def positional_loss_stage1(r_P, dist_to_goal, l2_margin: float, delta: float):
     """Eq. 3 on a replay batch: every ordered pair (i, j) with ||s_i - s_g|| - ||s_j - s_g|| < -l2_margin is ranked,
     relu(delta - (r_P(s_i) - r_P(s_j))), summed over j and averaged over i."""
@@ -380,18 +367,12 @@ def directional_input(s, delta):
     return F.normalize(delta, dim=-1)  # ABLATION: direction only, no position (Table VII)
 
 
-def paired_directional(r_D, s, delta_a, delta_b, d):
-    """r_D(x_a), r_D(x_b) for x = directional_input(s, delta) at the same states s: one call of the heads, which
-    share the first layer's product with the state columns (all but the change's)."""
-    x_a, x_b = directional_input(s, delta_a), directional_input(s, delta_b)
-    return r_D.paired(x_a, x_b, d, shared=x_a.shape[-1] - delta_a.shape[-1])
-
-
 def directional_loss_negative(r_D, s, s_k, s_g, d, with_observed: bool = False):
     """Eq. 4: mean(r_D(s (+) norm(s - s_{t-k})) - r_D(s (+) norm(s_g - s))): at the same s, the goal-ward proxy must
     outscore the observed (unsuccessful) change. Raw differences, no hinge (paper and authors' code). `with_observed`:
     also return r_D of the observed changes (in Stage 1 they are the SAC reward's)."""
-    observed, goalward = paired_directional(r_D, s, s - s_k, s_g - s, d)
+    both = torch.cat([directional_input(s, s - s_k), directional_input(s, s_g - s)])  # one call of the heads
+    observed, goalward = r_D(both, d).chunk(2)
     loss = (observed - goalward).mean()
     return (loss, observed) if with_observed else loss
 
@@ -399,7 +380,8 @@ def directional_loss_negative(r_D, s, s_k, s_g, d, with_observed: bool = False):
 def directional_loss_positive(r_D, s, s_k, d):
     """Eq. 7: mean(r_D(s (+) norm(s_{t-k} - s)) - r_D(s (+) norm(s - s_{t-k}))): on a positive, the reverse of the
     observed change must score lower than the change itself. Raw differences, no hinge."""
-    reverse, observed = paired_directional(r_D, s, s_k - s, s - s_k, d)
+    both = torch.cat([directional_input(s, s_k - s), directional_input(s, s - s_k)])  # one call of the heads
+    reverse, observed = r_D(both, d).chunk(2)
     return (reverse - observed).mean()
 
 
@@ -848,7 +830,7 @@ def main(args: Args) -> dict:
 
     # ALGO LOGIC: Algorithm 1's Init: the heads, the agents, s_g = phi_I(o_g), g = phi_L(l_g), d = g - b
     pos_heads = RewardHeads(vlm.dim, vlm.dim).to(device)  # f^P_I, f^P_L
-    dir_heads = DirectionalHeads(vlm.dim, vlm.dim).to(device)  # ABLATION: f^D_I on norm(Delta s_t) alone (width d)
+    dir_heads = RewardHeads(vlm.dim, vlm.dim).to(device)  # ABLATION: f^D_I on norm(Delta s_t) alone (width d)
     head_optimizer = torch.optim.Adam([*pos_heads.parameters(), *dir_heads.parameters()], lr=args.head_lr, fused=True)
     agent = SAC(obs_dim, act_dim, args, device)  # the VLM agent: evaluated and logged
     relay_agent = SAC(obs_dim, act_dim, args, device) if args.relay else None  # learns from r_task only

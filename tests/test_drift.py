@@ -25,8 +25,7 @@ SHARED_BY_VLM_SCRIPTS = SHARED_BY_ALL + [
 ]  # fmt: skip
 # Where sac_fudrl.py is allowed to differ from sac_furl.py: the directional stream and its bookkeeping.
 DIRECTIONAL = {
-    "Args", "ARG_RANGES", "check_args", "DirectionalHeads", "directional_input", "paired_directional",
-    "directional_loss_negative", "directional_loss_positive",
+    "Args", "ARG_RANGES", "check_args", "directional_input", "directional_loss_negative", "directional_loss_positive",
     "head_losses", "shaped_reward", "EmbeddingReplayBuffer", "ranking_buffers", "EpisodeFrames", "store_frame",
     "add_episode_to_ranking_buffers", "EPISODE_FIELDS", "reset_episode", "preload_episodes", "log_episode", "main",
 }  # fmt: skip
@@ -167,8 +166,8 @@ def test_ablation_marks_match_the_paper():
     torch.testing.assert_close(dir_only.directional_input(s, delta), torch.tensor([[0.0, 1.0]]))
     torch.testing.assert_close(fudrl.directional_input(s, delta), torch.tensor([[0.6, 0.8, 0.0, 1.0]]))
     assert (dir_only.Args().lam, fudrl.Args().lam, generic.Args().lam) == (30.0, 80.0, 80.0)
-    assert dir_heads_call(dir_only) == expression("DirectionalHeads(vlm.dim, vlm.dim).to(device)")
-    both = expression("DirectionalHeads(2 * vlm.dim, vlm.dim).to(device)")
+    assert dir_heads_call(dir_only) == expression("RewardHeads(vlm.dim, vlm.dim).to(device)")
+    both = expression("RewardHeads(2 * vlm.dim, vlm.dim).to(device)")
     assert dir_heads_call(fudrl) == dir_heads_call(generic) == both
 
 

@@ -29,23 +29,9 @@ def assert_close(actual: torch.Tensor, expected: list):
     torch.testing.assert_close(actual, torch.tensor(expected), atol=1e-6, rtol=0)
 
 
-class FakeHeads:
-    """A fake r_D with DirectionalHeads' two calls: `fn(x, d)`, and `paired` as the plain computation on both inputs
-    (DirectionalHeads' own `paired` is checked against its forward below); it records what `paired` is given."""
-
-    def __init__(self, fn):
-        self.fn, self.pairs = fn, []
-
-    def __call__(self, x, d):
-        return self.fn(x, d)
-
-    def paired(self, x_a, x_b, d, shared: int):
-        self.pairs.append((x_a.clone(), x_b.clone(), d, shared))
-        return self.fn(torch.cat([x_a, x_b]), d).chunk(2)
-
-
-# A fake r_D(x, d): the first component of norm(Delta s) in x = norm(s) (+) norm(Delta s).
-first_of_change = FakeHeads(lambda x, d: x[:, D])
+def first_of_change(x, d):
+    """A fake r_D(x, d): the first component of norm(Delta s) in x = norm(s) (+) norm(Delta s)."""
+    return x[:, D]
 
 
 # ---------------------------------------------------------------------------------------------------------------
@@ -94,15 +80,20 @@ def test_eq4_by_hand():
 
 
 def test_eq4_calls_r_D_at_the_same_state_with_d():
-    recording = FakeHeads(lambda x, d: x[:, D])
+    calls = []
+
+    def recording(x, d):
+        calls.append((x.clone(), d))
+        return x[:, D]
+
     sd.directional_loss_negative(recording, S, S_K, S_G, TEXT_D)
-    # both terms go through the heads in one paired call: [observed] and [goal-ward proxy], sharing norm(s)
-    assert len(recording.pairs) == 1
-    x_a, x_b, d, shared = recording.pairs[0]
+    # both terms go through the heads in one batched call: rows [observed; goal-ward proxy]
+    assert len(calls) == 1
+    x, d = calls[0]
     assert d is TEXT_D  # the text side is d = g - b, passed through untouched
-    assert x_a.shape == x_b.shape == (2, 2 * D) and shared == D  # the first D columns, norm(s), are shared
-    assert_close(torch.cat([x_a[:, :D], x_b[:, :D]]), [[1.0, 0.0], [0.0, 1.0]] * 2)  # norm(s) in both terms
-    observed, proxy = x_a[:, D:], x_b[:, D:]
+    assert x.shape == (4, 2 * D)
+    assert_close(x[:, :D], [[1.0, 0.0], [0.0, 1.0]] * 2)  # norm(s) in both terms: the same state
+    observed, proxy = x[:2, D:], x[2:, D:]
     assert_close(observed, [[1.0, 0.0], [0.0, -1.0]])
     r10 = 1 / math.sqrt(10)
     assert_close(proxy, [[-r10, 3 * r10], [0.0, 1.0]])
@@ -110,10 +101,8 @@ def test_eq4_calls_r_D_at_the_same_state_with_d():
 
 def test_eq4_in_dir_only_ablation():
     # The same numbers: the change part is now all of x, so its first component is x[:, 0].
-    change_only_fake = FakeHeads(lambda x, d: x[:, 0])
-    loss = dir_only.directional_loss_negative(change_only_fake, S, S_K, S_G, TEXT_D)
+    loss = dir_only.directional_loss_negative(lambda x, d: x[:, 0], S, S_K, S_G, TEXT_D)
     assert loss.item() == pytest.approx(EQ4, abs=1e-6)
-    assert change_only_fake.pairs[0][3] == 0  # no state columns to share
 
 
 # ---------------------------------------------------------------------------------------------------------------
@@ -165,43 +154,6 @@ def hand_set_heads(module, d_image: int, d_text: int, image_start: int):
             first.weight[0, start] = first.weight[1, start + 1] = 1.0
             second.weight[0, 0] = second.weight[1, 1] = 1.0
     return heads
-
-
-@pytest.mark.parametrize("module, width", [(sd, 2), (dir_only, 1)], ids=["fudrl", "dir_only"])
-def test_paired_heads_are_the_plain_forward_to_rounding(module, width):
-    """DirectionalHeads.paired (W_s norm(s) once for both sides of Eqs. 4 and 7) against the heads' plain forward on the
-    concatenated inputs, as the losses computed them before: the same values and the same gradients, to float32
-    rounding; Eq. 4 and Eq. 7 as a whole too."""
-    torch.manual_seed(0)
-    dim, n = 32, 64
-    heads = module.DirectionalHeads(width * dim, dim)
-    s, s_k, s_g, d = torch.randn(n, dim), torch.randn(n, dim), torch.randn(1, dim), torch.randn(1, dim)
-
-    def plain(r_D, s, delta_a, delta_b, d):
-        both = torch.cat([module.directional_input(s, delta_a), module.directional_input(s, delta_b)])
-        return r_D(both, d).chunk(2)
-
-    for loss_of in (lambda: module.directional_loss_negative(heads, s, s_k, s_g, d),
-                    lambda: module.directional_loss_positive(heads, s, s_k, d)):
-        results = []
-        for pairing in (module.paired_directional, plain):
-            heads.zero_grad()
-            original, module.paired_directional = module.paired_directional, pairing
-            try:
-                loss = loss_of()
-            finally:
-                module.paired_directional = original
-            loss.backward()
-            results.append((loss.detach(), [p.grad.clone() for p in heads.parameters()]))
-        (fast, fast_grads), (want, want_grads) = results
-        torch.testing.assert_close(fast, want, rtol=1e-5, atol=1e-6)
-        for got, expected in zip(fast_grads, want_grads):
-            torch.testing.assert_close(got, expected, rtol=1e-4, atol=1e-6)
-    x_a = module.directional_input(s, s - s_k)
-    x_b = module.directional_input(s, s_g - s)
-    a, b = heads.paired(x_a, x_b, d, shared=(width - 1) * dim)
-    with torch.no_grad():
-        torch.testing.assert_close(torch.cat([a, b]), heads(torch.cat([x_a, x_b]), d), rtol=1e-5, atol=1e-6)
 
 
 # ---------------------------------------------------------------------------------------------------------------
@@ -283,7 +235,7 @@ def test_stage1_rewards_from_the_losses_forward_are_the_separate_computation():
     goal-ward inputs there), and they carry gradients until main detaches them."""
     torch.manual_seed(0)
     dim, n = 16, 64
-    pos_heads, dir_heads = sd.RewardHeads(dim, dim), sd.DirectionalHeads(2 * dim, dim)
+    pos_heads, dir_heads = sd.RewardHeads(dim, dim), sd.RewardHeads(2 * dim, dim)
     batch = {"s": torch.randn(n, dim), "s_k": torch.randn(n, dim), "dist_to_goal": torch.rand(n)}
     s_g, g, d = torch.randn(1, dim), torch.randn(1, dim), torch.randn(1, dim)
     _, _, (r_P, r_D) = sd.head_losses(1, pos_heads, dir_heads, batch, None, None, s_g, g, d, HEAD_ARGS)
