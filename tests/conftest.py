@@ -34,9 +34,7 @@ def run_python(*args, timeout: float = 300, env: dict = None, fresh: bool = Fals
     # One torch thread: the nets are small, and on a busy 2-core machine two spinning OpenMP threads per process
     # make a run several times slower.
     if env is None and not fresh and str(args[0]).endswith(".py"):
-        proc = script_process.start(ROOT / args[0], args[1:], SUBPROCESS_ENV)
-        out, err = proc.communicate(timeout)
-        return subprocess.CompletedProcess([args[0], *args[1:]], proc.returncode, out, err)
+        return start_process(args[0], *args[1:]).completed(timeout)
     return subprocess.run([sys.executable, *map(str, args)], cwd=ROOT, capture_output=True, text=True,
                           timeout=timeout, env={**SUBPROCESS_ENV, **(env or {})})
 
@@ -304,19 +302,21 @@ class Run:
 def start_process(script: str, *args, fresh: bool = False):
     """A script run in a process of its own, its output going to files: forked from the session's warm interpreter
     (tests/script_process.py), or `fresh`: `python SCRIPT ARGS` as a user starts it."""
-    return script_process.start(ROOT / script, args, SUBPROCESS_ENV, fresh)
+    return script_process.ScriptProcess(ROOT / script, args, SUBPROCESS_ENV, fresh)
+
+
+def completed(proc, expect: int = 0, timeout: float = 600) -> subprocess.CompletedProcess:
+    """The ended run as run_script's result; it must exit with `expect`."""
+    result = proc.completed(timeout)
+    out, err = result.stdout, result.stderr
+    assert result.returncode == expect, f"exit {result.returncode}\n--- stdout\n{out[-3000:]}\n--- stderr\n{err[-3000:]}"
+    return result
 
 
 def finish_process(proc, expect: int = 0, timeout: float = 600) -> tuple:
-    out, err = proc.communicate(timeout=timeout)
-    assert proc.returncode == expect, f"exit {proc.returncode}\n--- stdout\n{out[-3000:]}\n--- stderr\n{err[-3000:]}"
-    return out, err
-
-
-def completed(proc, expect: int = 0) -> subprocess.CompletedProcess:
-    """finish_process's result as run_script's."""
-    out, err = finish_process(proc, expect)
-    return subprocess.CompletedProcess(proc.pid, proc.returncode, out, err)
+    """(stdout, stderr) of the ended run; it must exit with `expect`."""
+    result = completed(proc, expect, timeout)
+    return result.stdout, result.stderr
 
 
 def count_rows(path: Path) -> int:
@@ -402,8 +402,8 @@ class SessionRuns:
         periodic = ("--checkpoint-every", 1) if spec.stop == "SIGKILL" or "--checkpoint-every" in flags else ()
         proc = start_process(spec.script, *flags, *periodic)
         if spec.stop == "SIGTERM":
-            wait_for(proc, lambda: any(line.startswith(f"step {spec.stop_at}/") for line in proc.output().splitlines()),
-                     f"step {spec.stop_at}")
+            line = f"step {spec.stop_at}/"
+            wait_for(proc, lambda: any(x.startswith(line) for x in proc.output().splitlines()), line)
             proc.send_signal(signal.SIGTERM)
             expect = 143
         else:

@@ -72,10 +72,12 @@ def _run_script(script: str, args: list, stdout: str, stderr: str, env: dict) ->
     code = 0
     try:
         runpy.run_path(script, run_name="__main__")
-    except SystemExit as e:
-        code = 0 if e.code is None else e.code if isinstance(e.code, int) else 1
-        if not isinstance(e.code, (int, type(None))):
+    except SystemExit as e:  # as the interpreter: None is 0, a message is printed and exits 1
+        if e.code is None or isinstance(e.code, int):
+            code = e.code or 0
+        else:
             print(e.code, file=sys.stderr)
+            code = 1
     except BaseException:
         traceback.print_exc()
         code = 1
@@ -89,18 +91,19 @@ def _run_script(script: str, args: list, stdout: str, stderr: str, env: dict) ->
 
 class ScriptProcess:
     """A forked script run with `subprocess.Popen`'s API (pid, poll, wait, send_signal, kill, communicate), and
-    `output()`: its stdout so far."""
+    `output()`: its stdout so far. `fresh`: `python SCRIPT ARGS` in a fresh interpreter, with the same API."""
 
     def __init__(self, script: Path, args: list, env: dict, fresh: bool = False):
         stem = log_dir() / f"{Path(script).stem}.{time.monotonic_ns()}"
         self.stdout_path, self.stderr_path = Path(f"{stem}.stdout"), Path(f"{stem}.stderr")
-        self.fresh, args = fresh, [str(a) for a in args]
+        self.fresh, self.argv = fresh, [str(script), *map(str, args)]
         if fresh:
             with open(self.stdout_path, "w") as out, open(self.stderr_path, "w") as err:
-                self.process = subprocess.Popen([sys.executable, str(script), *args], cwd=ROOT, env=env, stdout=out,
+                self.process = subprocess.Popen([sys.executable, *self.argv], cwd=ROOT, env=env, stdout=out,
                                                 stderr=err, stdin=subprocess.DEVNULL)
         else:
-            self.process = warm_up().Process(target=_run_script, args=(str(script), args, str(self.stdout_path),
+            self.process = warm_up().Process(target=_run_script, args=(self.argv[0], self.argv[1:],
+                                                                          str(self.stdout_path),
                                                                           str(self.stderr_path), env))
             self.process.start()
         self.pid, self.returncode = self.process.pid, None
@@ -146,6 +149,7 @@ class ScriptProcess:
             raise
         return self.output(), self.stderr_path.read_text()
 
-
-def start(script: Path, args, env: dict, fresh: bool = False) -> ScriptProcess:
-    return ScriptProcess(script, list(args), env, fresh)
+    def completed(self, timeout: float = None) -> subprocess.CompletedProcess:
+        """communicate's result as subprocess.run's."""
+        out, err = self.communicate(timeout)
+        return subprocess.CompletedProcess(self.argv, self.returncode, out, err)
