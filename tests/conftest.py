@@ -28,12 +28,12 @@ SUBPROCESS_ENV = {**os.environ, "OMP_NUM_THREADS": "1"}
 
 
 def run_python(*args, timeout: float = 300, env: dict = None, fresh: bool = False) -> subprocess.CompletedProcess:
-    """`python ARGS...` at the repo root, output captured as text. A script with no environment of its own runs in a
-    process forked from the session's warm interpreter (tests/script_process.py); `-c CODE`, an `env` or `fresh`
+    """`python ARGS...` at the repo root, output captured as text. A script or `-c CODE` with no environment of its
+    own runs in a process forked from the session's warm interpreter (tests/script_process.py); an `env` or `fresh`
     start a fresh interpreter."""
     # One torch thread: the nets are small, and on a busy 2-core machine two spinning OpenMP threads per process
     # make a run several times slower.
-    if env is None and not fresh and str(args[0]).endswith(".py"):
+    if env is None and not fresh and (str(args[0]).endswith(".py") or args[0] == "-c"):
         return start_process(args[0], *args[1:]).completed(timeout)
     return subprocess.run([sys.executable, *map(str, args)], cwd=ROOT, capture_output=True, text=True,
                           timeout=timeout, env={**SUBPROCESS_ENV, **(env or {})})
@@ -300,9 +300,9 @@ class Run:
 
 
 def start_process(script: str, *args, fresh: bool = False):
-    """A script run in a process of its own, its output going to files: forked from the session's warm interpreter
-    (tests/script_process.py), or `fresh`: `python SCRIPT ARGS` as a user starts it."""
-    return script_process.ScriptProcess(ROOT / script, args, SUBPROCESS_ENV, fresh)
+    """A script (or "-c", CODE) run in a process of its own, its output going to files: forked from the session's warm
+    interpreter (tests/script_process.py), or `fresh`: `python SCRIPT ARGS` as a user starts it."""
+    return script_process.ScriptProcess(script if script == "-c" else ROOT / script, args, SUBPROCESS_ENV, fresh)
 
 
 def completed(proc, expect: int = 0, timeout: float = 600) -> subprocess.CompletedProcess:
@@ -457,14 +457,10 @@ def _expert_then_runs(root: Path, name: str, task: str, tool_flags: tuple, runs:
 
 
 @job
-def expert_door_open(root: Path) -> dict:
-    return _expert_then_runs(root, "expert_door_open", "door-open", (), {"fudrl": ("sac_fudrl.py", *TINY)})
-
-
-@job
 def expert_drawer_close(root: Path) -> dict:
     """drawer-close (a FuRL task outside the paper): the file made with l_b "open drawer", then FuD-RL with l_b
-    "drawer pulled out" and the SAC baseline."""
+    "drawer pulled out" and the SAC baseline. Read by the tool's tests (tests/test_expert_positives.py) and by the
+    any-task tests."""
     return _expert_then_runs(root, "expert_drawer_close", "drawer-close", ("--baseline-text", "open drawer",
                                                                            "--no-cuda"),
                              {"fudrl": ("sac_fudrl.py", *TINY, "--baseline-text", "drawer pulled out"),

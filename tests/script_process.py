@@ -6,8 +6,10 @@ A forked run is a process of its own, with its own pid, GL context, signal handl
 script as `python SCRIPT ARGS` would (`runpy` with `__name__ == "__main__"`, the script's folder first on sys.path,
 the same argv, the repo root as working directory), writes its stdout and stderr to files, runs the atexit handlers,
 and exits with the script's status (143 after the script's own SIGTERM handler, -9 when SIGKILLed). What it skips is
-the imports (already done in the server, before any GL context or torch thread exists) and the teardown. Tests of
-start-up itself (import order, the first lines of a fresh interpreter) run `python` as a subprocess instead.
+the imports (already done in the server, before any GL context or torch thread exists) and the teardown. `-c CODE`
+runs CODE as `python -c` would (argv[0] "-c", the working directory first on sys.path). Tests of start-up itself
+(import order, the first lines of a fresh interpreter, what differs from one fresh process to the next) run `python`
+as a subprocess instead.
 """
 import atexit
 import multiprocessing
@@ -20,6 +22,7 @@ import tempfile
 import threading
 import time
 import traceback
+import types
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -59,19 +62,26 @@ def log_dir() -> Path:
         return _LOG_DIR[0]
 
 
-def _run_script(script: str, args: list, stdout: str, stderr: str, env: dict) -> None:
-    """The child: stdout and stderr to their files, then the script as __main__; SystemExit as Python's own."""
+def _run_script(script: str, args: list, stdout: str, stderr: str, env: dict, cwd: str) -> None:
+    """The child: stdout and stderr to their files, then the script (or `-c CODE`) as __main__; SystemExit as
+    Python's own."""
     for fd, path in ((1, stdout), (2, stderr)):
         target = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o644)
         os.dup2(target, fd)
         os.close(target)
     os.environ.update(env)
-    os.chdir(ROOT)
+    os.chdir(cwd)
+    if script == "-c":
+        source, args = args[0], args[1:]
     sys.argv = [script, *args]
-    sys.path[0] = str(Path(script).parent)
+    sys.path[0] = "" if script == "-c" else str(Path(script).parent)
     code = 0
     try:
-        runpy.run_path(script, run_name="__main__")
+        if script == "-c":
+            module = sys.modules["__main__"] = types.ModuleType("__main__")
+            exec(compile(source, "<string>", "exec"), module.__dict__)
+        else:
+            runpy.run_path(script, run_name="__main__")
     except SystemExit as e:  # as the interpreter: None is 0, a message is printed and exits 1
         if e.code is None or isinstance(e.code, int):
             code = e.code or 0
@@ -91,20 +101,21 @@ def _run_script(script: str, args: list, stdout: str, stderr: str, env: dict) ->
 
 class ScriptProcess:
     """A forked script run with `subprocess.Popen`'s API (pid, poll, wait, send_signal, kill, communicate), and
-    `output()`: its stdout so far. `fresh`: `python SCRIPT ARGS` in a fresh interpreter, with the same API."""
+    `output()`: its stdout so far. `script` is a path or "-c" (then the first of `args` is the code). `fresh`:
+    `python SCRIPT ARGS` in a fresh interpreter, with the same API. Both run in `cwd` (default: the repo root)."""
 
-    def __init__(self, script: Path, args: list, env: dict, fresh: bool = False):
-        stem = log_dir() / f"{Path(script).stem}.{time.monotonic_ns()}"
+    def __init__(self, script, args: list, env: dict, fresh: bool = False, cwd=ROOT):
+        stem = log_dir() / f"{Path(script).stem if script != '-c' else 'code'}.{time.monotonic_ns()}"
         self.stdout_path, self.stderr_path = Path(f"{stem}.stdout"), Path(f"{stem}.stderr")
         self.fresh, self.argv = fresh, [str(script), *map(str, args)]
         if fresh:
             with open(self.stdout_path, "w") as out, open(self.stderr_path, "w") as err:
-                self.process = subprocess.Popen([sys.executable, *self.argv], cwd=ROOT, env=env, stdout=out,
+                self.process = subprocess.Popen([sys.executable, *self.argv], cwd=cwd, env=env, stdout=out,
                                                 stderr=err, stdin=subprocess.DEVNULL)
         else:
             self.process = warm_up().Process(target=_run_script, args=(self.argv[0], self.argv[1:],
                                                                           str(self.stdout_path),
-                                                                          str(self.stderr_path), env))
+                                                                          str(self.stderr_path), env, str(cwd)))
             self.process.start()
         self.pid, self.returncode = self.process.pid, None
 

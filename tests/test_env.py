@@ -62,7 +62,8 @@ def test_goal_fixed_across_resets_and_hidden(task):
 
 @pytest.mark.slow
 def test_goal_same_across_processes_and_differs_across_seeds():
-    runs = [run_python("-c", SNAPSHOT, timeout=120) for _ in range(2)]
+    # fresh interpreters: processes forked from one server would share whatever state it holds
+    runs = [run_python("-c", SNAPSHOT, fresh=True, timeout=120) for _ in range(2)]
     for proc in runs:
         assert proc.returncode == 0, proc.stderr
     a, b = (json.loads(p.stdout.strip().splitlines()[-1]) for p in runs)

@@ -15,7 +15,6 @@ import sac_baseline
 from conftest import load_script, run_python
 
 EVALUATE = "tools/evaluate.py"
-EVAL_ENV = {"OMP_NUM_THREADS": "1", "MUJOCO_GL": "egl"}
 
 
 def agent_dict(actor_state=None, **update) -> dict:
@@ -47,7 +46,7 @@ def run_dir(tmp_path_factory) -> Path:
 
 
 def evaluate(*args, timeout=120):
-    return run_python(EVALUATE, *args, timeout=timeout, env=EVAL_ENV)
+    return run_python(EVALUATE, *args, timeout=timeout)
 
 
 @pytest.fixture(scope="module")

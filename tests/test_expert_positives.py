@@ -10,12 +10,13 @@ from conftest import load_script, only_run_dir, read_episodes, run_script
 from fudrl_utils import positives_file, weights
 
 
-@pytest.mark.runs("expert_door_open")
+@pytest.mark.runs("expert_drawer_close")
 def test_expert_file_loads_and_starts_stage2(runs):
-    job = runs.get("expert_door_open")  # conftest: the tool's file (one episode), then sac_fudrl.py preloading it
+    # conftest: the tool's file of drawer-close (one episode), then sac_fudrl.py preloading it
+    job = runs.get("expert_drawer_close")
     out = job["path"]
     assert "RANDOM WEIGHTS" in job["tool"].stdout
-    loaded = positives_file.load(str(out), "door-open", 0, None, 500, "random:tiny")
+    loaded = positives_file.load(str(out), "drawer-close", 0, None, 500, "random:tiny")
     meta = loaded["meta"]
     assert meta["source"] == "scripted expert" and meta["emb_dim"] == 64 and meta["format"] == "fudrl-positives/1"
     assert meta["image"] == sac_fudrl.image_pipeline(sac_fudrl.Args(render_quality="fast"))

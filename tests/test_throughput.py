@@ -1,4 +1,4 @@
-"""benchmark/throughput.py: a quick run of one tiny configuration, the timers' bookkeeping, the positives file."""
+"""benchmark/throughput.py: the device check dry run's quick run, the timers' bookkeeping, the positives file."""
 import importlib.util
 import json
 import sys
@@ -11,7 +11,6 @@ ROOT = Path(__file__).resolve().parents[1]
 if str(ROOT) not in sys.path:
     sys.path.insert(0, str(ROOT))
 
-from conftest import run_python  # noqa: E402  (one torch thread unless OMP_NUM_THREADS says otherwise)
 
 spec = importlib.util.spec_from_file_location("throughput", ROOT / "benchmark" / "throughput.py")
 throughput = importlib.util.module_from_spec(spec)
@@ -26,20 +25,18 @@ def table_rows(stdout: str) -> list:
     return [[cell.strip() for cell in line.strip("|").split("|")] for line in lines]
 
 
-@pytest.mark.slow
-def test_quick_run_prints_the_table(tmp_path):
-    steps = 10
-    proc = run_python(
-        ROOT / "benchmark" / "throughput.py",
-        *("--configs", "fudrl-tiny-fast", "--steps", steps, "--warmup", 2, "--learning-starts", 10),
-        *("--output-dir", tmp_path / "runs", "--json", tmp_path / "figures.json"),
-        timeout=240,
-    )
+@pytest.mark.runs("device_check_dry_run")
+def test_quick_run_prints_the_table(runs):
+    """The throughput step of benchmark/device_check.sh's CPU dry run (conftest's job): `throughput.py --device cpu
+    --configs baseline fudrl-tiny-fast --steps 50 --warmup 10 --learning-starts 100`."""
+    steps = 50
+    proc, out = runs.get("device_check_dry_run")
     assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
-    header, rule, *rows = table_rows(proc.stdout)
+    stdout = (out / "work" / "logs" / "throughput.log").read_text()
+    header, rule, *rows = table_rows(stdout)
     assert header == COLUMNS
-    assert len(rows) == 1
-    row = dict(zip(header, rows[0]))
+    assert [r[0] for r in rows] == ["baseline", "fudrl-tiny-fast"]
+    row = dict(zip(header, rows[1]))
     assert (row["config"], row["device"], row["stage"]) == ("fudrl-tiny-fast", "cpu", "1")
     for column in ("steps/s", "total ms", "env", "render", "VLM", "act", "SAC", "heads", "buffer", "max RSS MB",
                    "B/trans", "GB@500k"):  # fmt: skip
@@ -48,9 +45,9 @@ def test_quick_run_prints_the_table(tmp_path):
     import fudrl_utils.records as records  # --vlm-dtype auto: bfloat16 on a CPU with native bf16, else float32
 
     assert row["VLM dtype"] == ("bfloat16" if records.cpu_has_bf16() else "float32")
-    assert "Targets:" in proc.stdout and "fp16 replay buffer at 500k LIV" in proc.stdout
+    assert "Targets:" in stdout and "fp16 replay buffer at 500k LIV" in stdout
 
-    result = json.loads((tmp_path / "figures.json").read_text())["results"][0]
+    result = json.loads((out / "throughput.json").read_text())["results"][1]
     ms = result["ms"]
     assert ms["other"] > -1e-6  # the columns are disjoint parts of the window
     assert abs(sum(ms[c] for c in throughput.CATEGORIES) + ms["other"] - ms["total"]) < 1e-6
