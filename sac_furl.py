@@ -360,8 +360,9 @@ def head_losses(stage: int, pos_heads, batch: dict, positives, negatives, g, arg
         return positional_loss_stage1(r_P, batch["dist_to_goal"], args.l2_margin, args.rank_margin), r_P  # Eq. 3
     pos = positives.sample(args.batch_size)  # anchors: valid positives only (in-episode index >= lag_gap)
     neg = negatives.sample(args.batch_size) if len(negatives) > 0 else None
-    r_neg = pos_heads(neg["s"], g) if neg is not None else None
-    loss_P = positional_loss_stage2(pos_heads(pos["s"], g), pos_heads(pos["lag"], g), r_neg, args.rank_margin)  # Eq. 5
+    frames = [pos["s"], pos["lag"]] + ([neg["s"]] if neg is not None else [])
+    r_pos, r_lag, *r_neg = pos_heads(torch.cat(frames), g).chunk(len(frames))  # one call of the heads
+    loss_P = positional_loss_stage2(r_pos, r_lag, r_neg[0] if r_neg else None, args.rank_margin)  # Eq. 5
     return loss_P, None
 
 

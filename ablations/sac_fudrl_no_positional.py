@@ -344,6 +344,24 @@ class RewardHeads(nn.Module):
         return F.cosine_similarity(self.f_I(x), self.f_L(text), dim=-1)
 
 
+class DirectionalHeads(RewardHeads):
+    """The directional stream: f^D_I on x_t = norm(s_t) (+) norm(Delta s_t) (2d wide), f^D_L on d."""
+
+    def __init__(self, d_image: int, d_text: int):
+        super().__init__(2 * d_image, d_text)
+
+    def changes(self, s, deltas: list, d) -> tuple:
+        """(r_D(directional_input(s, delta), d) for delta in deltas): several changes scored at the same states, as
+        both sides of Eqs. 4 and 7 are, without building x_t. f^D_I's first layer is W x_t + b = W_s norm(s_t) +
+        W_Delta norm(Delta s_t) + b (W = [W_s | W_Delta]), so W_s norm(s_t) + b is computed once for all the changes.
+        The values of the plain forward to float32 rounding, with a quarter less work in that layer."""
+        first, rest = self.f_I.net[0], self.f_I.net[1:]
+        W_s, W_delta = first.weight.split(s.shape[-1], dim=1)
+        at_s = F.linear(F.normalize(s, dim=-1), W_s, first.bias)
+        h = torch.cat([at_s + F.linear(F.normalize(delta, dim=-1), W_delta) for delta in deltas])
+        return F.cosine_similarity(rest(h), self.f_L(d), dim=-1).chunk(len(deltas))
+
+
 def positional_loss_stage1(r_P, dist_to_goal, l2_margin: float, delta: float):
     """Eq. 3 on a replay batch: every ordered pair (i, j) with ||s_i - s_g|| - ||s_j - s_g|| < -l2_margin is ranked,
     relu(delta - (r_P(s_i) - r_P(s_j))), summed over j and averaged over i."""
@@ -371,8 +389,7 @@ def directional_loss_negative(r_D, s, s_k, s_g, d, with_observed: bool = False):
     """Eq. 4: mean(r_D(s (+) norm(s - s_{t-k})) - r_D(s (+) norm(s_g - s))): at the same s, the goal-ward proxy must
     outscore the observed (unsuccessful) change. Raw differences, no hinge (paper and authors' code). `with_observed`:
     also return r_D of the observed changes (in Stage 1 they are the SAC reward's)."""
-    both = torch.cat([directional_input(s, s - s_k), directional_input(s, s_g - s)])  # one call of the heads
-    observed, goalward = r_D(both, d).chunk(2)
+    observed, goalward = r_D.changes(s, [s - s_k, s_g - s], d)  # at the same states: one call of the heads
     loss = (observed - goalward).mean()
     return (loss, observed) if with_observed else loss
 
@@ -380,8 +397,7 @@ def directional_loss_negative(r_D, s, s_k, s_g, d, with_observed: bool = False):
 def directional_loss_positive(r_D, s, s_k, d):
     """Eq. 7: mean(r_D(s (+) norm(s_{t-k} - s)) - r_D(s (+) norm(s - s_{t-k}))): on a positive, the reverse of the
     observed change must score lower than the change itself. Raw differences, no hinge."""
-    both = torch.cat([directional_input(s, s_k - s), directional_input(s, s - s_k)])  # one call of the heads
-    reverse, observed = r_D(both, d).chunk(2)
+    reverse, observed = r_D.changes(s, [s_k - s, s - s_k], d)  # at the same states: one call of the heads
     return (reverse - observed).mean()
 
 
@@ -397,8 +413,9 @@ def head_losses(stage: int, pos_heads, dir_heads, batch: dict, positives, negati
         return loss_P, loss_D, (r_P, r_D)
     pos = positives.sample(args.batch_size)  # anchors: valid positives only (in-episode index >= lag_gap)
     neg = negatives.sample(args.batch_size) if len(negatives) > 0 else None
-    r_neg = pos_heads(neg["s"], g) if neg is not None else None
-    loss_P = positional_loss_stage2(pos_heads(pos["s"], g), pos_heads(pos["lag"], g), r_neg, args.rank_margin)  # Eq. 5
+    frames = [pos["s"], pos["lag"]] + ([neg["s"]] if neg is not None else [])
+    r_pos, r_lag, *r_neg = pos_heads(torch.cat(frames), g).chunk(len(frames))  # one call of the heads
+    loss_P = positional_loss_stage2(r_pos, r_lag, r_neg[0] if r_neg else None, args.rank_margin)  # Eq. 5
     loss_D = directional_loss_positive(dir_heads, pos["s"], pos["s_k"], d)  # Eq. 7
     if neg is not None:
         loss_D = loss_D + directional_loss_negative(dir_heads, neg["s"], neg["s_k"], s_g, d)  # Eq. 4 on the negatives
@@ -830,7 +847,7 @@ def main(args: Args) -> dict:
 
     # ALGO LOGIC: Algorithm 1's Init: the heads, the agents, s_g = phi_I(o_g), g = phi_L(l_g), d = g - b
     pos_heads = RewardHeads(vlm.dim, vlm.dim).to(device)  # f^P_I, f^P_L
-    dir_heads = RewardHeads(2 * vlm.dim, vlm.dim).to(device)  # f^D_I on x_t = norm(s_t) (+) norm(Delta s_t), f^D_L on d
+    dir_heads = DirectionalHeads(vlm.dim, vlm.dim).to(device)  # f^D_I on x_t, f^D_L on d
     head_optimizer = torch.optim.Adam([*pos_heads.parameters(), *dir_heads.parameters()], lr=args.head_lr, fused=True)
     agent = SAC(obs_dim, act_dim, args, device)  # the VLM agent: evaluated and logged
     relay_agent = SAC(obs_dim, act_dim, args, device) if args.relay else None  # learns from r_task only
@@ -928,7 +945,7 @@ def main(args: Args) -> dict:
             with torch.no_grad():  # the SAC reward from the stored embeddings, with the heads before this step's update
                 if batch_r is None:
                     r_P = pos_heads(batch["s"], g)
-                    r_D = dir_heads(directional_input(batch["s"], batch["s"] - batch["s_k"]), d)  # Eq. 2
+                    (r_D,) = dir_heads.changes(batch["s"], [batch["s"] - batch["s_k"]], d)  # Eq. 2
                 else:  # Stage 1: the losses' own forward of the batch
                     r_P, r_D = (r.detach() for r in batch_r)
                 rewards = shaped_reward(batch["r_task"], r_P, r_D, args.rho, args.lam)

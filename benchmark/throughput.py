@@ -53,8 +53,9 @@ built on the meta device for 500,000 transitions of LIV's 1024-d embeddings, in 
 Runs start from scratch (Stage 1, relay exploration on) unless `--preload`: then the VLM runs preload a synthetic
 positives file (6 successful episodes of random fp16 embeddings: 3,000 positive frames under the scripts' default
 --preload-rule whole-episode, 2,940 of them valid anchors) and measure Stage 2 with relay off; the `stage` column
-says what was measured. Torch threads are left as the scripts leave them (set OMP_NUM_THREADS to change them; the
-header prints them and the machine's load average). An episode ends every 500 steps, and its end (logging, ranking
+says what was measured. Torch threads are left as the scripts leave them (set OMP_NUM_THREADS to change them, and
+OMP_WAIT_POLICY=ACTIVE to keep them spinning between frames: see README's "Throughput"; the header prints both and the
+machine's load average). An episode ends every 500 steps, and its end (logging, ranking
 buffers, reset) is in the window as often as it falls there (`episode_ends` in the JSON).
 """
 import argparse
@@ -477,7 +478,8 @@ def report(opts, results: list) -> dict:
     devices = sorted({(r["device"], r["device_name"], r["torch_threads"]) for r in results})
     for device, dev_name, threads in devices:
         steps = opts.steps[device]
-        print(f"- {device}: {dev_name}, torch threads {threads}, {steps} timed steps per configuration")
+        print(f"- {device}: {dev_name}, torch threads {threads} (OMP_WAIT_POLICY "
+              f"{os.environ.get('OMP_WAIT_POLICY', 'unset')}), {steps} timed steps per configuration")
     loads = [r["load_avg_1min"] for r in results]
     print(f"- 1-minute load average of this machine at the end of each run: {min(loads):.1f} to {max(loads):.1f} "
           f"on {os.cpu_count()} cores (above the core count, other processes inflate the timings)")

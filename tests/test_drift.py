@@ -25,7 +25,8 @@ SHARED_BY_VLM_SCRIPTS = SHARED_BY_ALL + [
 ]  # fmt: skip
 # Where sac_fudrl.py is allowed to differ from sac_furl.py: the directional stream and its bookkeeping.
 DIRECTIONAL = {
-    "Args", "ARG_RANGES", "check_args", "directional_input", "directional_loss_negative", "directional_loss_positive",
+    "Args", "ARG_RANGES", "check_args", "DirectionalHeads", "directional_input", "directional_loss_negative",
+    "directional_loss_positive",
     "head_losses", "shaped_reward", "EmbeddingReplayBuffer", "ranking_buffers", "EpisodeFrames", "store_frame",
     "add_episode_to_ranking_buffers", "EPISODE_FIELDS", "reset_episode", "preload_episodes", "log_episode", "main",
 }  # fmt: skip
@@ -166,9 +167,10 @@ def test_ablation_marks_match_the_paper():
     torch.testing.assert_close(dir_only.directional_input(s, delta), torch.tensor([[0.0, 1.0]]))
     torch.testing.assert_close(fudrl.directional_input(s, delta), torch.tensor([[0.6, 0.8, 0.0, 1.0]]))
     assert (dir_only.Args().lam, fudrl.Args().lam, generic.Args().lam) == (30.0, 80.0, 80.0)
-    assert dir_heads_call(dir_only) == expression("RewardHeads(vlm.dim, vlm.dim).to(device)")
-    both = expression("RewardHeads(2 * vlm.dim, vlm.dim).to(device)")
-    assert dir_heads_call(fudrl) == dir_heads_call(generic) == both
+    same = expression("DirectionalHeads(vlm.dim, vlm.dim).to(device)")
+    assert dir_heads_call(dir_only) == dir_heads_call(fudrl) == dir_heads_call(generic) == same
+    widths = [m.DirectionalHeads(5, 5).f_I.net[0].in_features for m in (dir_only, fudrl, generic, no_pos)]
+    assert widths == [5, 10, 10, 10]  # f^D_I reads x_t: d wide without norm(s_t), 2d with it
 
 
 def test_ablations_find_the_shared_package():

@@ -4,7 +4,8 @@ with the rendering faked.
 
 Every expected value is worked out by hand in the comment next to it, from the paper's equations. The fake
 directional reward `first_of_change` returns the first component of norm(Delta s), the part of x_t right after
-norm(s_t), so the losses can be worked out on paper.
+norm(s_t), so the losses can be worked out on paper. DirectionalHeads.changes, which the losses call, is checked
+against the plain forward on x_t at the end of the Eq. 7 section.
 """
 import copy
 import math
@@ -29,9 +30,23 @@ def assert_close(actual: torch.Tensor, expected: list):
     torch.testing.assert_close(actual, torch.tensor(expected), atol=1e-6, rtol=0)
 
 
-def first_of_change(x, d):
-    """A fake r_D(x, d): the first component of norm(Delta s) in x = norm(s) (+) norm(Delta s)."""
-    return x[:, D]
+class FakeDirectional:
+    """A fake r_D: `fn(x, d)` of x_t = module.directional_input(s, delta), called directly or through `changes` (the
+    API of the scripts' DirectionalHeads: several changes at the same states), which records its calls."""
+
+    def __init__(self, fn, module=sd):
+        self.fn, self.module, self.calls = fn, module, []
+
+    def __call__(self, x, d):
+        return self.fn(x, d)
+
+    def changes(self, s, deltas, d):
+        self.calls.append((s, deltas, d))
+        return tuple(self.fn(self.module.directional_input(s, delta), d) for delta in deltas)
+
+
+# the first component of norm(Delta s) in x = norm(s) (+) norm(Delta s)
+first_of_change = FakeDirectional(lambda x, d: x[:, D])
 
 
 # ---------------------------------------------------------------------------------------------------------------
@@ -80,28 +95,19 @@ def test_eq4_by_hand():
 
 
 def test_eq4_calls_r_D_at_the_same_state_with_d():
-    calls = []
-
-    def recording(x, d):
-        calls.append((x.clone(), d))
-        return x[:, D]
-
+    recording = FakeDirectional(lambda x, d: x[:, D])
     sd.directional_loss_negative(recording, S, S_K, S_G, TEXT_D)
-    # both terms go through the heads in one batched call: rows [observed; goal-ward proxy]
-    assert len(calls) == 1
-    x, d = calls[0]
-    assert d is TEXT_D  # the text side is d = g - b, passed through untouched
-    assert x.shape == (4, 2 * D)
-    assert_close(x[:, :D], [[1.0, 0.0], [0.0, 1.0]] * 2)  # norm(s) in both terms: the same state
-    observed, proxy = x[:2, D:], x[2:, D:]
-    assert_close(observed, [[1.0, 0.0], [0.0, -1.0]])
-    r10 = 1 / math.sqrt(10)
-    assert_close(proxy, [[-r10, 3 * r10], [0.0, 1.0]])
+    # both terms go through the heads in one call, at the same states: [observed change, goal-ward proxy]
+    assert len(recording.calls) == 1
+    s, (observed, proxy), d = recording.calls[0]
+    assert s is S and d is TEXT_D  # the states, and the text side d = g - b, passed through untouched
+    assert_close(observed, [[1.0, 0.0], [0.0, -1.0]])  # s - s_k
+    assert_close(proxy, [[-1.0, 3.0], [0.0, 2.0]])  # s_g - s
 
 
 def test_eq4_in_dir_only_ablation():
     # The same numbers: the change part is now all of x, so its first component is x[:, 0].
-    loss = dir_only.directional_loss_negative(lambda x, d: x[:, 0], S, S_K, S_G, TEXT_D)
+    loss = dir_only.directional_loss_negative(FakeDirectional(lambda x, d: x[:, 0], dir_only), S, S_K, S_G, TEXT_D)
     assert loss.item() == pytest.approx(EQ4, abs=1e-6)
 
 
@@ -136,6 +142,39 @@ def test_eq4_and_eq7_are_raw_differences_not_hinges():
     loss_same = sd.directional_loss_negative(first_of_change, s, s_k, torch.tensor([[0.0, 0.0]]), TEXT_D)
     loss_opposite = sd.directional_loss_negative(first_of_change, s, s_k, torch.tensor([[5.0, 0.0]]), TEXT_D)
     assert (loss_same.item(), loss_opposite.item()) == pytest.approx((0.0, -2.0))
+
+
+@pytest.mark.parametrize("module", [sd, dir_only], ids=["fudrl", "dir_only"])
+def test_changes_equal_the_plain_forward_on_x_t(module):
+    """DirectionalHeads.changes (W_s norm(s) taken once for all the changes) gives the values and the gradients of
+    the plain forward on x_t = directional_input(s, delta), row by row, to float32 rounding; and so do Eqs. 4 and 7
+    written with it, against the same equations on the concatenated inputs."""
+    torch.manual_seed(0)
+    dim, n = 32, 64
+    heads = module.DirectionalHeads(dim, dim)
+    s, s_k, s_g, d = torch.randn(n, dim), torch.randn(n, dim), torch.randn(1, dim), torch.randn(1, dim)
+
+    def grads(loss):
+        heads.zero_grad()
+        loss.backward()
+        return [p.grad.clone() for p in heads.parameters()]
+
+    def plain(*deltas):  # r_D on each x_t, the inputs built and concatenated
+        x = torch.cat([module.directional_input(s, delta) for delta in deltas])
+        return heads(x, d).chunk(len(deltas))
+
+    deltas = [s - s_k, s_g - s, s_k - s]
+    for got, want in zip(heads.changes(s, deltas, d), plain(*deltas)):
+        torch.testing.assert_close(got, want, rtol=0, atol=1e-6)
+    observed, goalward = plain(s - s_k, s_g - s)
+    want_eq4 = (observed - goalward).mean()
+    reverse, observed = plain(s_k - s, s - s_k)
+    want_eq7 = (reverse - observed).mean()
+    for got, want in ((module.directional_loss_negative(heads, s, s_k, s_g, d), want_eq4),
+                      (module.directional_loss_positive(heads, s, s_k, d), want_eq7)):
+        torch.testing.assert_close(got, want, rtol=0, atol=1e-6)
+        for g_got, g_want in zip(grads(got), grads(want)):
+            torch.testing.assert_close(g_got, g_want, rtol=1e-5, atol=1e-6)
 
 
 # ---------------------------------------------------------------------------------------------------------------
@@ -235,7 +274,7 @@ def test_stage1_rewards_from_the_losses_forward_are_the_separate_computation():
     goal-ward inputs there), and they carry gradients until main detaches them."""
     torch.manual_seed(0)
     dim, n = 16, 64
-    pos_heads, dir_heads = sd.RewardHeads(dim, dim), sd.RewardHeads(2 * dim, dim)
+    pos_heads, dir_heads = sd.RewardHeads(dim, dim), sd.DirectionalHeads(dim, dim)
     batch = {"s": torch.randn(n, dim), "s_k": torch.randn(n, dim), "dist_to_goal": torch.rand(n)}
     s_g, g, d = torch.randn(1, dim), torch.randn(1, dim), torch.randn(1, dim)
     _, _, (r_P, r_D) = sd.head_losses(1, pos_heads, dir_heads, batch, None, None, s_g, g, d, HEAD_ARGS)
