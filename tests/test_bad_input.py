@@ -9,8 +9,11 @@ seconds; and nothing written: no run folder, no new or changed file anywhere und
 
 A representative case of each exit path that needs a process of its own (the argument checks, tyro's box, the task
 list, run folders, resume, open_clip's lists, VLM checkpoints, positives files after the VLM loaded, memory, optional
-packages) also runs as a subprocess (`PROCESS_CASES`, marked slow): exit status 2, one line, no "Traceback" or
-"Exception ignored" in stdout or stderr, nothing written.
+packages) also runs as a process of its own (`PROCESS_CASES`, marked slow): exit status 2, one line, no "Traceback"
+or "Exception ignored" in stdout or stderr, nothing written. The cases that stop after loading a VLM, a checkpoint or
+a positives file run as `python SCRIPT ...` in a fresh interpreter, through its start-up and its teardown; the others
+(stopped by the argument checks, before anything is built) in a process forked from the session's warm interpreter
+(tests/script_process.py).
 
 The cases, on each of sac_baseline.py, sac_furl.py and sac_fudrl.py where the flag exists (and on the ablations for
 a few): NaN, +inf and -inf for every float field of each script's Args; out-of-range numbers; an --exp-name that
@@ -25,8 +28,6 @@ import io
 import json
 import os
 import re
-import subprocess
-import sys
 import threading
 import time
 import typing
@@ -38,6 +39,7 @@ import pytest
 import tyro
 
 from conftest import FAST_IMAGE, ROOT, SUBPROCESS_ENV, load_script, rewrite_npz, write_positives
+from script_process import ScriptProcess
 
 EXPECTED_CASES = 344  # in process
 EXPECTED_PROCESS_CASES = 15
@@ -264,6 +266,10 @@ PROCESS_CASES = [BY_ID[i] for i in (
     "sac_fudrl-positives=fingerprint", "sac_baseline-positives=other_seed", "sac_fudrl_dir_only-positives=fingerprint",
     "sac_fudrl-buffer_size=1e11", "sac_furl-track_without_wandb",
 )]
+FORKED_PROCESS_CASES = {  # stopped before any VLM, checkpoint or positives file is loaded
+    "sac_fudrl-gamma=nan", "sac_furl-render_quality=bogus", "sac_baseline-task=bogus", "sac_fudrl-output_dir=a_file",
+    "sac_furl-save_positives=exists", "sac_fudrl-buffer_size=1e11", "sac_furl-track_without_wandb",
+}
 
 
 @pytest.fixture(scope="module")
@@ -434,8 +440,8 @@ def probe_in_a_process(case: Case, inputs: Path, folder: Path) -> Probe:
     cwd.mkdir(parents=True)
     before = tree(folder, inputs)
     t0 = time.time()
-    proc = subprocess.run([sys.executable, str(ROOT / case.script), *case_args(case, inputs, out)], cwd=cwd,
-                          capture_output=True, text=True, timeout=120, env=SUBPROCESS_ENV)
+    proc = ScriptProcess(ROOT / case.script, case_args(case, inputs, out), SUBPROCESS_ENV,
+                         fresh=case.id not in FORKED_PROCESS_CASES, cwd=cwd).completed(timeout=120)
     seconds = time.time() - t0
     after = tree(folder, inputs)
     wrote = sorted(k for k in before.keys() | after.keys() if before.get(k) != after.get(k))
@@ -503,6 +509,7 @@ def test_bad_input_in_a_process_of_its_own(case: Case, inputs: Path, processes):
 @pytest.mark.parametrize("count", [len(CASES)], ids=[f"{len(CASES)}_cases_{len(PROCESS_CASES)}_in_processes"])
 def test_case_count(count):
     assert count == EXPECTED_CASES and len(PROCESS_CASES) == EXPECTED_PROCESS_CASES
+    assert FORKED_PROCESS_CASES < {c.id for c in PROCESS_CASES}
     assert len(BY_ID) == len(CASES), "two cases share an id"
     assert all(re.search(r"\S", c.cause) for c in CASES), "a case without its cause"
 
