@@ -299,10 +299,10 @@ class Run:
         return read_scalars(self.run_dir, tag)
 
 
-def start_process(script: str, *args, fresh: bool = False):
-    """A script (or "-c", CODE) run in a process of its own, its output going to files: forked from the session's warm
-    interpreter (tests/script_process.py), or `fresh`: `python SCRIPT ARGS` as a user starts it."""
-    return script_process.ScriptProcess(script if script == "-c" else ROOT / script, args, SUBPROCESS_ENV, fresh)
+def start_process(script: str, *args, fresh: bool = False, cwd: Path = ROOT):
+    """A script (or "-c", CODE) run in a process of its own, in `cwd`, its output going to files: forked from the
+    session's warm interpreter (tests/script_process.py), or `fresh`: `python SCRIPT ARGS` as a user starts it."""
+    return script_process.ScriptProcess(script if script == "-c" else ROOT / script, args, SUBPROCESS_ENV, fresh, cwd)
 
 
 def completed(proc, expect: int = 0, timeout: float = 600) -> subprocess.CompletedProcess:

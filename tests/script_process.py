@@ -4,7 +4,7 @@ interpreter teardown, which the 30-odd runs of a session would pay again and aga
 
 A forked run is a process of its own, with its own pid, GL context, signal handlers and exit status: it runs the
 script as `python SCRIPT ARGS` would (`runpy` with `__name__ == "__main__"`, the script's folder first on sys.path,
-the same argv, the repo root as working directory), writes its stdout and stderr to files, runs the atexit handlers,
+the same argv, the repo root or the given folder as working directory), writes its stdout and stderr to files, runs the atexit handlers,
 and exits with the script's status (143 after the script's own SIGTERM handler, -9 when SIGKILLed). What it skips is
 the imports (already done in the server, before any GL context or torch thread exists) and the teardown. `-c CODE`
 runs CODE as `python -c` would (argv[0] "-c", the working directory first on sys.path). Tests of start-up itself
@@ -62,6 +62,12 @@ def log_dir() -> Path:
         return _LOG_DIR[0]
 
 
+def new_main() -> types.ModuleType:
+    """A fresh, empty `__main__` module, as the interpreter gives `python -c`."""
+    module = sys.modules["__main__"] = types.ModuleType("__main__")
+    return module
+
+
 def _run_script(script: str, args: list, stdout: str, stderr: str, env: dict, cwd: str) -> None:
     """The child: stdout and stderr to their files, then the script (or `-c CODE`) as __main__; SystemExit as
     Python's own."""
@@ -71,17 +77,16 @@ def _run_script(script: str, args: list, stdout: str, stderr: str, env: dict, cw
         os.close(target)
     os.environ.update(env)
     os.chdir(cwd)
-    if script == "-c":
-        source, args = args[0], args[1:]
+    if script == "-c":  # as `python -c CODE`: the working directory first on sys.path
+        source, args, sys.path[0] = args[0], args[1:], ""
+        run = lambda: exec(compile(source, "<string>", "exec"), vars(new_main()))  # noqa: E731
+    else:
+        sys.path[0] = str(Path(script).parent)
+        run = lambda: runpy.run_path(script, run_name="__main__")  # noqa: E731
     sys.argv = [script, *args]
-    sys.path[0] = "" if script == "-c" else str(Path(script).parent)
     code = 0
     try:
-        if script == "-c":
-            module = sys.modules["__main__"] = types.ModuleType("__main__")
-            exec(compile(source, "<string>", "exec"), module.__dict__)
-        else:
-            runpy.run_path(script, run_name="__main__")
+        run()
     except SystemExit as e:  # as the interpreter: None is 0, a message is printed and exits 1
         if e.code is None or isinstance(e.code, int):
             code = e.code or 0

@@ -38,8 +38,7 @@ import numpy as np
 import pytest
 import tyro
 
-from conftest import FAST_IMAGE, ROOT, SUBPROCESS_ENV, load_script, rewrite_npz, write_positives
-from script_process import ScriptProcess
+from conftest import FAST_IMAGE, load_script, rewrite_npz, start_process, write_positives
 
 EXPECTED_CASES = 344  # in process
 EXPECTED_PROCESS_CASES = 15
@@ -440,8 +439,8 @@ def probe_in_a_process(case: Case, inputs: Path, folder: Path) -> Probe:
     cwd.mkdir(parents=True)
     before = tree(folder, inputs)
     t0 = time.time()
-    proc = ScriptProcess(ROOT / case.script, case_args(case, inputs, out), SUBPROCESS_ENV,
-                         fresh=case.id not in FORKED_PROCESS_CASES, cwd=cwd).completed(timeout=120)
+    proc = start_process(case.script, *case_args(case, inputs, out), fresh=case.id not in FORKED_PROCESS_CASES,
+                         cwd=cwd).completed(timeout=120)
     seconds = time.time() - t0
     after = tree(folder, inputs)
     wrote = sorted(k for k in before.keys() | after.keys() if before.get(k) != after.get(k))
