@@ -265,8 +265,9 @@ class VLM:
 
     float32: the image tower as built. Half precision: under autocast, in channels_last (the layout the CPU's AMX
     units and the GPU's tensor cores take without a copy per layer); on a CPU the one-frame tower is also traced and
-    frozen once at start (the casts of the weights folded into constants): about twice as fast, same embeddings to
-    rounding. The weights stay float32.
+    frozen once at start (the casts of the weights folded into constants) and run by oneDNN Graph (each convolution
+    fused with its add and ReLU): each step about halves a frame's time, same embeddings to rounding. The weights
+    stay float32.
     """
 
     def __init__(self, model, tokenizer, vlm_id: str, device, dtype: torch.dtype, resize: str = "bilinear"):
@@ -283,9 +284,18 @@ class VLM:
             self.tower = self.tower.to(memory_format=torch.channels_last)
             if device.type == "cpu":
                 t0, one = time.time(), torch.zeros(1, 3, *self.image_size).contiguous(memory_format=torch.channels_last)
-                with torch.no_grad(), torch.autocast("cpu", dtype=dtype), warnings.catch_warnings():
-                    warnings.simplefilter("ignore")  # the tracer's notes on the Python values it fixes (shapes)
-                    self.frame_tower = torch.jit.freeze(torch.jit.trace(self.tower, one))
+                # oneDNN Graph fuses the ResNets' convolutions (LIV's RN50) in bfloat16; it has no float16 on a CPU and
+                # fails on the ViTs' graphs. A global switch of TorchScript, set back once the tower is built.
+                fusion, resnet = torch.jit.onednn_fusion_enabled(), type(self.tower).__name__ == "ModifiedResNet"
+                torch.jit.enable_onednn_fusion(dtype == torch.bfloat16 and resnet)
+                try:
+                    with torch.no_grad(), torch.autocast("cpu", dtype=dtype), warnings.catch_warnings():
+                        warnings.simplefilter("ignore")  # the tracer's notes on the Python values it fixes (shapes)
+                        self.frame_tower = torch.jit.freeze(torch.jit.trace(self.tower, one))
+                        for _ in range(2):  # the executor profiles the first call and fuses at the second: paid here
+                            self.frame_tower(one)
+                finally:
+                    torch.jit.enable_onednn_fusion(fusion)  # the tower keeps its fused graph
                 self.trace_seconds = time.time() - t0
 
     @torch.no_grad()

@@ -382,3 +382,13 @@ def test_fast_tower_agrees_with_float32_one_frame_and_a_batch(name):
         assert not torch.equal(got, want)  # it really ran in bfloat16
     torch.testing.assert_close(one, batch, rtol=0, atol=1e-2 * want.abs().max().item())  # two paths, one tower
     assert all(p.dtype == torch.float32 for p in fast.model.parameters())
+
+
+def test_cpu_frame_tower_is_run_fused_by_onednn_graph():
+    """On a CPU the bfloat16 one-frame tower is executed by oneDNN Graph: the graph that runs a frame holds its fusion
+    groups, from the very first frame (load_vlm pays the executor's profiling call and the fusion itself), and
+    TorchScript's global switch is left as it was."""
+    vlm = sf.load_vlm("random:tiny", None, 0, CPU, dtype="bfloat16")
+    assert not torch.jit.onednn_fusion_enabled()
+    vlm.encode_images(random_frames(1))
+    assert torch.jit.last_executed_optimized_graph().findAllNodes("prim::oneDNNFusionGroup")
