@@ -359,16 +359,21 @@ class DirectionalHeads(RewardHeads):
     def __init__(self, d_image: int, d_text: int):
         super().__init__(2 * d_image, d_text)
 
-    def changes(self, s, deltas: list, d) -> tuple:
+    def changes(self, s, deltas: list, d, reversed_too: bool = False) -> tuple:
         """(r_D(directional_input(s, delta), d) for delta in deltas): several changes scored at the same states, as
         both sides of Eqs. 4 and 7 are, without building x_t. f^D_I's first layer is W x_t + b = W_s norm(s_t) +
         W_Delta norm(Delta s_t) + b (W = [W_s | W_Delta]), so W_s norm(s_t) + b is computed once for all the changes.
-        The values of the plain forward to float32 rounding, with a quarter less work in that layer."""
+        The values of the plain forward to float32 rounding, with a quarter less work in that layer.
+
+        `reversed_too`: then also each reversed change -delta (Eq. 7's), after all the deltas. norm(-Delta) =
+        -norm(Delta), so its product with W_Delta is the same one with the sign flipped, exactly: no second product."""
         first, rest = self.f_I.net[0], self.f_I.net[1:]
         W_s, W_delta = first.weight.split(s.shape[-1], dim=1)
         at_s = F.linear(F.normalize(s, dim=-1), W_s, first.bias)
-        h = torch.cat([at_s + F.linear(F.normalize(delta, dim=-1), W_delta) for delta in deltas])
-        return F.cosine_similarity(rest(h), self.f_L(d), dim=-1).chunk(len(deltas))
+        along = [F.linear(F.normalize(delta, dim=-1), W_delta) for delta in deltas]
+        along += [-a for a in along] if reversed_too else []
+        h = torch.cat([at_s + a for a in along])
+        return F.cosine_similarity(rest(h), self.f_L(d), dim=-1).chunk(len(along))
 
 
 def positional_loss_stage1(r_P, dist_to_goal, l2_margin: float, delta: float):
@@ -406,7 +411,7 @@ def directional_loss_negative(r_D, s, s_k, s_g, d, with_observed: bool = False):
 def directional_loss_positive(r_D, s, s_k, d):
     """Eq. 7: mean(r_D(s (+) norm(s_{t-k} - s)) - r_D(s (+) norm(s - s_{t-k}))): on a positive, the reverse of the
     observed change must score lower than the change itself. Raw differences, no hinge."""
-    reverse, observed = r_D.changes(s, [s_k - s, s - s_k], d)  # at the same states: one call of the heads
+    observed, reverse = r_D.changes(s, [s - s_k], d, reversed_too=True)  # one call, one product with W_Delta
     return (reverse - observed).mean()
 
 

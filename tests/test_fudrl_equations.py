@@ -32,7 +32,8 @@ def assert_close(actual: torch.Tensor, expected: list):
 
 class FakeDirectional:
     """A fake r_D: `fn(x, d)` of x_t = module.directional_input(s, delta), called directly or through `changes` (the
-    API of the scripts' DirectionalHeads: several changes at the same states), which records its calls."""
+    API of the scripts' DirectionalHeads: several changes at the same states, and with `reversed_too` the reversed
+    ones after them), which records its calls."""
 
     def __init__(self, fn, module=sd):
         self.fn, self.module, self.calls = fn, module, []
@@ -40,8 +41,9 @@ class FakeDirectional:
     def __call__(self, x, d):
         return self.fn(x, d)
 
-    def changes(self, s, deltas, d):
-        self.calls.append((s, deltas, d))
+    def changes(self, s, deltas, d, reversed_too=False):
+        self.calls.append((s, deltas, d, reversed_too))
+        deltas = deltas + [-delta for delta in deltas] if reversed_too else deltas
         return tuple(self.fn(self.module.directional_input(s, delta), d) for delta in deltas)
 
 
@@ -99,7 +101,8 @@ def test_eq4_calls_r_D_at_the_same_state_with_d():
     sd.directional_loss_negative(recording, S, S_K, S_G, TEXT_D)
     # both terms go through the heads in one call, at the same states: [observed change, goal-ward proxy]
     assert len(recording.calls) == 1
-    s, (observed, proxy), d = recording.calls[0]
+    s, (observed, proxy), d, reversed_too = recording.calls[0]
+    assert not reversed_too
     assert s is S and d is TEXT_D  # the states, and the text side d = g - b, passed through untouched
     assert_close(observed, [[1.0, 0.0], [0.0, -1.0]])  # s - s_k
     assert_close(proxy, [[-1.0, 3.0], [0.0, 2.0]])  # s_g - s
@@ -123,6 +126,16 @@ def test_eq7_by_hand():
     # Eq. 7 = (-2 - 1.2) / 2 = -1.6
     loss = sd.directional_loss_positive(first_of_change, s, s_k, TEXT_D)
     assert loss.item() == pytest.approx(-1.6, abs=1e-6)
+
+
+def test_eq7_scores_the_observed_change_and_its_reverse_in_one_call():
+    recording = FakeDirectional(lambda x, d: x[:, D])
+    s, s_k = torch.tensor([[1.0, 0.0], [3.0, 4.0]]), torch.tensor([[0.0, 0.0], [1.0, 1.0]])
+    sd.directional_loss_positive(recording, s, s_k, TEXT_D)
+    assert len(recording.calls) == 1
+    states, (observed,), d, reversed_too = recording.calls[0]
+    assert states is s and d is TEXT_D and reversed_too  # the reverse s_{t-k} - s is the heads' own sign flip
+    assert_close(observed, [[1.0, 0.0], [2.0, 3.0]])  # s - s_k
 
 
 def test_eq7_zero_change_is_zero_not_nan():
@@ -166,6 +179,11 @@ def test_changes_equal_the_plain_forward_on_x_t(module):
     deltas = [s - s_k, s_g - s, s_k - s]
     for got, want in zip(heads.changes(s, deltas, d), plain(*deltas)):
         torch.testing.assert_close(got, want, rtol=0, atol=1e-6)
+    # the reversed changes come after the changes: the heads on -delta
+    both = heads.changes(s, deltas[:2], d, reversed_too=True)
+    assert len(both) == 4
+    for got, delta in zip(both, [s - s_k, s_g - s, s_k - s, s - s_g]):
+        torch.testing.assert_close(got, plain(delta)[0], rtol=0, atol=1e-6)
     observed, goalward = plain(s - s_k, s_g - s)
     want_eq4 = (observed - goalward).mean()
     reverse, observed = plain(s_k - s, s - s_k)
