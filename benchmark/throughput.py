@@ -24,6 +24,9 @@ Columns, in milliseconds per step:
   env     env.step and env.reset of the loop (the scripted expert's steps for the goal image are outside it)
   render  FrameRenderer.__call__ and .after_reset (MuJoCo render, flip, crop)
   VLM     VLM.encode_images (resize, normalisation, image tower)
+  VLM alone  (not a share of the step) the same run's VLM.encode_images on one frame after the run, back to back:
+          the median of 30 calls. The loop's VLM column is slower than this by what the rest of a step leaves
+          behind (the render before it in one thread, with the other core idle; caches)
   act     SAC.act (the policy's forward pass; the action's copy to the host is in `other`)
   SAC     SAC.update of the agent and of the relay agent (`upd/step`: updates per step, 2 while relay is on)
   heads   RewardHeads.forward, directional_input, head_losses and shaped_reward wherever they run (also the
@@ -110,7 +113,8 @@ HOOKS = [  # (qualified name in the script, column); names a script lacks are sk
 # The replay batch's sample: when the outermost one returns, the training block's head work begins (a span of
 # `heads` that the agent's SAC.update closes)
 SPAN_OPENERS = ("ReplayBuffer.sample", "EmbeddingReplayBuffer.sample")
-TARGETS = {"ratio": 0.85, "learn_share": 0.40, "replay_gb": 1.2, "gpu_sps": 250.0}
+TARGETS = {"ratio": 0.9, "learn_share": 0.40, "replay_gb": 1.2, "gpu_sps": 250.0, "vlm_alone": 1.2,
+           "cpu_sps": {"fudrl-RN50-fast": 14.0, "fudrl-RN50-default": 6.0}}  # Stage 2 (--preload), on the CPU
 
 
 def parse_config(name: str) -> dict:
@@ -233,7 +237,7 @@ class Profiler:
 
 def instrument(module, prof: Profiler) -> dict:
     """Wrap the script's functions and classes in place; returns the objects the run creates that we read after."""
-    seen = {"replay": None, "ranking": []}
+    seen = {"replay": None, "ranking": [], "vlm": None}
     for qualname, column in HOOKS:
         owner_name, _, attr = qualname.rpartition(".")
         owner = getattr(module, owner_name, None) if owner_name else module
@@ -274,6 +278,8 @@ def instrument(module, prof: Profiler) -> dict:
         cls.__init__ = wrapped
 
     keep(module.ReplayBuffer, "replay")
+    if hasattr(module, "VLM"):
+        keep(module.VLM, "vlm")
     if hasattr(module, "RankingBuffer"):
         keep(module.RankingBuffer, "ranking")
     return seen
@@ -371,9 +377,27 @@ def run_one(opts) -> dict:
         "load_avg_1min": os.getloadavg()[0],
         "ranking_mb": sum(v.nbytes for b in seen["ranking"] for v in b.data.values()) / 2**20,
     }  # fmt: skip
+    if seen["vlm"] is not None:
+        result["vlm_alone_ms"] = encode_alone_ms(seen["vlm"], torch.cuda.synchronize if cuda else None)
     liv = replay_bytes(module, LIV_TRANSITIONS, LIV_DIM)
     result.update(replay_gb_500k_liv=liv / 1e9, replay_gib_500k_liv=liv / 2**30)
     return result
+
+
+def encode_alone_ms(vlm, sync=None, n: int = 30) -> float:
+    """The run's own VLM.encode_images on one frame, back to back with nothing else in between: the median of `n`
+    calls after 5 warm-up calls, in ms (what the loop's VLM column is compared with)."""
+    import numpy as np
+
+    frame = np.random.default_rng(0).integers(0, 256, (1, 192, 192, 3), dtype=np.uint8)
+    times = []
+    for i in range(n + 5):
+        t0 = time.perf_counter()
+        vlm.encode_images(frame)
+        if sync is not None:
+            sync()
+        times.append(time.perf_counter() - t0)
+    return 1000 * float(np.median(times[5:]))
 
 
 def cpu_name() -> str:
@@ -420,6 +444,7 @@ COLUMNS = [
     ("env", lambda r: f"{r['ms']['env']:.2f}"),
     ("render", lambda r: f"{r['ms']['render']:.2f}"),
     ("VLM", lambda r: f"{r['ms']['vlm']:.2f}"),
+    ("VLM alone", lambda r: f"{r['vlm_alone_ms']:.2f}" if "vlm_alone_ms" in r else "-"),
     ("act", lambda r: f"{r['ms']['act']:.2f}"),
     ("SAC", lambda r: f"{r['ms']['sac']:.2f}"),
     ("upd/step", lambda r: f"{r['sac_updates_per_step']:.2f}"),
@@ -463,6 +488,18 @@ def check_targets(results: list) -> list:
                    f"{size / 1e9:.4f} GB", size / 1e9 < TARGETS["replay_gb"]))  # fmt: skip
     checks.append((f"  the same in GiB (2^30 B) < {TARGETS['replay_gb']}", f"{size / 2**30:.4f} GiB",
                    size / 2**30 < TARGETS["replay_gb"]))  # fmt: skip
+    for name, floor in TARGETS["cpu_sps"].items():
+        r, target = by_key.get((name, "cpu")), f"{name} >= {floor:.0f} steps/s (cpu, stage 2)"
+        if r is None or r["stage"] != "2":
+            checks.append((target, "not measured" + ("" if r is None else " (stage 1: add --preload)"), None))
+        else:
+            checks.append((target, f"{r['steps_per_s']:.1f}", r["steps_per_s"] >= floor))
+    for r in results:
+        if r["config"].startswith("fudrl-RN50") and r["device"] == "cpu" and "vlm_alone_ms" in r:
+            times = r["ms"]["vlm"] / r["vlm_alone_ms"]
+            checks.append((f"VLM column <= {TARGETS['vlm_alone']}x the one-frame encode alone ({r['config']}, cpu)",
+                           f"{times:.2f}x ({r['ms']['vlm']:.1f} against {r['vlm_alone_ms']:.1f} ms)",
+                           times <= TARGETS["vlm_alone"]))  # fmt: skip
     gpu = [r for r in results if r["config"].startswith("fudrl-RN50") and r["device"] == "cuda"]
     for r in gpu:
         checks.append((f"fudrl random:RN50 on GPU >= {TARGETS['gpu_sps']:.0f} steps/s ({r['config']})",

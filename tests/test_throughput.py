@@ -16,8 +16,8 @@ spec = importlib.util.spec_from_file_location("throughput", ROOT / "benchmark" /
 throughput = importlib.util.module_from_spec(spec)
 spec.loader.exec_module(throughput)
 
-COLUMNS = ["config", "device", "stage", "VLM dtype", "steps/s", "total ms", "env", "render", "VLM", "act", "SAC", "upd/step",
-           "heads", "buffer", "other", "learn%", "max RSS MB", "CUDA peak MB", "B/trans", "GB@500k"]  # fmt: skip
+COLUMNS = ["config", "device", "stage", "VLM dtype", "steps/s", "total ms", "env", "render", "VLM", "VLM alone", "act", "SAC",
+           "upd/step", "heads", "buffer", "other", "learn%", "max RSS MB", "CUDA peak MB", "B/trans", "GB@500k"]  # fmt: skip
 
 
 def table_rows(stdout: str) -> list:
@@ -42,10 +42,12 @@ def test_quick_run_prints_the_table(runs):
                    "B/trans", "GB@500k"):  # fmt: skip
         assert float(row[column]) > 0, (column, row[column])
     assert float(row["upd/step"]) == 2.0  # Stage 1 from scratch: the relay agent updates too
+    assert float(row["VLM alone"]) > 0 and dict(zip(header, rows[0]))["VLM alone"] == "-"  # the baseline has no VLM
     import fudrl_utils.records as records  # --vlm-dtype auto: bfloat16 on a CPU with native bf16, else float32
 
     assert row["VLM dtype"] == ("bfloat16" if records.cpu_has_bf16() else "float32")
     assert "Targets:" in stdout and "fp16 replay buffer at 500k LIV" in stdout
+    assert "- fudrl-RN50-fast >= 14 steps/s (cpu, stage 2): not measured\n" in stdout
 
     result = json.loads((out / "throughput.json").read_text())["results"][1]
     ms = result["ms"]
@@ -62,6 +64,28 @@ def test_quick_run_prints_the_table(runs):
     assert calls["shaped_reward"] >= steps and calls["RewardHeads.forward"] >= 2 * steps  # + the log's per-step r_P, r_D
     assert result["emb_dim"] == 64 and result["buffer_size"] == 500_000
     assert 1.1 < result["replay_gb_500k_liv"] < 1.3  # fp16 embeddings: about 2.4 kB a transition
+
+
+def fake_result(config: str, steps_per_s: float, vlm_ms: float, vlm_alone_ms: float, stage: str = "2") -> dict:
+    algo, vlm, quality = config.split("-")
+    return {"config": config, "device": "cpu", "algo": algo, "stage": stage, "steps_per_s": steps_per_s,
+            "ms": {"vlm": vlm_ms}, "vlm_alone_ms": vlm_alone_ms, "learn_share": 0.3}
+
+
+def test_targets_of_the_stage_2_cpu_runs():
+    """Each figure against its target, worked out here: 15 / 16 = 0.9375 >= 0.9; 16 ms / 12.5 ms = 1.28x > 1.2x;
+    12 ms / 10 ms = 1.2x, met at the boundary; 5.9 steps/s < 6."""
+    results = [fake_result("fudrl-RN50-fast", 15.0, 16.0, 12.5), fake_result("furl-RN50-fast", 16.0, 15.0, 12.0),
+               fake_result("fudrl-RN50-default", 5.9, 12.0, 10.0)]
+    verdicts = {target: (measured, met) for target, measured, met in throughput.check_targets(results)}
+    assert verdicts["fudrl/furl steps/s >= 0.9 (RN50-fast, cpu, stage 2)"] == ("0.938", True)
+    assert verdicts["fudrl-RN50-fast >= 14 steps/s (cpu, stage 2)"] == ("15.0", True)
+    assert verdicts["fudrl-RN50-default >= 6 steps/s (cpu, stage 2)"] == ("5.9", False)
+    assert verdicts["VLM column <= 1.2x the one-frame encode alone (fudrl-RN50-fast, cpu)"] == (
+        "1.28x (16.0 against 12.5 ms)", False)
+    assert verdicts["VLM column <= 1.2x the one-frame encode alone (fudrl-RN50-default, cpu)"][1] is True
+    stage_1 = throughput.check_targets([fake_result("fudrl-RN50-fast", 30.0, 10.0, 10.0, stage="1")])
+    assert ("fudrl-RN50-fast >= 14 steps/s (cpu, stage 2)", "not measured (stage 1: add --preload)", None) in stage_1
 
 
 def test_profiler_windows_and_exclusive_times():
