@@ -495,9 +495,10 @@ def check_targets(results: list) -> list:
         else:
             checks.append((target, f"{r['steps_per_s']:.1f}", r["steps_per_s"] >= floor))
     for r in results:
-        if r["config"].startswith("fudrl-RN50") and r["device"] == "cpu" and "vlm_alone_ms" in r:
+        if r["config"].startswith("fudrl-RN50") and r["device"] == "cpu" and r["stage"] == "2" and "vlm_alone_ms" in r:
             times = r["ms"]["vlm"] / r["vlm_alone_ms"]
-            checks.append((f"VLM column <= {TARGETS['vlm_alone']}x the one-frame encode alone ({r['config']}, cpu)",
+            checks.append((f"VLM column <= {TARGETS['vlm_alone']}x the one-frame encode alone ({r['config']}, cpu, "
+                           "stage 2)",
                            f"{times:.2f}x ({r['ms']['vlm']:.1f} against {r['vlm_alone_ms']:.1f} ms)",
                            times <= TARGETS["vlm_alone"]))  # fmt: skip
     gpu = [r for r in results if r["config"].startswith("fudrl-RN50") and r["device"] == "cuda"]

@@ -16,8 +16,9 @@ spec = importlib.util.spec_from_file_location("throughput", ROOT / "benchmark" /
 throughput = importlib.util.module_from_spec(spec)
 spec.loader.exec_module(throughput)
 
-COLUMNS = ["config", "device", "stage", "VLM dtype", "steps/s", "total ms", "env", "render", "VLM", "VLM alone", "act", "SAC",
-           "upd/step", "heads", "buffer", "other", "learn%", "max RSS MB", "CUDA peak MB", "B/trans", "GB@500k"]  # fmt: skip
+COLUMNS = ["config", "device", "stage", "VLM dtype", "steps/s", "total ms", "env", "render", "VLM", "VLM alone", "act",
+           "SAC", "upd/step", "heads", "buffer", "other", "learn%", "max RSS MB", "CUDA peak MB", "B/trans",
+           "GB@500k"]  # fmt: skip
 
 
 def table_rows(stdout: str) -> list:
@@ -81,11 +82,12 @@ def test_targets_of_the_stage_2_cpu_runs():
     assert verdicts["fudrl/furl steps/s >= 0.9 (RN50-fast, cpu, stage 2)"] == ("0.938", True)
     assert verdicts["fudrl-RN50-fast >= 14 steps/s (cpu, stage 2)"] == ("15.0", True)
     assert verdicts["fudrl-RN50-default >= 6 steps/s (cpu, stage 2)"] == ("5.9", False)
-    assert verdicts["VLM column <= 1.2x the one-frame encode alone (fudrl-RN50-fast, cpu)"] == (
+    assert verdicts["VLM column <= 1.2x the one-frame encode alone (fudrl-RN50-fast, cpu, stage 2)"] == (
         "1.28x (16.0 against 12.5 ms)", False)
-    assert verdicts["VLM column <= 1.2x the one-frame encode alone (fudrl-RN50-default, cpu)"][1] is True
+    assert verdicts["VLM column <= 1.2x the one-frame encode alone (fudrl-RN50-default, cpu, stage 2)"][1] is True
     stage_1 = throughput.check_targets([fake_result("fudrl-RN50-fast", 30.0, 10.0, 10.0, stage="1")])
     assert ("fudrl-RN50-fast >= 14 steps/s (cpu, stage 2)", "not measured (stage 1: add --preload)", None) in stage_1
+    assert not any(target.startswith("VLM column") for target, _, _ in stage_1)  # a Stage-2 target
 
 
 def test_profiler_windows_and_exclusive_times():
