@@ -391,7 +391,7 @@ def encode_alone_ms(vlm, sync=None, n: int = 30) -> float:
 
     frame = np.random.default_rng(0).integers(0, 256, (1, 192, 192, 3), dtype=np.uint8)
     times = []
-    for i in range(n + 5):
+    for _ in range(n + 5):
         t0 = time.perf_counter()
         vlm.encode_images(frame)
         if sync is not None:
@@ -491,7 +491,8 @@ def check_targets(results: list) -> list:
     for name, floor in TARGETS["cpu_sps"].items():
         r, target = by_key.get((name, "cpu")), f"{name} >= {floor:.0f} steps/s (cpu, stage 2)"
         if r is None or r["stage"] != "2":
-            checks.append((target, "not measured" + ("" if r is None else " (stage 1: add --preload)"), None))
+            why = "" if r is None else f" (stage {r['stage']}: add --preload)"
+            checks.append((target, "not measured" + why, None))
         else:
             checks.append((target, f"{r['steps_per_s']:.1f}", r["steps_per_s"] >= floor))
     for r in results:
