@@ -171,3 +171,141 @@ def test_evaluates_agent_written_by_a_run(runs):
     assert ev["episodes"] == 1 and len(ev["results"]) == 1
     assert ev["script"] == "sac_baseline.py" and ev["task"] == "door-open" and ev["seed"] == 0
     assert ev["global_step"] == 1000
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# The flags override the run's values, falsy ones included, and the policy acts with tanh(mean)
+
+class RecordingEnv:
+    """The real env of (task, seed), recording the observations of each reset and the actions it is given."""
+
+    def __init__(self, env):
+        self.env, self.resets, self.actions = env, [], []
+        self.observation_space, self.action_space, self.unwrapped = env.observation_space, env.action_space, env
+
+    def reset(self):
+        obs, info = self.env.reset()
+        self.resets.append(obs.copy())
+        return obs, info
+
+    def step(self, action):
+        self.actions.append(np.array(action, copy=True))
+        return self.env.step(action)
+
+    def close(self):
+        self.env.close()
+
+
+class RecordingScript:
+    """Stands in for the script that wrote the agent: its own make_env and Actor; a renderer that records its
+    quality and gives blank frames (no GL context in the test process)."""
+
+    def __init__(self):
+        self.envs, self.qualities = [], []
+        script = self
+
+        class Renderer:
+            def __init__(self, env, quality="default"):
+                script.qualities.append(quality)
+
+            def __call__(self):
+                return np.zeros((192, 192, 3), np.uint8)
+
+            def after_reset(self):
+                pass
+
+        self.FrameRenderer, self.Actor = Renderer, sac_baseline.Actor
+
+    def make_env(self, task, seed):
+        env = RecordingEnv(sac_baseline.make_env(task, seed))
+        self.envs.append((task, seed, env))
+        return env
+
+
+def evaluate_in_process(monkeypatch, tmp_path, run_args: dict, *flags) -> tuple:
+    """tools/evaluate.py's evaluate() on an agent file whose run had `run_args`: (summary, RecordingScript)."""
+    ev = load_script(EVALUATE)
+    script = RecordingScript()
+    monkeypatch.setattr(ev, "import_script", lambda name: script)
+    ckpt = agent_dict()
+    ckpt["args"].update(run_args)
+    agent = tmp_path / "agent.pt"
+    torch.save(ckpt, agent)
+    return ev.evaluate([str(agent), "--device", "cpu", *map(str, flags)]), script
+
+
+def first_obs(task: str, seed: int) -> np.ndarray:
+    env = sac_baseline.make_env(task, seed)
+    try:
+        return env.reset()[0]
+    finally:
+        env.close()
+
+
+def test_seed_zero_overrides_the_runs_seed(monkeypatch, tmp_path):
+    """An agent trained with seed 3, evaluated with `--seed 0`: the env is seed 0's configuration (its objects
+    where seed 0 puts them, not where seed 3 does); without `--seed`, the run's own seed 3."""
+    seed0, seed3 = first_obs("door-open", 0), first_obs("door-open", 3)
+    assert not np.allclose(seed0[4:7], seed3[4:7])  # the door handle is elsewhere: the two configurations differ
+
+    summary, script = evaluate_in_process(monkeypatch, tmp_path, {"seed": 3}, "--seed", 0, "--episodes", 1)
+    [(task, seed, env)] = script.envs
+    assert (task, seed) == ("door-open", 0)
+    np.testing.assert_array_equal(env.resets[0], seed0)
+    assert (summary["seed"], summary["run_seed"]) == (0, 3)
+
+    summary, script = evaluate_in_process(monkeypatch, tmp_path, {"seed": 3}, "--episodes", 1)
+    [(_, seed, env)] = script.envs
+    assert seed == 3 and summary["seed"] == 3
+    np.testing.assert_array_equal(env.resets[0], seed3)
+
+
+def test_episodes_flag_sets_the_number_of_rollouts(monkeypatch, tmp_path, capsys):
+    """`--episodes 3`: three episodes of 500 steps; `--episodes 0` (and below) is refused before any env exists."""
+    summary, script = evaluate_in_process(monkeypatch, tmp_path, {}, "--episodes", 3)
+    [(_, _, env)] = script.envs
+    assert len(env.resets) == 3 and len(env.actions) == 3 * 500
+    assert summary["episodes"] == 3 and [r["episode"] for r in summary["results"]] == [1, 2, 3]
+
+    ev = load_script(EVALUATE)
+    for n in (0, -1):
+        assert ev.main([str(tmp_path / "agent.pt"), "--episodes", str(n), "--device", "cpu"]) == 2
+        assert capsys.readouterr().err.startswith(f"error: --episodes must be positive, got {n}")
+
+
+@pytest.mark.parametrize("run_quality, flag, expected", [
+    ("default", "fast", "fast"),  # the flag wins over the run's value, either way
+    ("fast", "default", "default"),
+    ("default", None, "default"),  # no flag: the run's own
+    (None, None, "fast"),  # a run without a VLM view (the SAC baseline): fast
+])
+def test_render_quality_of_the_gif(monkeypatch, tmp_path, run_quality, flag, expected):
+    run_args = {} if run_quality is None else {"render_quality": run_quality}
+    flags = ("--episodes", 1, "--gif", tmp_path / "view.gif", *(("--render-quality", flag) if flag else ()))
+    summary, script = evaluate_in_process(monkeypatch, tmp_path, run_args, *flags)
+    assert script.qualities == [expected]
+    assert (tmp_path / "view.gif").is_file()
+
+
+def test_acts_with_tanh_of_the_mean(monkeypatch, tmp_path):
+    """Every action the env receives is tanh(mean) of the observation it follows, the mean worked out here from the
+    actor's weights in numpy; so two episodes from the same start are the same, step by step."""
+    summary, script = evaluate_in_process(monkeypatch, tmp_path, {}, "--episodes", 2)
+    [(_, _, env)] = script.envs
+    w = {k: v.double().numpy() for k, v in agent_dict()["actor"].items()}
+
+    def tanh_mean(obs):
+        h = np.maximum(w["fc1.weight"] @ obs + w["fc1.bias"], 0)
+        h = np.maximum(w["fc2.weight"] @ h + w["fc2.bias"], 0)
+        return np.tanh(w["fc_mean.weight"] @ h + w["fc_mean.bias"])
+
+    # replay the first episode's actions on a fresh env of the same seed: the observations each action followed
+    replay = sac_baseline.make_env("door-open", 0)
+    obs, _ = replay.reset()
+    np.testing.assert_array_equal(obs, env.resets[0])
+    for action in env.actions[:500]:
+        np.testing.assert_allclose(action, tanh_mean(obs.astype(np.float64)), rtol=0, atol=1e-5)
+        obs = replay.step(action)[0]
+    replay.close()
+    np.testing.assert_array_equal(np.array(env.actions[:500]), np.array(env.actions[500:]))
+    assert summary["results"][0] == {**summary["results"][1], "episode": 1}
