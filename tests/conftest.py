@@ -500,8 +500,16 @@ def pytest_collection_modifyitems(config, items):
     items.sort(key=lambda item: 2 if item.nodeid in reads_runs else 1 if item.get_closest_marker("slow") else 0)
 
 
+@pytest.fixture(scope="session", autouse=True)
+def script_output(tmp_path_factory) -> Path:
+    """The runs' stdout and stderr files go under pytest's temporary folder, which pytest prunes, not into /tmp."""
+    path = tmp_path_factory.mktemp("script-output")
+    script_process.set_log_dir(path)
+    return path
+
+
 @pytest.fixture(scope="session")
-def runs(request, tmp_path_factory):
+def runs(request, tmp_path_factory, script_output):
     names = []
     for item in request.session.items:
         names += [n for n in _runs_of(item) if n not in names]

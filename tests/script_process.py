@@ -54,8 +54,14 @@ def warm_up():
         return _CONTEXT
 
 
+def set_log_dir(path) -> None:
+    """Put the run outputs in `path` (the tests: a folder of pytest's own temporary folder, which pytest prunes)."""
+    with _LOCK:
+        _LOG_DIR[:] = [Path(path)]
+
+
 def log_dir() -> Path:
-    """The session's folder of run outputs (each run's stdout and stderr)."""
+    """The session's folder of run outputs (each run's stdout and stderr): set_log_dir's, else a new temporary one."""
     with _LOCK:
         if not _LOG_DIR:
             _LOG_DIR.append(Path(tempfile.mkdtemp(prefix="fudrl-test-output-")))
