@@ -1,9 +1,13 @@
-"""README's commands as a newcomer meets them: every `python ...` line of its shell blocks names real flags.
+"""README and the docs as a newcomer meets them: every `python ...` line of README's shell blocks names real flags,
+and every figure that can be computed from its source agrees with it.
 
 Each training-script command is parsed by the script's own tyro parser (so flags, choices and values are checked
 without running anything heavy); every other tool is asked for `--help`. The weights download command of the
-README and of the offline error is checked against the installed huggingface_hub's command line.
+README and of the offline error is checked against the installed huggingface_hub's command line. The hours of
+`make run` are recomputed from docs/throughput.md's table, the ablations' changed lines from the scripts, the bad-input
+probe's counts from its cases, and the method-to-code map's names are looked up in `sac_fudrl.py`.
 """
+import difflib
 import re
 import shlex
 import subprocess
@@ -16,6 +20,10 @@ import tyro
 from conftest import ROOT, load_script, run_python
 
 README = (ROOT / "README.md").read_text()
+THROUGHPUT = (ROOT / "docs" / "throughput.md").read_text()
+TESTS_README = (ROOT / "tests" / "README.md").read_text()
+DOCS = {"README.md": README, "docs/throughput.md": THROUGHPUT, "docs/implementation.md":
+        (ROOT / "docs" / "implementation.md").read_text(), "tests/README.md": TESTS_README}
 TRAINING = ("sac_baseline.py", "sac_furl.py", "sac_fudrl.py", "ablations/")
 
 
@@ -91,3 +99,121 @@ def test_every_logged_tag_is_listed(runs):
     # charts/ttfs is written from the first successful episode on: no run here has one
     assert LISTED_TAGS - {"charts/ttfs"} == written, f"README lists tags no run writes: {sorted(LISTED_TAGS - written)}"
     assert len(LISTED_TAGS) == 22  # 10 of every script, 6 more of the VLM scripts', 6 more of sac_fudrl.py's
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# The figures README and the docs state, recomputed from where they come from
+
+def one_line(text: str) -> str:
+    """Markdown text with its line breaks and runs of spaces as single spaces."""
+    return " ".join(text.split())
+
+
+def markdown_table(text: str, column: str) -> list:
+    """The rows of the first markdown table of `text` with a column `column`, as dicts by header."""
+    lines = text.splitlines()
+    cells = lambda line: [c.strip() for c in line.strip().strip("|").split("|")]  # noqa: E731
+    start = next(i for i, line in enumerate(lines) if line.startswith("|") and column in cells(line))
+    header, rows = cells(lines[start]), []
+    for line in lines[start + 2:]:
+        if not line.startswith("|"):
+            break
+        rows.append(dict(zip(header, cells(line))))
+    return rows
+
+
+def test_readme_fits_a_first_read():
+    assert len(README.splitlines()) <= 250
+    first_screen = one_line("\n".join(README.splitlines()[:20]))
+    for needed in ("https://doi.org/10.1109/SII64115.2026.11404492", "https://github.com/LukasWill/directional_vlm_rl",
+                   "SII 2026", "**Status.**", "Not verified"):
+        assert needed in first_screen, needed
+    for term, defined in (("RAS", "**RAS** (running average success)"), ("TTFS", "**TTFS** (time to first success)")):
+        assert README.index(defined) <= README.index(term), f"{term} is used before it is defined"
+
+
+def test_make_run_hours_follow_the_throughput_table():
+    """`make run` is sac_fudrl.py at its default budget: hours = budget / steps/s of the table's RN50 rows (random:RN50
+    costs what LIV costs). By hand for the table of 6.3, 15.9, 4.2 and 8.3 steps/s: 500,000 / 6.3 / 3600 = 22.05 h,
+    8.73 h, 33.07 h, 16.73 h, written to the hour from 10 h up and to a tenth below."""
+    budget = load_script("sac_fudrl.py").Args().total_timesteps
+    rows = markdown_table(THROUGHPUT, "CPU")
+    text = one_line(README)
+    for config in ("fudrl-RN50-default", "fudrl-RN50-fast"):
+        for dtype in ("bfloat16", "float32"):
+            (row,) = [r for r in rows if (r["config"], r["VLM dtype"]) == (config, dtype)]  # one CPU in the table
+            sps = float(row["steps/s"])
+            hours = budget / sps / 3600
+            figure = f"{hours:.0f}" if hours >= 10 else f"{hours:.1f}"
+            assert f"{figure} h ({row['steps/s']} steps/s)" in text, (config, dtype, figure, row["steps/s"])
+
+
+def test_render_speedup_follows_the_throughput_table():
+    """The fast rendering's speed-up stated in docs/throughput.md is the range of default / fast render ms over the
+    rows that differ only in render quality."""
+    rows = markdown_table(THROUGHPUT, "CPU")
+    by_key = {(r["CPU"], r["config"], r["VLM dtype"]): float(r["render"]) for r in rows if r["render"] != "-"}
+    ratios = [ms / by_key[(cpu, config.replace("-default", "-fast"), dtype)]
+              for (cpu, config, dtype), ms in by_key.items() if config.endswith("-default")]
+    assert ratios
+    assert f"{min(ratios):.1f}-{max(ratios):.1f}x faster" in one_line(THROUGHPUT)
+
+
+def changed_code_lines(ablation: str) -> int:
+    """Lines of the ablation that differ from sac_fudrl.py and are code, not comment lines."""
+    parent = (ROOT / "sac_fudrl.py").read_text().splitlines()
+    copy = (ROOT / ablation).read_text().splitlines()
+    ops = difflib.SequenceMatcher(a=parent, b=copy, autojunk=False).get_opcodes()
+    new = [line for tag, _, _, j1, j2 in ops if tag != "equal" for line in copy[j1:j2]]
+    return sum(1 for line in new if not line.lstrip().startswith("#"))
+
+
+def test_ablation_line_counts_follow_the_scripts():
+    rows = {r["script"].strip("`"): r for r in markdown_table(README, "code lines changed")}
+    ablations = sorted(str(p.relative_to(ROOT)) for p in (ROOT / "ablations").glob("*.py"))
+    assert sorted(rows) == ablations
+    for ablation in ablations:
+        assert int(rows[ablation]["code lines changed"]) == changed_code_lines(ablation), ablation
+
+
+def test_probe_counts_follow_its_cases():
+    import test_bad_input as probe
+
+    forked = len(probe.FORKED_PROCESS_CASES)
+    fresh = len(probe.PROCESS_CASES) - forked
+    text = one_line(TESTS_README)
+    assert f"{len(probe.CASES)} ways to start a script wrongly" in text
+    assert f"{len(probe.PROCESS_CASES)} of them, one per exit path" in text
+    assert f"({fresh} in a fresh interpreter, {forked} forked)" in text
+
+
+def test_method_map_names_exist():
+    """Each name in the map's `sac_fudrl.py` column is a function, class or method of the script."""
+    fudrl = load_script("sac_fudrl.py")
+    rows = markdown_table(README, "in `sac_fudrl.py`")
+    names = [n for r in rows for n in re.findall(r"`([A-Za-z_][\w.]*)`", r["in `sac_fudrl.py`"])]
+    assert len(rows) >= 11 and names
+    for name in names:
+        obj = fudrl
+        for part in name.split("."):
+            assert hasattr(obj, part), f"README's map names {name}, which sac_fudrl.py does not have"
+            obj = getattr(obj, part)
+        assert callable(obj), name
+
+
+@pytest.mark.parametrize("doc", sorted(DOCS))
+def test_relative_links_resolve(doc):
+    base = (ROOT / doc).parent
+    for target in re.findall(r"\]\(([^)\s]+)\)", DOCS[doc]):
+        if re.match(r"[a-z]+:", target):
+            continue
+        path = target.split("#")[0]
+        assert not path or (base / path).exists(), f"{doc} links {target}, which does not exist"
+
+
+@pytest.mark.parametrize("doc", ["README.md", "docs/throughput.md"])
+def test_no_history_in_the_user_docs(doc):
+    """What is true now, not how it came to be: no commit hashes, no targets and verdicts."""
+    hashes = [w for w in re.findall(r"\b[0-9a-f]{7,40}\b", DOCS[doc]) if re.search(r"\d", w) and re.search(r"[a-f]", w)]
+    assert not hashes, hashes
+    assert not re.search(r"\b(NOT )?met\b|[Tt]argets?:|[Ee]arlier steps|slow minute", DOCS[doc])
