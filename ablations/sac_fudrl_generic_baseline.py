@@ -14,7 +14,6 @@ os.environ.setdefault("MUJOCO_GL", "egl")  # headless rendering: must be set bef
 import atexit
 import math
 import random
-import time
 import warnings
 from dataclasses import dataclass
 from pathlib import Path
@@ -26,7 +25,7 @@ import torch.nn as nn
 import torch.nn.functional as F
 import tyro
 
-from fudrl_utils import PROJECT_VERSION, checks, positives_file, records, resume, weights
+from fudrl_utils import PROJECT_VERSION, checks, positives_file, records, resume, tower, weights
 
 # The default texts of a task (--goal-text and --baseline-text replace them). The paper's six tasks: goal text l_g
 # (FuRL code) and task-specific baseline text l_b (authors' code); then FuRL's goal texts of four more tasks, which
@@ -260,13 +259,10 @@ def goal_frame(env, render: FrameRenderer, task: str) -> np.ndarray:
 
 # TRY NOT TO MODIFY: the VLM, frozen: s = phi_I(o), g = phi_L(l) (weights: fudrl_utils/weights.py)
 class VLM:
-    """Raw (unnormalised) embeddings, as FuRL uses them, under no_grad.
+    """Raw (unnormalised) embeddings, as FuRL uses them, under no_grad; the weights stay float32.
 
-    float32: the image tower as built. Half precision: under autocast, in channels_last (the layout the CPU's AMX
-    units and the GPU's tensor cores take without a copy per layer); on a CPU the one-frame tower is also traced and
-    frozen once at start (the casts of the weights folded into constants) and run by oneDNN Graph (each convolution
-    fused with its add and ReLU). One RN50 frame on a 2-core CPU: 61 ms under autocast, 42 in channels_last, 24
-    traced, 13 fused; the same embeddings to rounding. The weights stay float32.
+    The image tower runs in `dtype` (autocast), and on a CPU its one-frame call is traced and fused once at start:
+    fudrl_utils/tower.py, the same embeddings to rounding. `self.model` is open_clip's model as loaded.
     """
 
     def __init__(self, model, tokenizer, vlm_id: str, device, dtype: torch.dtype, resize: str = "bilinear"):
@@ -278,24 +274,7 @@ class VLM:
         self.tokenizer, self.id, self.device, self.dtype, self.resize = tokenizer, vlm_id, device, dtype, resize
         self.fingerprint = weights.fingerprint(model)
         self.dim = int(self.encode_texts(["a robot arm"]).shape[-1])
-        self.tower, self.frame_tower, self.trace_seconds = self.model.visual, None, 0.0  # encode_image, unnormalised
-        if dtype != torch.float32:
-            self.tower = self.tower.to(memory_format=torch.channels_last)
-            if device.type == "cpu":
-                t0, one = time.time(), torch.zeros(1, 3, *self.image_size).contiguous(memory_format=torch.channels_last)
-                # oneDNN Graph fuses the ResNets' convolutions (LIV's RN50) in bfloat16; it has no float16 on a CPU and
-                # fails on the ViTs' graphs. A global switch of TorchScript, set back once the tower is built.
-                fusion, resnet = torch.jit.onednn_fusion_enabled(), type(self.tower).__name__ == "ModifiedResNet"
-                torch.jit.enable_onednn_fusion(dtype == torch.bfloat16 and resnet)
-                try:
-                    with torch.no_grad(), torch.autocast("cpu", dtype=dtype), warnings.catch_warnings():
-                        warnings.simplefilter("ignore")  # the tracer's notes on the Python values it fixes (shapes)
-                        self.frame_tower = torch.jit.freeze(torch.jit.trace(self.tower, one))
-                        for _ in range(2):  # the executor profiles the first call and fuses at the second: paid here
-                            self.frame_tower(one)
-                finally:
-                    torch.jit.enable_onednn_fusion(fusion)  # the tower keeps its fused graph
-                self.trace_seconds = time.time() - t0
+        self.tower = tower.ImageTower(self.model.visual, self.image_size, device, dtype)  # encode_image, unnormalised
 
     @torch.no_grad()
     def encode_images(self, frames: np.ndarray) -> torch.Tensor:
@@ -303,11 +282,7 @@ class VLM:
         x = torch.as_tensor(frames, device=self.device).permute(0, 3, 1, 2).float() / 255
         x = F.interpolate(x, size=self.image_size, mode=self.resize, align_corners=False, antialias=True).clamp(0, 1)
         x = (x - self.mean) / self.std
-        if self.dtype == torch.float32:
-            return self.tower(x).float()
-        tower = self.frame_tower if self.frame_tower is not None and len(x) == 1 else self.tower
-        with torch.autocast(self.device.type, dtype=self.dtype):
-            return tower(x.contiguous(memory_format=torch.channels_last)).float()
+        return self.tower(x)
 
     @torch.no_grad()
     def encode_texts(self, texts: list) -> torch.Tensor:

@@ -405,7 +405,8 @@ def cpu_name() -> str:
 
     from fudrl_utils import records
 
-    return f"{records.device_name(torch.device('cpu')).removeprefix('CPU: ')} ({os.cpu_count()} cores)"
+    bf16 = "native bfloat16" if records.cpu_has_bf16() else "no native bfloat16"
+    return f"{records.device_name(torch.device('cpu')).removeprefix('CPU: ')} ({os.cpu_count()} cores, {bf16})"
 
 
 # ---------------------------------------------------------------- the parent: run the children, print the table

@@ -165,8 +165,15 @@ def pick_device(cuda: bool) -> torch.device:
     return torch.device("cpu")
 
 
+# oneDNN's ISA caps below AVX512_CORE_BF16 (ONEDNN_MAX_CPU_ISA): under them oneDNN runs bfloat16 emulated
+ISA_CAPS_WITHOUT_BF16 = {"SSE41", "AVX", "AVX2", "AVX2_VNNI", "AVX2_VNNI_2", "AVX512_CORE", "AVX512_CORE_VNNI"}
+
+
 def cpu_has_bf16() -> bool:
-    """Native bfloat16 on this CPU (AVX512-BF16 or AMX): there autocast to bfloat16 speeds the image tower up."""
+    """Native bfloat16 on this CPU (AVX512-BF16 or AMX), as oneDNN may use it (not capped by ONEDNN_MAX_CPU_ISA):
+    there autocast to bfloat16 speeds the image tower up; elsewhere bfloat16 is emulated, many times slower."""
+    if os.environ.get("ONEDNN_MAX_CPU_ISA", "").strip().upper() in ISA_CAPS_WITHOUT_BF16:
+        return False
     try:
         flags = next((line for line in open("/proc/cpuinfo") if line.startswith("flags")), "").split()
     except OSError:
@@ -190,10 +197,12 @@ def start_block(run_dir: Path, device: torch.device, cuda_asked: bool, extra: Op
     """The lines a long run starts with: where it writes, what it runs on, and whether the machine is overloaded."""
     cores, load = os.cpu_count() or 1, os.getloadavg()[0]
     info = {"run_dir": str(run_dir), "device": device.type, "device_name": device_name(device),
-            "torch_threads": torch.get_num_threads(), "cpu_cores": cores, "load_avg_1min": round(load, 2)}
+            "cpu_native_bf16": cpu_has_bf16(), "torch_threads": torch.get_num_threads(), "cpu_cores": cores,
+            "load_avg_1min": round(load, 2)}
     print("-" * 100)
     print(f"run folder    {run_dir}")
-    print(f"device        {info['device_name']}" + (" (CUDA)" if device.type == "cuda" else ""))
+    print(f"device        {info['device_name']}" + (" (CUDA)" if device.type == "cuda" else
+                                                    f" (native bfloat16: {'yes' if info['cpu_native_bf16'] else 'no'})"))
     if device.type == "cpu" and cuda_asked:
         print("              CUDA is not available: THIS RUN IS ON THE CPU (pass --no-cuda to silence this line)")
     print(f"torch threads {info['torch_threads']} on {cores} cores; load average {load:.2f}")

@@ -355,14 +355,81 @@ def plain_tower_input(vlm, frames):
     return (x - vlm.mean) / vlm.std
 
 
-@pytest.mark.parametrize("name", ["random:tiny", pytest.param("random:RN50", marks=pytest.mark.slow)])
-def test_float32_tower_is_the_model_as_built(name):
-    """--vlm-dtype float32 computes exactly open_clip's encode_image of the preprocessed frames: no layout change,
-    no trace."""
+def eager_embeddings(vlm, frames):
+    with torch.no_grad():
+        return vlm.model.encode_image(plain_tower_input(vlm, frames))
+
+
+def test_float32_batches_are_the_model_as_built():
+    """--vlm-dtype float32: a batch runs open_clip's own encode_image of the preprocessed frames, bit for bit, and the
+    model's tower is left as built (NCHW weights: the traced one-frame tower works on its own copy)."""
     frames = random_frames(2)
+    vlm = sf.load_vlm("random:tiny", None, 0, CPU, dtype="float32")
+    assert torch.equal(vlm.encode_images(frames), eager_embeddings(vlm, frames))
+    assert vlm.tower.eager is vlm.model.visual
+    assert all(p.is_contiguous() for p in vlm.model.visual.parameters())
+
+
+@pytest.mark.parametrize("name", ["random:tiny", pytest.param("random:RN50", marks=pytest.mark.slow)])
+def test_float32_cpu_frame_tower_agrees_with_the_eager_tower(name):
+    """On a CPU the float32 one-frame tower is traced, frozen and fused (another kernel order, the same function):
+    one frame and a batch within cosine 0.99999 of open_clip's eager tower, max abs difference at float32 rounding
+    (measured: 3e-8 on RN50); it really is another graph, not the eager module."""
+    frames = random_frames(3)
     vlm = sf.load_vlm(name, None, 0, CPU, dtype="float32")
-    assert vlm.frame_tower is None and vlm.trace_seconds == 0.0
-    assert torch.equal(vlm.encode_images(frames), vlm.model.encode_image(plain_tower_input(vlm, frames)))
+    assert isinstance(vlm.tower.frame, torch.jit.ScriptModule) and vlm.tower.build_seconds > 0
+    want = eager_embeddings(vlm, frames)
+    one = torch.cat([vlm.encode_images(frames[i : i + 1]) for i in range(3)])
+    batch = vlm.encode_images(frames)
+    for got in (one, batch):
+        assert got.dtype == torch.float32 and got.shape == want.shape
+        assert torch.nn.functional.cosine_similarity(got, want, dim=-1).min().item() >= 0.99999
+        diff = (got - want).abs().max().item()
+        print(f"{name}: max abs difference to the eager tower {diff:.1e} (embeddings up to {want.abs().max():.2f})")
+        assert diff <= 1e-5 * want.abs().max().item()
+
+
+def onednn_fusion_groups(vlm, frames) -> list:
+    vlm.encode_images(frames)
+    return torch.jit.last_executed_optimized_graph().findAllNodes("prim::oneDNNFusionGroup")
+
+
+def test_float32_cpu_frame_tower_is_run_fused_by_onednn_graph():
+    """In float32, on every x86 CPU, the one-frame ResNet tower is executed by oneDNN Graph from the very first frame
+    (load_vlm pays the executor's profiling call and the fusion), and TorchScript's global switch is left as it was."""
+    vlm = sf.load_vlm("random:tiny", None, 0, CPU, dtype="float32")
+    assert vlm.tower.fused and not torch.jit.onednn_fusion_enabled()
+    assert onednn_fusion_groups(vlm, random_frames(1))
+
+
+@pytest.mark.skipif(not records.cpu_has_bf16(), reason="this CPU has no native bfloat16 (or ONEDNN_MAX_CPU_ISA caps "
+                    "it): oneDNN builds no bfloat16 fusion groups here; the bfloat16 tower is traced, not fused")
+def test_bfloat16_cpu_frame_tower_is_run_fused_on_a_cpu_with_native_bf16():
+    vlm = sf.load_vlm("random:tiny", None, 0, CPU, dtype="bfloat16")
+    assert vlm.tower.fused and not torch.jit.onednn_fusion_enabled()
+    assert onednn_fusion_groups(vlm, random_frames(1))
+
+
+def test_bfloat16_without_native_bf16_is_traced_not_fused_and_said(monkeypatch, capsys):
+    """The path a CPU without native bfloat16 takes when bfloat16 is asked for: no fusion attempted, and one line at
+    start that it is emulated and slower than float32, pointing at auto."""
+    monkeypatch.setattr(records, "cpu_has_bf16", lambda: False)
+    vlm = sf.load_vlm("random:tiny", None, 0, CPU, dtype="bfloat16")
+    assert not vlm.tower.fused and isinstance(vlm.tower.frame, torch.jit.ScriptModule)
+    lines = [line for line in capsys.readouterr().out.splitlines() if "emulated" in line]
+    assert len(lines) == 1 and "slower than in float32" in lines[0] and "--vlm-dtype auto" in lines[0]
+    assert not onednn_fusion_groups(vlm, random_frames(1))
+
+
+@pytest.mark.parametrize("cap, native", [("AVX2", False), ("avx512_core", False), ("AVX512_CORE_BF16", None),
+                                         ("", None)])
+def test_native_bf16_honours_onednns_isa_cap(cap, native, monkeypatch):
+    """ONEDNN_MAX_CPU_ISA below AVX512_CORE_BF16 takes native bfloat16 away from oneDNN, so the code's question says
+    no; a cap at or above it (or none) leaves the CPU's own answer (its flags)."""
+    monkeypatch.setenv("ONEDNN_MAX_CPU_ISA", cap)
+    flags = next(line for line in open("/proc/cpuinfo") if line.startswith("flags")).split()
+    own = "avx512_bf16" in flags or "amx_bf16" in flags
+    assert records.cpu_has_bf16() == (own if native is None else native)
 
 
 @pytest.mark.parametrize("name", ["random:tiny", pytest.param("random:RN50", marks=pytest.mark.slow)])
@@ -372,7 +439,7 @@ def test_fast_tower_agrees_with_float32_one_frame_and_a_batch(name):
     frames = random_frames(3)
     full = sf.load_vlm(name, None, 0, CPU, dtype="float32")
     fast = sf.load_vlm(name, None, 0, CPU, dtype="bfloat16")
-    assert isinstance(fast.frame_tower, torch.jit.ScriptModule) and fast.trace_seconds > 0
+    assert isinstance(fast.tower.frame, torch.jit.ScriptModule) and fast.tower.build_seconds > 0
     want = full.encode_images(frames)
     one = torch.cat([fast.encode_images(frames[i : i + 1]) for i in range(3)])
     batch = fast.encode_images(frames)
@@ -382,13 +449,3 @@ def test_fast_tower_agrees_with_float32_one_frame_and_a_batch(name):
         assert not torch.equal(got, want)  # it really ran in bfloat16
     torch.testing.assert_close(one, batch, rtol=0, atol=1e-2 * want.abs().max().item())  # two paths, one tower
     assert all(p.dtype == torch.float32 for p in fast.model.parameters())
-
-
-def test_cpu_frame_tower_is_run_fused_by_onednn_graph():
-    """On a CPU the bfloat16 one-frame tower is executed by oneDNN Graph: the graph that runs a frame holds its fusion
-    groups, from the very first frame (load_vlm pays the executor's profiling call and the fusion itself), and
-    TorchScript's global switch is left as it was."""
-    vlm = sf.load_vlm("random:tiny", None, 0, CPU, dtype="bfloat16")
-    assert not torch.jit.onednn_fusion_enabled()
-    vlm.encode_images(random_frames(1))
-    assert torch.jit.last_executed_optimized_graph().findAllNodes("prim::oneDNNFusionGroup")
