@@ -217,3 +217,16 @@ def test_no_history_in_the_user_docs(doc):
     hashes = [w for w in re.findall(r"\b[0-9a-f]{7,40}\b", DOCS[doc]) if re.search(r"\d", w) and re.search(r"[a-f]", w)]
     assert not hashes, hashes
     assert not re.search(r"\b(NOT )?met\b|[Tt]argets?:|[Ee]arlier steps|slow minute", DOCS[doc])
+
+
+def test_reproduction_size_follows_the_kit():
+    """README's count of runs: the distinct exp names of the kit's experiments (a setting two tables share runs once;
+    the expert positives are not the paper's protocol) times the paper's tasks and seeds; steps: runs x budget."""
+    from benchmark.experiments import EXPERIMENTS, PAPER_BUDGET, PAPER_SEEDS, PAPER_TASKS
+
+    settings = {row.exp_name for name, e in EXPERIMENTS.items() if name != "stage1-expert" for row in e.rows}
+    pairs = len(PAPER_TASKS) * len(PAPER_SEEDS)
+    runs = pairs * len(settings)
+    text = one_line(README)
+    assert f"{runs} distinct runs ({pairs} task-seed pairs × {len(settings)} settings" in text
+    assert f"up to {PAPER_BUDGET:,} env steps each, at most {runs * PAPER_BUDGET // 10**6} million steps" in text
