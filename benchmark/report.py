@@ -19,21 +19,33 @@ Expected exp names (the benchmark/*.sh scripts set them; TABLES maps them to the
     fudrl_nopos_rho0.05_lam80            Table V             table5.sh
     fudrl_generic_rho{1.0_lam4,2.0_lam2} Table VI            table6.sh
     fudrl_dironly_rho0.05_lam30          Table VII           table7.sh
+A finished run under its script's default exp name (sac_baseline, sac_furl, sac_fudrl, or an ablation's file name:
+a script started without --exp-name) is given the name above that its script and flags (summary.json's args) make:
+`sac_fudrl.py --rho 0.05 --lam 80 --preload-positives F` is fudrl_rho0.05_lam80, `sac_furl.py` without preloaded
+positives furl_scratch_rho{rho} (with --stop-after-successes furl_stage1_rho{rho}); the report lists each such run.
+The rows of Tables II-VII (and SAC's) are Stage-2 runs: a run without --preload-positives keeps its default name.
 Any other exp name goes to an "Other settings" table.
 
 Metrics (Section V-C): RAS(e; w) = mean success over the last w episodes (clipped at the first), taken at the
 episode that ends closest to the budget, in percent, mean over seeds; TTFS = 1-based index of the first
 successful episode, mean ± std over the seeds that succeeded (std with ddof = 0). The budget is by default the
-paper's, which varies by task (Sec. V-C; the steps of the authors' analysis code: drawer-open 150k, door-open
-200k, window-open 100k, window-close 100k, push 497.5k, button-press-topdown 200k); `--budget run` takes each run's
---total-timesteps, `--budget N` any number of steps.
+paper's, which varies by task (Sec. V-C names no numbers; `ras_budgets` in paper_tables.json holds the steps of the
+authors' analysis code: drawer-open 150k, door-open 200k, window-open 100k, window-close 100k, push 497.5k,
+button-press-topdown 200k); `--budget run` takes each run's --total-timesteps, `--budget N` any number of steps.
 Tasks outside the paper's six get columns of their own, without paper numbers (their `--budget paper` is 500k
 steps, the paper's training budget), after the paper's tasks; an average over them is not compared with the paper's.
+
+Marks in the RAS tables: `(short: 100k of 200k)`, the cell's runs ended before the budget (at 100k steps, the budget
+200k) and are scored at their last episode, also listed on the console; `(at 100k)`, the step the cell's runs are
+scored at, where the cells of its column (or the seeds of the cell) differ: such a column has no bold entry, nor
+has Avg unless every row has the same tasks at the same steps. With --compare, `vs P (D)` where ours is the paper's
+metric (scored at the paper's budget, and for Avg all six tasks); elsewhere `(paper P)`, without a difference.
 """
 import argparse
 import csv
 import json
 import sys
+import textwrap
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Optional
@@ -43,9 +55,15 @@ import numpy as np
 HERE = Path(__file__).resolve().parent
 TASKS = ["drawer-open", "door-open", "window-open", "window-close", "push", "button-press-topdown"]
 DEFAULT_BUDGET = 500_000  # the paper's training budget, used for runs without summary.json
-# RAS "at a fixed timestep budget, varying by task difficulty" (Sec. V-C): the steps of the authors' analysis code
-PAPER_BUDGETS = {"drawer-open": 150_000, "door-open": 200_000, "window-open": 100_000, "window-close": 100_000,
-                 "push": 497_500, "button-press-topdown": 200_000}  # fmt: skip
+
+
+def load_paper_budgets(path: Path = HERE / "paper_tables.json") -> dict:
+    """RAS "at a fixed timestep budget, varying by task difficulty" (Sec. V-C): {task: steps} of paper_tables.json."""
+    budgets = json.loads(path.read_text())["ras_budgets"]
+    return {task: int(steps) for task, steps in budgets.items() if not task.startswith("_")}
+
+
+PAPER_BUDGETS = load_paper_budgets()
 
 # Our exp names -> the paper's rows: table id -> (title, key in paper_tables.json, {exp_name: paper row}).
 TABLES = {
@@ -82,6 +100,28 @@ FIG4_EXPS = ["fudrl_rho0.05_lam30", "fudrl_rho0.05_lam80", "fudrl_rho0.05_lam150
 FIG4_TASKS = ["door-open", "button-press-topdown"]
 
 
+# The scripts' default exp names (a script started without --exp-name): its prefix in the kit's exp names.
+SCRIPT_NAMES = {"sac_baseline": "sac", "sac_furl": "furl", "sac_fudrl": "fudrl",
+                "sac_fudrl_generic_baseline": "fudrl_generic", "sac_fudrl_no_positional": "fudrl_nopos",
+                "sac_fudrl_dir_only": "fudrl_dironly"}  # fmt: skip
+
+
+def setting_name(exp_name: str, args: dict) -> str:
+    """The kit's exp name of a run under its script's default exp name, from the script and its flags (`args`);
+    any other exp name, and a Stage-2 script's run without preloaded positives, unchanged."""
+    prefix = SCRIPT_NAMES.get(exp_name)
+    weights = [args.get(k) for k in {"sac": (), "furl": ("rho",)}.get(prefix, ("rho", "lam"))]
+    if prefix is None or not all(type(v) in (int, float) for v in weights):
+        return exp_name
+    stage2 = bool(args.get("preload_positives"))
+    if prefix == "furl":
+        kind = "" if stage2 else "stage1_" if args.get("stop_after_successes") else "scratch_"
+        return f"furl_{kind}rho{args['rho']}"
+    if not stage2:
+        return exp_name
+    return "sac" if prefix == "sac" else f"{prefix}_rho{args['rho']}_lam{args['lam']:g}"
+
+
 # Metrics (Section V-C)
 def running_average_success(successes: list, w: int) -> np.ndarray:
     """RAS(e; w) = (1/w) sum_{i=e-w+1}^{e} z_i for every episode e, the window clipped at i >= 1."""
@@ -92,12 +132,16 @@ def running_average_success(successes: list, w: int) -> np.ndarray:
     return (total[e] - total[first]) / (e - first)
 
 
+def budget_episode(end_steps: list, budget: int) -> int:
+    """0-based index of the episode whose end step is closest to the budget (the earlier one on a tie)."""
+    return int(np.argmin(np.abs(np.asarray(end_steps) - budget)))
+
+
 def ras_at_budget(end_steps: list, successes: list, budget: int, w: int) -> Optional[float]:
-    """RAS at the episode whose end step is closest to the budget (the earlier one on a tie)."""
+    """RAS at the episode whose end step is closest to the budget."""
     if not successes:
         return None
-    e = int(np.argmin(np.abs(np.asarray(end_steps) - budget)))
-    return float(running_average_success(successes, w)[e])
+    return float(running_average_success(successes, w)[budget_episode(end_steps, budget)])
 
 
 def time_to_first_success(successes: list) -> Optional[int]:
@@ -116,6 +160,7 @@ class Run:
     end_steps: list  # global step at the end of each episode
     successes: list  # z_i of each episode
     summary: Optional[dict]  # None while the run is unfinished (or crashed)
+    named_as: Optional[str] = None  # the script's default exp name the run had, where setting_name renamed it
 
     def budget(self, budget) -> int:
         """`budget`: a number of steps, "paper" (the task's RAS budget, Sec. V-C) or "run" (its --total-timesteps)."""
@@ -130,6 +175,14 @@ class Run:
         if s and "ras_at_budget" in s and s.get("ras_window") == w and s["args"].get("total_timesteps") == budget:
             return s["ras_at_budget"]
         return ras_at_budget(self.end_steps, self.successes, budget, w)
+
+    def scored_step(self, budget) -> Optional[int]:
+        """The end step of the episode the RAS is taken at."""
+        return self.end_steps[budget_episode(self.end_steps, self.budget(budget))] if self.end_steps else None
+
+    def is_short(self, budget) -> bool:
+        """The run ended before the budget, so it is scored at its last episode."""
+        return bool(self.end_steps) and self.end_steps[-1] < self.budget(budget)
 
     def ttfs(self) -> Optional[int]:
         if self.summary and "ttfs" in self.summary:
@@ -214,7 +267,9 @@ def read_run(run_dir: Path) -> Run:
     end_steps, successes = read_episodes(run_dir / "episodes.csv", finished=summary is not None)
     if summary is not None and summary.get("episodes") not in (None, len(successes)):
         raise NotARun(f"episodes.csv holds {len(successes)} episodes, summary.json says {summary['episodes']}")
-    return Run(run_dir, exp_name, task, seed, start_time, end_steps, successes, summary)
+    setting = exp_name if summary is None else setting_name(exp_name, summary["args"])
+    return Run(run_dir, setting, task, seed, start_time, end_steps, successes, summary,
+               exp_name if setting != exp_name else None)
 
 
 def load_runs(root: Path) -> tuple:
@@ -262,53 +317,100 @@ def markdown(header: list, rows: list) -> str:
     return "\n".join(lines)
 
 
-def ras_cells(settings: dict, exp_name: str, budget, w: int) -> tuple:
-    """({task: mean RAS over seeds in %, "avg": mean over the tasks present}, seed counts)."""
-    cells, seeds = {}, []
+def steps_text(steps) -> str:
+    """Env steps in thousands: 2k, 497.5k; a range as 2k-100k."""
+    ks = [f"{step / 1000:g}k" for step in (min(steps), max(steps))]
+    return ks[0] if ks[0] == ks[1] else "-".join(ks)
+
+
+@dataclass
+class Cell:
+    """One setting on one task: the mean RAS over its seeds and where the runs were scored."""
+    value: float  # mean RAS over the seeds, in %
+    seeds: int
+    steps: tuple  # the distinct steps its runs are scored at, sorted
+    budgets: tuple  # the distinct budgets its runs are scored for, sorted
+    short: int  # runs that ended before their budget (scored at their last episode)
+
+
+def ras_cells(settings: dict, exp_name: str, budget, w: int) -> dict:
+    """{task: Cell} of one setting, for the tasks where it has runs with episodes."""
+    cells = {}
     for task, runs in settings.get(exp_name, {}).items():
-        values = [v for v in (r.ras(budget, w) for r in runs) if v is not None]
-        if values:
-            cells[task] = 100 * float(np.mean(values))
-            seeds.append(len(values))
-    if cells:
-        cells["avg"] = float(np.mean(list(cells.values())))
-    return cells, seeds
+        runs = [r for r in runs if r.successes]
+        if runs:
+            cells[task] = Cell(100 * float(np.mean([r.ras(budget, w) for r in runs])), len(runs),
+                               tuple(sorted({r.scored_step(budget) for r in runs})),
+                               tuple(sorted({r.budget(budget) for r in runs})), sum(r.is_short(budget) for r in runs))
+    return cells
 
 
 def ras_table(title: str, rows: dict, settings: dict, budget, w: int, paper=None) -> str:
-    """Rows = settings, columns = the tasks + Avg; the best entry of each column in bold (**).
+    """Rows = settings, columns = the tasks + Avg; the best entry of each column in bold (**) where the column's
+    cells are scored at one step; the marks of the module's docstring.
 
-    paper: (the paper's tables, key) to print `ours vs paper (difference)` in every cell the paper has.
+    paper: (the paper's tables, key) to print the paper's number in every cell the paper has.
     """
     cells = {e: ras_cells(settings, e, budget, w) for e in rows}
-    cells = {e: c for e, c in cells.items() if c[0]}
+    cells = {e: c for e, c in cells.items() if c}
     if not cells:
         return ""
-    present = {t for values, _ in cells.values() for t in values} - {"avg"}
-    columns = [t for t in TASKS if t in present] + sorted(present - set(TASKS)) + ["avg"]
-    best = {c: max(round(v[c], 1) for v, _ in cells.values() if c in v) for c in columns}
+    present = {t for by_task in cells.values() for t in by_task}
+    columns = [t for t in TASKS if t in present] + sorted(present - set(TASKS))
+    steps = {t: {c[t].steps for c in cells.values() if t in c} for t in columns}
+    one_step = {t: len(steps[t]) == 1 and len(next(iter(steps[t]))) == 1 for t in columns}
+    signatures = {tuple((t, c.steps) for t, c in by_task.items()) for by_task in cells.values()}
+    comparable_avg = len(signatures) == 1 and all(one_step[t] for t in columns)
+    best = {t: max(round(c[t].value, 1) for c in cells.values() if t in c) for t in columns}
+    averages = {e: float(np.mean([c.value for c in by_task.values()])) for e, by_task in cells.items()}
+    best_avg = max(round(v, 1) for v in averages.values())
     table = []
-    for exp_name, (values, seeds) in cells.items():
+    for exp_name, by_task in cells.items():
         label = rows[exp_name]
         row = [f"{label} (`{exp_name}`)" if label != exp_name else f"`{exp_name}`"]
-        for c in columns:
-            v = values.get(c)
-            text = "" if v is None else f"{v:.1f}"
-            if v is not None and len(cells) > 1 and round(v, 1) == best[c]:
+        for t in columns:
+            c = by_task.get(t)
+            if c is None:
+                row.append("")
+                continue
+            text = f"{c.value:.1f}"
+            if len(cells) > 1 and one_step[t] and round(c.value, 1) == best[t]:
                 text = f"**{text}**"
-            outside = [t for t in values if t not in TASKS and t != "avg"]  # tasks the paper has no numbers for
-            if c == "avg" and outside:
-                text += f" ({len(values) - 1} tasks, {len(outside)} not in the paper)"
-            elif c == "avg" and len(values) - 1 < len(TASKS):
-                text += f" ({len(values) - 1}/{len(TASKS)} tasks)"
-            p = None if paper is None or v is None or (c == "avg" and outside) else paper_entry(*paper, label, c)
+            if c.short:
+                seeds = f", {c.short}/{c.seeds} seeds" if c.short < c.seeds else ""
+                text += f" (short: {steps_text(c.steps)} of {steps_text(c.budgets)}{seeds})"
+            elif not one_step[t]:
+                text += f" (at {steps_text(c.steps)})"
+            p = None if paper is None else paper_entry(*paper, label, t)
             if p is not None:
-                text += f" vs {p:.1f} ({v - p:+.1f})"
+                ours = not c.short and c.steps == (PAPER_BUDGETS.get(t),)  # the paper's metric
+                text += f" vs {p:.1f} ({c.value - p:+.1f})" if ours else f" (paper {p:.1f})"
             row.append(text)
-        row.append(str(min(seeds)) if min(seeds) == max(seeds) else f"{min(seeds)}-{max(seeds)}")
+        v, n, outside = averages[exp_name], len(by_task), [t for t in by_task if t not in TASKS]
+        text = f"**{v:.1f}**" if len(cells) > 1 and comparable_avg and round(v, 1) == best_avg else f"{v:.1f}"
+        if outside:
+            text += f" ({n} tasks, {len(outside)} not in the paper)"
+        elif n < len(TASKS):
+            text += f" ({n}/{len(TASKS)} tasks)"
+        if any(c.short for c in by_task.values()):
+            text += " (short runs)"
+        p = None if paper is None or outside else paper_entry(*paper, label, "avg")
+        if p is not None:
+            ours = n == len(TASKS) and all(not c.short and c.steps == (PAPER_BUDGETS[t],) for t, c in by_task.items())
+            text += f" vs {p:.1f} ({v - p:+.1f})" if ours else f" (paper {p:.1f}, {len(TASKS)} tasks)"
+        row.append(text)
+        counts = [c.seeds for c in by_task.values()]
+        row.append(str(min(counts)) if min(counts) == max(counts) else f"{min(counts)}-{max(counts)}")
         table.append(row)
-    header = ["Setting"] + [c if c != "avg" else "Avg" for c in columns] + ["seeds"]
+    header = ["Setting"] + columns + ["Avg", "seeds"]
     return f"### {title}\n\n" + markdown(header, table)
+
+
+def short_runs(runs: dict, budget) -> list:
+    """The runs that ended before their budget, as lines for the console."""
+    return [f"{r.task} `{r.exp_name}` seed {r.seed}: {steps_text([r.end_steps[-1]])} of "
+            f"{steps_text([r.budget(budget)])} steps ({r.path.name})"
+            for _, r in sorted(runs.items()) if r.is_short(budget)]
 
 
 def ttfs_table(title: str, rows: dict, settings: dict, paper=None) -> str:
@@ -353,25 +455,40 @@ def colors(exp_names: list) -> dict:
 
 
 def mean_curve(runs: list, w: int) -> tuple:
-    """Mean over seeds of RAS(e; w), episode by episode (x = mean end step); short runs drop out."""
+    """Over seeds, episode by episode: (x = mean end step, mean, min and max of RAS(e; w), seeds with episode e);
+    short runs drop out."""
     n = max(len(r.successes) for r in runs)
     ras = np.full((len(runs), n), np.nan)
     steps = np.full((len(runs), n), np.nan)
     for i, r in enumerate(runs):
         ras[i, : len(r.successes)] = running_average_success(r.successes, w)
         steps[i, : len(r.end_steps)] = r.end_steps
-    return np.nanmean(steps, 0), np.nanmean(ras, 0)
+    return np.nanmean(steps, 0), np.nanmean(ras, 0), np.nanmin(ras, 0), np.nanmax(ras, 0), (~np.isnan(ras)).sum(0)
 
 
-def plot_curves(settings: dict, exp_names: list, tasks: list, w: int, path: Path, title: str,
-                per_seed: bool = False, max_cols: int = 3) -> Optional[Path]:
-    """Running-average success against env steps, one panel per task; TTFS as vertical lines.
+MARKERS = ["o", "s", "^", "D", "v", "P", "X", "*"]
+FAMILIES = {"fudrl": "FuD-RL in reds", "furl": "FuRL in blues", "sac": "SAC in green"}
 
-    per_seed: one line per seed (shades of blue) with grey TTFS lines (Fig. 3); else one line per setting, the
-    mean over seeds, and a dashed line at the setting's mean TTFS step (Fig. 4).
+
+def seeds_text(counts) -> str:
+    low, high = min(counts), max(counts)
+    return f"{low} seed{'s' if high > 1 else ''}" if low == high else f"{low}-{high} seeds"
+
+
+def curves_figure(settings: dict, exp_names: list, tasks: list, w: int, name: str, per_seed: bool = False,
+                  max_cols: int = 3):
+    """Running-average success against env steps, one panel per task; TTFS as vertical lines; None if nothing to plot.
+
+    per_seed: one line per seed (shades of blue) with grey TTFS lines, a seed without a success said so (Fig. 3);
+    else one line per setting, the mean over seeds with a band from the lowest to the highest seed where two or more
+    seeds have the episode, and a dashed line at the setting's mean TTFS step (Fig. 4). Each setting has its own
+    marker, and a panel names the settings whose curves are identical (one hides the other). The title says what is
+    plotted: the settings and their numbers of seeds.
     """
     import matplotlib
     import matplotlib.pyplot as plt
+    from matplotlib.lines import Line2D
+    from matplotlib.patches import Patch
 
     exp_names = [e for e in exp_names if any(settings.get(e, {}).get(t) for t in tasks)]
     tasks = [t for t in tasks if any(settings.get(e, {}).get(t) for e in exp_names)]
@@ -379,26 +496,51 @@ def plot_curves(settings: dict, exp_names: list, tasks: list, w: int, path: Path
         return None
     ncols = min(max_cols, len(tasks))
     nrows = -(-len(tasks) // ncols)
-    fig, axes = plt.subplots(nrows, ncols, figsize=(max(4.5 * ncols, 7), 3.2 * nrows + 0.5), squeeze=False)
+    fig, axes = plt.subplots(nrows, ncols, figsize=(max(4.5 * ncols, 7), 3.2 * nrows + 1.0), squeeze=False)
     color = colors(exp_names)
+    seeds = {}  # setting -> numbers of seeds plotted, one per panel
+    handles, ttfs_drawn, band_drawn = {}, False, False
     for ax, task in zip(axes.flat, tasks):
-        for e in exp_names:
+        curves = {}
+        for i, e in enumerate(exp_names):
             runs = [r for r in settings.get(e, {}).get(task, []) if r.successes]
             if not runs:
                 continue
+            seeds.setdefault(e, []).append(len(runs))
             if per_seed:
-                for i, r in enumerate(runs):
-                    shade = matplotlib.colormaps["Blues"](0.45 + 0.5 * (i + 1) / (len(runs) + 1))
-                    ax.plot(r.end_steps, 100 * running_average_success(r.successes, w), color=shade, lw=1,
-                            label=f"seed {r.seed}")
+                for j, r in enumerate(runs):
+                    shade = matplotlib.colormaps["Blues"](0.45 + 0.5 * (j + 1) / (len(runs) + 1))
+                    label = f"seed {r.seed}" if any(r.successes) else \
+                        f"seed {r.seed}: no success in {len(r.successes)} episodes"
+                    line, = ax.plot(r.end_steps, 100 * running_average_success(r.successes, w), color=shade, lw=1,
+                                    marker=MARKERS[j % len(MARKERS)], markevery=max(1, len(r.successes) // 8))
+                    handles.setdefault(label, line)
                     if r.ttfs_step() is not None:
                         ax.axvline(r.ttfs_step(), color="grey", lw=0.8)
-            else:
-                x, y = mean_curve(runs, w)
-                ax.plot(x, 100 * y, color=color[e], lw=1.5, label=e)
-                ttfs_steps = [r.ttfs_step() for r in runs if r.ttfs_step() is not None]
-                if ttfs_steps:
-                    ax.axvline(np.mean(ttfs_steps), color=color[e], lw=0.8, ls="--")
+                        ttfs_drawn = True
+                none = [f"seed {r.seed}" for r in runs if not any(r.successes)]
+                if none:
+                    ax.text(0.02, 0.95, "no success: " + ", ".join(none), transform=ax.transAxes, fontsize=8,
+                            va="top")
+                continue
+            x, y, low, high, count = mean_curve(runs, w)
+            every = max(1, len(x) // 8)
+            line, = ax.plot(x, 100 * y, color=color[e], lw=1.5, marker=MARKERS[i % len(MARKERS)],
+                            markevery=(i * max(1, every // len(exp_names)) % every, every), markersize=5)
+            handles.setdefault(e, line)
+            spread = count >= 2
+            if spread.any():
+                ax.fill_between(x, 100 * low, 100 * high, where=spread, color=color[e], alpha=0.2, lw=0)
+                band_drawn = True
+            ttfs_steps = [r.ttfs_step() for r in runs if r.ttfs_step() is not None]
+            if ttfs_steps:
+                ax.axvline(np.mean(ttfs_steps), color=color[e], lw=0.8, ls="--")
+                ttfs_drawn = True
+            curves[e] = (x, y)
+        same = [f"{a} = {b}" for k, (a, (xa, ya)) in enumerate(curves.items()) for b, (xb, yb) in
+                list(curves.items())[k + 1:] if np.array_equal(xa, xb) and np.array_equal(ya, yb)]
+        if same:
+            ax.text(0.02, 0.95, "same curve: " + "; ".join(same), transform=ax.transAxes, fontsize=7, va="top")
         ax.set_title(task)
         ax.set_xlabel("env steps")
         ax.set_ylabel(f"RAS (%), w={w}")
@@ -406,9 +548,34 @@ def plot_curves(settings: dict, exp_names: list, tasks: list, w: int, path: Path
         ax.grid(alpha=0.3)
     for ax in axes.flat[len(tasks):]:
         ax.axis("off")
-    axes.flat[0].legend(fontsize=7)
-    fig.suptitle(title, fontsize=11)
+    labels = {f"{e} ({seeds_text(seeds[e])})" if e in seeds else e: h for e, h in handles.items()}
+    if ttfs_drawn:
+        labels["TTFS (first success)" if per_seed else "mean TTFS step"] = Line2D(
+            [], [], color="grey", lw=0.8, ls="-" if per_seed else "--")
+    if band_drawn:
+        labels["lowest to highest seed"] = Patch(color="grey", alpha=0.2)
+    axes.flat[0].legend(labels.values(), labels.keys(), fontsize=7)
+    if per_seed:
+        what = f"one line per seed, {seeds_text([n for ns in seeds.values() for n in ns])}"
+    else:
+        families = [text for prefix, text in FAMILIES.items() if any(e.split("_")[0] == prefix for e in seeds)]
+        what = ", ".join(["mean over seeds"] + (["band: lowest to highest seed"] if band_drawn else []) + families)
+        what += "\n" + textwrap.fill("; ".join(f"{e}: {seeds_text(n)}" for e, n in seeds.items()), 110)
+    fig.suptitle(f"{name}: running-average success (w = {w}), {what}", fontsize=10)
     fig.tight_layout()
+    return fig
+
+
+def plot_curves(settings: dict, exp_names: list, tasks: list, w: int, path: Path, name: str, per_seed: bool = False,
+                max_cols: int = 3) -> Optional[Path]:
+    """curves_figure saved to path; None if nothing to plot."""
+    fig = curves_figure(settings, exp_names, tasks, w, name, per_seed, max_cols)
+    return None if fig is None else save(fig, path)
+
+
+def save(fig, path: Path) -> Path:
+    import matplotlib.pyplot as plt
+
     fig.savefig(path, dpi=120)
     plt.close(fig)
     return path
@@ -457,28 +624,53 @@ def high_rd_counts(traces: dict, threshold: float) -> dict:
     return {kind: int((t["r_D"] > threshold).sum()) for kind, t in traces.items()}
 
 
-def plot_traces(run: Run, traces: dict, threshold: float, path: Path) -> Path:
+ZOOM_BELOW = 0.2  # a cosine trace spanning less than this gets a zoomed inset beside the fixed [-1, 1] axis
+
+
+def cosine_axis(ax, series: list, name: str) -> None:
+    """ax on the cosines' whole range [-1, 1]; where the traces span less than ZOOM_BELOW, an inset zooms in on them
+    and its title gives the range, so that noise is not read as a swing."""
+    ax.set_ylim(-1.05, 1.05)
+    ax.set_ylabel(f"{name} (cosine)")
+    values = np.concatenate([y for _, y, _ in series])
+    low, high = float(values.min()), float(values.max())
+    if high - low >= ZOOM_BELOW:
+        return
+    inset = ax.inset_axes([0.55, 0.08 if low > 0 else 0.55, 0.43, 0.37])
+    for x, y, c in series:
+        inset.plot(x, y, color=c, lw=0.8)
+    pad = max(0.1 * (high - low), 1e-6)
+    inset.set_ylim(low - pad, high + pad)
+    inset.ticklabel_format(axis="y", useOffset=False)
+    inset.tick_params(labelsize=6)
+    inset.set_title(f"zoom: {name} from {low:.4g} to {high:.4g} (range {high - low:.2g})", fontsize=7)
+
+
+def traces_figure(run: Run, traces: dict, threshold: float):
     """Fig. 6: r_P and r_D along the last positive and the last negative episode of a run."""
     import matplotlib.pyplot as plt
 
     high = high_rd_counts(traces, threshold)
     fig, (ax_p, ax_d) = plt.subplots(2, 1, figsize=(8, 5.5), sharex=True)
+    series = {"r_P": [], "r_D": []}
     for (kind, t), c in zip(traces.items(), ["tab:blue", "tab:orange"]):
-        ax_p.plot(t["step"], t["r_P"], color=c, lw=1, label=kind)
-        ax_d.plot(t["step"], t["r_D"], color=c, lw=1, label=f"{kind}: {high[kind]} steps with r_D > {threshold}")
+        ax_p.plot(t["step"], t["r_P"], color=c, lw=1, label=f"{kind} episode")
+        ax_d.plot(t["step"], t["r_D"], color=c, lw=1, label=f"{kind} episode: {high[kind]} steps with r_D > {threshold}")
+        for name in series:
+            series[name].append((t["step"], t[name], c))
     ax_d.axhline(threshold, color="grey", lw=0.8, ls="--")
-    ax_p.set_ylabel("r_P")
-    ax_d.set_ylabel("r_D")
+    cosine_axis(ax_p, series["r_P"], "r_P")
+    cosine_axis(ax_d, series["r_D"], "r_D")
     ax_d.set_xlabel("step in episode")
-    ax_p.legend(fontsize=8)
-    ax_d.legend(fontsize=8)
-    ax_p.ticklabel_format(axis="y", useOffset=False)
-    counts = " vs ".join(f"{n} ({kind})" for kind, n in high.items())
-    ax_p.set_title(f"{run.task}, {run.exp_name}, seed {run.seed}\nhigh-r_D steps: {counts}", fontsize=10)
+    ax_p.legend(fontsize=8, loc="upper left")
+    ax_d.legend(fontsize=8, loc="upper left")
+    counts = ", ".join(f"{kind} episode {n}" for kind, n in high.items())
+    missing = [kind for kind in ("positive", "negative") if kind not in traces]
+    counts += "".join(f"; no {kind} episode" + (" (the run had no success)" if kind == "positive" else "")
+                      for kind in missing)
+    ax_p.set_title(f"Fig. 6: {run.task}, {run.exp_name}, seed {run.seed}\nhigh-r_D steps: {counts}", fontsize=10)
     fig.tight_layout()
-    fig.savefig(path, dpi=120)
-    plt.close(fig)
-    return path
+    return fig
 
 
 def write_figures(settings: dict, others: dict, run6: Optional[Run], out: Path, w: int, threshold: float) -> str:
@@ -488,10 +680,9 @@ def write_figures(settings: dict, others: dict, run6: Optional[Run], out: Path, 
     matplotlib.use("Agg")
     tasks = TASKS + sorted({t for by_task in settings.values() for t in by_task} - set(TASKS))  # the paper's first
     figures = [
-        plot_curves(settings, [FIG3_EXP], tasks, w, out / "fig3.png",
-                    "Fig. 3: FuRL rho=0.05 from scratch, running-average success and TTFS per seed", per_seed=True),
-        plot_curves(settings, FIG4_EXPS, FIG4_TASKS, w, out / "fig4.png",
-                    "Fig. 4: FuD-RL (red), FuRL (blue), SAC (green), mean over seeds", max_cols=1),
+        plot_curves(settings, [FIG3_EXP], tasks, w, out / "fig3.png", "Fig. 3: FuRL rho=0.05 from scratch",
+                    per_seed=True),
+        plot_curves(settings, FIG4_EXPS, FIG4_TASKS, w, out / "fig4.png", "Fig. 4", max_cols=1),
     ]
     for table_id, (title, _, rows) in TABLES.items():
         if table_id != "table1":
@@ -500,7 +691,7 @@ def write_figures(settings: dict, others: dict, run6: Optional[Run], out: Path, 
     if others:
         figures.append(plot_curves(settings, list(others), tasks, w, out / "curves_other.png", "Other settings"))
     if run6 is not None:
-        figures.append(plot_traces(run6, read_traces(run6), threshold, out / "fig6.png"))
+        figures.append(save(traces_figure(run6, read_traces(run6), threshold), out / "fig6.png"))
     return "### Figures\n\n" + "\n".join(f"![{f.stem}]({f.name})" for f in figures if f is not None)
 
 
@@ -513,8 +704,13 @@ def build_report(runs: dict, out: Path, budget: Optional[int], w: int, threshold
                    PAPER_BUDGETS.items()) + " steps; 500k for other tasks)", None: "each run's --total-timesteps",
                    "run": "each run's --total-timesteps"}.get(budget, f"{budget} steps")  # fmt: skip
     sections = [f"# FuD-RL reproduction: Section V\n\nRuns: {len(runs)}. RAS at the episode ending closest to "
-                f"{budget_text}, w = {w} episodes; mean over seeds. Best entry of each column in **bold**."
-                + (" Cells read `ours vs paper (ours - paper)`." if compare else "")
+                f"{budget_text}, w = {w} episodes; mean over seeds. Best entry of each column in **bold**, where "
+                "the column's runs are scored at one step. `(short: 2k of 200k)`: the runs ended before the budget "
+                "(at 2k steps, the budget 200k) and are scored at their last episode; `(at 2k)`: the step the runs "
+                "are scored at, where the column's cells differ."
+                + (" Cells read `ours vs paper (ours - paper)` where ours is the paper's metric (RAS at the paper's "
+                   "budget for the task, and Avg over its six tasks), else `(paper P)`, without a difference."
+                   if compare else "")
                 + (f" Skipped: {skipped} folder{'s' if skipped != 1 else ''} that could not be read as runs (the "
                    "report's warnings name them)." if skipped else "")]
 
@@ -527,16 +723,29 @@ def build_report(runs: dict, out: Path, budget: Optional[int], w: int, threshold
     known = {e for _, _, rows in TABLES.values() for e in rows}
     others = {e: e for e in settings if e not in known}
     if others:
-        sections.append(ras_table("Other settings, RAS (%)", others, settings, budget, w))
+        text = ras_table("Other settings, RAS (%)", others, settings, budget, w)
+        defaults = sorted(e for e in others if e in SCRIPT_NAMES)
+        if defaults:
+            text += ("\n\n" + ", ".join(f"`{e}`" for e in defaults) + ": runs under a script's default exp name "
+                     "without --preload-positives (or unfinished), which fill no row: the paper's rows of that script "
+                     "are Stage-2 runs (50 preloaded positive trajectories).")
+        sections.append(text)
+    renamed = sorted((r for r in runs.values() if r.named_as), key=lambda r: (r.exp_name, r.task, r.seed))
+    if renamed:
+        sections.append("### Runs under a script's default exp name\n\nEach is in the row its script and flags "
+                        "make:\n\n" + "\n".join(f"- `{r.named_as}` as `{r.exp_name}`: {r.task} seed {r.seed} "
+                                                 f"(`{r.path.name}`)" for r in renamed))
 
     run6 = find_trace_run(runs, *fig6)
     if run6 is not None:
         high = high_rd_counts(read_traces(run6), threshold)
+        p = paper["fig6_high_rd_steps"] if compare else {}
         text = (f"### Fig. 6. High-r_D steps (r_D > {threshold}), {run6.task} `{run6.exp_name}` seed {run6.seed}"
-                "\n\n" + ", ".join(f"{kind} episode: {n}" for kind, n in high.items()))
-        if compare:
-            p = paper["fig6_high_rd_steps"]
-            text += f" (paper, door-open rho=0.05 lam=80: {p['positive']} and {p['negative']})"
+                "\n\n" + ", ".join(f"{kind} episode: " + (f"{high[kind]}" if kind in high else "none" + (
+                    " (the run had no success)" if kind == "positive" else "")) + (
+                    f" (paper: {p[kind]})" if p else "") for kind in ("positive", "negative")))
+        if p:
+            text += f"; the paper's counts are of {p['_settings']}"
         sections.append(text)
     if figures:
         sections.append(write_figures(settings, others, run6, out, w, threshold))
@@ -603,6 +812,11 @@ def main(argv=None) -> str:
                           (args.fig6_exp, args.fig6_task, args.fig6_seed), figures=not args.no_figures,
                           skipped=skipped)
     print(report)
+    short = short_runs(runs, args.budget)
+    if short:
+        print(f"warning: {len(short)} run{'s' if len(short) != 1 else ''} ended before the budget and "
+              f"{'are' if len(short) != 1 else 'is'} scored at the last episode (cells marked `short`):\n  "
+              + "\n  ".join(short), file=sys.stderr)
     print(f"wrote {args.out / 'report.md'}", file=sys.stderr)
     if skipped:
         print(f"skipped {skipped} of {skipped + len(runs)} folders: not readable runs (see the warnings above)",

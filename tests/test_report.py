@@ -19,8 +19,10 @@ EP_LEN = 500
 
 
 def make_run(root: Path, task: str, exp_name: str, seed: int, successes: list, finished: bool = True,
-             unix_time: int = 1_700_000_000, budget: int = 2000, w: int = 2, traces: dict = None) -> Path:
-    """A run folder as the sac_*.py scripts write it: 500-step episodes with the given successes."""
+             unix_time: int = 1_700_000_000, budget: int = 2000, w: int = 2, traces: dict = None,
+             args: dict = None) -> Path:
+    """A run folder as the sac_*.py scripts write it: 500-step episodes with the given successes; `args` go into
+    summary.json's args beside task, seed, exp_name and total_timesteps."""
     run_dir = root / f"{task}__{exp_name}__{seed}__{unix_time}"
     run_dir.mkdir(parents=True)
     with open(run_dir / "episodes.csv", "w", newline="") as f:
@@ -31,7 +33,7 @@ def make_run(root: Path, task: str, exp_name: str, seed: int, successes: list, f
     if finished:
         end_steps = [(i + 1) * EP_LEN for i in range(len(successes))]
         summary = {
-            "args": {"task": task, "seed": seed, "exp_name": exp_name, "total_timesteps": budget},
+            "args": {"task": task, "seed": seed, "exp_name": exp_name, "total_timesteps": budget, **(args or {})},
             "episodes": len(successes),
             "ras_at_budget": report.ras_at_budget(end_steps, successes, budget, w),
             "ras_window": w,
@@ -139,8 +141,9 @@ def test_ras_table_values_and_best_marking(text):
     table3 = text.split("### Table III")[1].split("###")[0]
     assert "| Setting | door-open | push | Avg | seeds |" in table3
     assert table_row(text, "SAC (`sac`)") == ["50.0", "**50.0**", "50.0 (2/6 tasks)", "2"]
+    # Avg is not bold: FuRL's row averages door-open alone, the others door-open and push
     assert table_row(text, "FuD-RL lam=80 (`fudrl_rho0.05_lam80`)") == [
-        "**100.0**", "25.0", "**62.5** (2/6 tasks)", "2"]
+        "**100.0**", "25.0", "62.5 (2/6 tasks)", "2"]
     assert table_row(text, "FuRL rho=1.0 (`furl_rho1.0`)") == ["50.0", "", "50.0 (1/6 tasks)", "1"]
     # Table IV has only its "specific" row here (lam=80), so nothing is bold
     assert table_row(text, "specific (`fudrl_rho0.05_lam80`)")[:2] == ["100.0", "25.0"]
@@ -182,20 +185,22 @@ def test_compare_prints_paper_numbers(runs_root, tmp_path):
     out = subprocess.run([sys.executable, str(ROOT / "benchmark" / "report.py"), "--runs", str(runs_root),
                           "--out", str(tmp_path), "--window", "2", "--budget", "2000", "--compare", "--no-figures"],
                          capture_output=True, text=True, check=True).stdout
-    # Table III: SAC door-open 50.0 against the paper's 35.2; lam=80 door-open 100.0 against 96.2
-    assert table_row(out, "SAC (`sac`)")[0] == "50.0 vs 35.2 (+14.8)"
-    assert table_row(out, "FuD-RL lam=80 (`fudrl_rho0.05_lam80`)")[0] == "**100.0** vs 96.2 (+3.8)"
-    assert table_row(out, "FuD-RL lam=80 (`fudrl_rho0.05_lam80`)")[2] == "**62.5** (2/6 tasks) vs 78.2 (-15.7)"
+    # Table III at 2,000 steps, not the paper's 200k for door-open: the paper's numbers without a difference
+    assert table_row(out, "SAC (`sac`)")[0] == "50.0 (paper 35.2)"
+    assert table_row(out, "FuD-RL lam=80 (`fudrl_rho0.05_lam80`)")[0] == "**100.0** (paper 96.2)"
+    # an average over 2 tasks is not set against the paper's over 6
+    assert table_row(out, "FuD-RL lam=80 (`fudrl_rho0.05_lam80`)")[2] == "62.5 (2/6 tasks) (paper 78.2, 6 tasks)"
     # Table I: door-open 4 ± 2 against the paper's 420 ± 335
     assert table_row(out, "FuRL rho=0.05 (`furl_scratch_rho0.05`)")[0] == "4 ± 2 (1/3 never) vs 420 ± 335 (-416)"
-    assert "(paper, door-open rho=0.05 lam=80: 443 and 58)" in out
+    # Fig. 6: each count beside the paper's for the same kind of episode (443 positive, 58 negative)
+    assert "positive episode: 7 (paper: 443), negative episode: 1 (paper: 58); the paper's counts are of door-open" in out
 
 
 def test_paper_tables_copy_and_row_mapping():
     ours = json.loads((ROOT / "benchmark" / "paper_tables.json").read_text())
     shared = ROOT.parent / "shared" / "paper" / "paper_tables.json"
-    if shared.is_file():
-        assert ours == json.loads(shared.read_text())
+    if shared.is_file():  # the paper's tables as checked; ras_budgets, from the authors' code, is ours alone
+        assert {k: v for k, v in ours.items() if k != "ras_budgets"} == json.loads(shared.read_text())
     for table_id, (_, key, rows) in report.TABLES.items():
         for exp_name, label in rows.items():
             if table_id == "table1":
@@ -235,8 +240,214 @@ def test_ras_budget_is_the_papers_per_task_budget(tmp_path):
     assert door.budget("paper") == 497_500
 
 
+def paper_budgets() -> dict:
+    """benchmark/paper_tables.json's RAS budget of each of the paper's tasks."""
+    budgets = json.loads((ROOT / "benchmark" / "paper_tables.json").read_text())["ras_budgets"]
+    return {task: steps for task, steps in budgets.items() if not task.startswith("_")}
+
+
 def test_summary_records_ras_at_the_papers_budget():
     from fudrl_utils import records
 
-    assert records.PAPER_RAS_BUDGETS == {"drawer-open": 150_000, "door-open": 200_000, "window-open": 100_000,
-                                         "window-close": 100_000, "push": 497_500, "button-press-topdown": 200_000}
+    assert records.PAPER_RAS_BUDGETS == paper_budgets()
+
+
+def test_paper_budgets_are_whole_episodes_within_the_training_budget():
+    """The six tasks' budgets exist, each at an episode's end (500-step episodes) within the paper's 500k steps, and
+    they vary by task (Sec. V-C: "varying by task difficulty")."""
+    budgets = paper_budgets()
+    assert set(budgets) == set(json.loads((ROOT / "benchmark" / "paper_tables.json").read_text())["tasks"])
+    assert all(type(b) is int and b % 500 == 0 and 0 < b <= 500_000 for b in budgets.values()), budgets
+    assert len(set(budgets.values())) > 1
+
+
+@pytest.fixture(scope="module")
+def full_runs(tmp_path_factory):
+    """A SAC run of 1,000 episodes (500k steps) on each of the paper's six tasks, w = 2. Its successes are 1, 0 at
+    the two episodes that end at the task's budget B (episodes B/500 - 1 and B/500), 1 after them and 0 before: RAS
+    at B = (1 + 0) / 2 = 50%, at any other episode 0% or 100% (at the end 100%)."""
+    root = tmp_path_factory.mktemp("full") / "runs"
+    for task, budget in paper_budgets().items():
+        n = budget // 500
+        make_run(root, task, "sac", 0, [0] * (n - 2) + [1, 0] + [1] * (1000 - n), budget=500_000,
+                 args={"preload_positives": "p.npz"})
+    return root
+
+
+def test_every_task_is_scored_at_its_paper_budget(full_runs, tmp_path):
+    runs, _ = report.load_runs(full_runs)
+    for (_, task, _), run in runs.items():
+        assert run.budget("paper") == paper_budgets()[task], task
+        assert run.scored_step("paper") == paper_budgets()[task], task
+    text = report.main(["--runs", str(full_runs), "--out", str(tmp_path), "--window", "2", "--compare",
+                        "--no-figures"])
+    # 50.0 in every column only if each task is scored at its own budget; the paper's SAC row: 53.5, 35.2, 39.7,
+    # 32.8, 28.0, 56.2, avg 40.9
+    assert table_row(text, "SAC (`sac`)") == [
+        "50.0 vs 53.5 (-3.5)", "50.0 vs 35.2 (+14.8)", "50.0 vs 39.7 (+10.3)", "50.0 vs 32.8 (+17.2)",
+        "50.0 vs 28.0 (+22.0)", "50.0 vs 56.2 (-6.2)", "50.0 vs 40.9 (+9.1)", "1"]
+    # --budget run scores at the runs' 500k steps: 100% everywhere
+    text = report.main(["--runs", str(full_runs), "--out", str(tmp_path), "--window", "2", "--budget", "run",
+                        "--no-figures"])
+    assert table_row(text, "SAC (`sac`)")[:7] == ["100.0"] * 6 + ["100.0"]
+
+
+def test_short_runs_are_marked_in_the_table_and_on_the_console(tmp_path, capsys):
+    """door-open's budget is 200k (episode 400). A run of 200 episodes (100k steps) is scored at its last episode:
+    marked short, by how much, and listed on the console; a run of 400 episodes is not."""
+    root = tmp_path / "runs"
+    make_run(root, "door-open", "sac", 0, [0] * 198 + [1, 1], budget=100_000)  # RAS at episode 200: 100%
+    make_run(root, "door-open", "sac", 1, [0] * 398 + [1, 0], budget=200_000)  # RAS at episode 400: 50%
+    make_run(root, "door-open", "furl_rho1.0", 0, [0] * 400, budget=200_000)
+    text = report.main(["--runs", str(root), "--out", str(tmp_path / "out"), "--window", "2", "--no-figures"])
+    assert table_row(text, "SAC (`sac`)")[0] == "75.0 (short: 100k-200k of 200k, 1/2 seeds)"
+    assert table_row(text, "SAC (`sac`)")[1].endswith("(short runs)")
+    assert table_row(text, "FuRL rho=1.0 (`furl_rho1.0`)")[0] == "0.0 (at 200k)"
+    err = capsys.readouterr().err
+    assert "1 run ended before the budget" in err and "door-open `sac` seed 0: 100k of 200k steps" in err
+    assert "seed 1" not in err
+
+
+def test_cells_at_different_steps_are_marked_and_not_bold(tmp_path):
+    """--budget run: SAC's runs are 4 episodes (2k steps), FuRL's 8 (4k); each cell says its step and no column is
+    bold. At --budget 2000 both are scored at 2k: bold again."""
+    root = tmp_path / "runs"
+    make_run(root, "door-open", "sac", 0, [0, 0, 1, 1], budget=2000)  # w=2 at episode 4: 100%
+    make_run(root, "door-open", "furl_rho1.0", 0, [0, 0, 1, 0, 0, 0, 0, 1], budget=4000)  # at episode 8: 50%
+    text = report.main(["--runs", str(root), "--out", str(tmp_path / "out"), "--window", "2", "--budget", "run",
+                        "--no-figures"])
+    assert table_row(text, "SAC (`sac`)")[:2] == ["100.0 (at 2k)", "100.0 (1/6 tasks)"]
+    assert table_row(text, "FuRL rho=1.0 (`furl_rho1.0`)")[:2] == ["50.0 (at 4k)", "50.0 (1/6 tasks)"]
+    text = report.main(["--runs", str(root), "--out", str(tmp_path / "out"), "--window", "2", "--budget", "2000",
+                        "--no-figures"])  # FuRL at episode 4: (1 + 0) / 2
+    assert table_row(text, "SAC (`sac`)")[:2] == ["**100.0**", "**100.0** (1/6 tasks)"]
+    assert table_row(text, "FuRL rho=1.0 (`furl_rho1.0`)")[:2] == ["50.0", "50.0 (1/6 tasks)"]
+
+
+def test_setting_name_from_the_script_and_its_flags():
+    stage2 = {"preload_positives": "positives/door-open__0.npz", "num_preload": 50}
+    assert report.setting_name("sac_baseline", stage2) == "sac"
+    assert report.setting_name("sac_baseline", {}) == "sac_baseline"  # not the Stage-2 protocol of Table III
+    assert report.setting_name("sac_furl", {"rho": 1.0, **stage2}) == "furl_rho1.0"
+    assert report.setting_name("sac_furl", {"rho": 0.25, **stage2}) == "furl_rho0.25"
+    assert report.setting_name("sac_furl", {"rho": 0.05}) == "furl_scratch_rho0.05"
+    assert report.setting_name("sac_furl", {"rho": 0.05, "stop_after_successes": 50}) == "furl_stage1_rho0.05"
+    assert report.setting_name("sac_fudrl", {"rho": 0.05, "lam": 150.0, **stage2}) == "fudrl_rho0.05_lam150"
+    assert report.setting_name("sac_fudrl", {"rho": 0.05, "lam": 80.0}) == "sac_fudrl"
+    assert report.setting_name("sac_fudrl_generic_baseline", {"rho": 2.0, "lam": 2.0, **stage2}) == \
+        "fudrl_generic_rho2.0_lam2"
+    assert report.setting_name("sac_fudrl_no_positional", {"rho": 0.05, "lam": 80.0, **stage2}) == \
+        "fudrl_nopos_rho0.05_lam80"
+    assert report.setting_name("sac_fudrl_dir_only", {"rho": 0.05, "lam": 30.0, **stage2}) == \
+        "fudrl_dironly_rho0.05_lam30"
+    assert report.setting_name("my_run", {"rho": 1.0, **stage2}) == "my_run"  # a name of the user's own
+    # every row the mapping can make is a row of the paper's tables
+    rows = {e for _, _, by_exp in report.TABLES.values() for e in by_exp}
+    assert {"sac", "furl_rho1.0", "fudrl_generic_rho2.0_lam2", "fudrl_nopos_rho0.05_lam80",
+            "fudrl_dironly_rho0.05_lam30", "furl_scratch_rho0.05", "furl_stage1_rho0.05"} <= rows
+
+
+def test_runs_under_default_exp_names_fill_the_rows(tmp_path):
+    """Runs of the scripts started without --exp-name: exp names sac_baseline, sac_furl, sac_fudrl and the
+    ablations' file names, in the rows their flags make."""
+    root = tmp_path / "runs"
+    stage2 = {"preload_positives": "positives/door-open__0.npz", "num_preload": 50}
+    make_run(root, "door-open", "sac_baseline", 0, [0, 0, 1, 1], args=stage2)  # w=2: 100%
+    make_run(root, "door-open", "sac_baseline", 1, [0, 0, 0, 1])  # no positives preloaded: 50%
+    make_run(root, "door-open", "sac_fudrl", 0, [0, 0, 1, 0], args={"rho": 0.05, "lam": 80.0, **stage2})  # 50%
+    make_run(root, "door-open", "sac_fudrl_dir_only", 0, [0, 0, 0, 0], args={"rho": 0.05, "lam": 30.0, **stage2})
+    make_run(root, "door-open", "sac_furl", 0, [0, 1, 0, 0], args={"rho": 0.05})  # TTFS 2
+    text = report.main(["--runs", str(root), "--out", str(tmp_path / "out"), "--window", "2", "--budget", "2000",
+                        "--no-figures"])
+    table3 = text.split("### Table III")[1].split("###")[0]
+    assert table_row(table3, "SAC (`sac`)")[0] == "**100.0**"
+    assert table_row(table3, "FuD-RL lam=80 (`fudrl_rho0.05_lam80`)")[0] == "50.0"
+    assert table_row(text, "dir-only lam=30 (`fudrl_dironly_rho0.05_lam30`)")[0] == "0.0"
+    assert table_row(text, "FuRL rho=0.05 (`furl_scratch_rho0.05`)") == ["2 ± 0"]
+    others = text.split("### Other settings")[1].split("###")[0]
+    assert table_row(others, "`sac_baseline`")[0] == "50.0"
+    assert "`sac_baseline`: runs under a script's default exp name without --preload-positives" in others
+    renamed = text.split("### Runs under a script's default exp name")[1].split("###")[0]
+    assert "- `sac_baseline` as `sac`: door-open seed 0" in renamed
+    assert "- `sac_furl` as `furl_scratch_rho0.05`: door-open seed 0" in renamed
+    assert "seed 1" not in renamed
+
+
+def settings_of(root: Path) -> dict:
+    return report.by_setting(report.load_runs(root)[0])
+
+
+def test_fig4_title_legend_band_and_hidden_curves(tmp_path):
+    """Fig. 4 on door-open, w=2: SAC with two seeds, FuRL rho=1.0 and FuD-RL lam=80 with one seed each and the
+    same successes (so the same curve)."""
+    root = tmp_path / "runs"
+    make_run(root, "door-open", "sac", 0, [0, 0, 0, 0])  # RAS 0, 0, 0, 0
+    make_run(root, "door-open", "sac", 1, [1, 1, 1, 1])  # RAS 100 at every episode; TTFS episode 1, step 500
+    make_run(root, "door-open", "furl_rho1.0", 0, [0, 1, 0, 0])
+    make_run(root, "door-open", "fudrl_rho0.05_lam80", 0, [0, 1, 0, 0])
+    fig = report.curves_figure(settings_of(root), report.FIG4_EXPS, ["door-open"], 2, "Fig. 4", max_cols=1)
+    ax = fig.axes[0]
+    title = fig._suptitle.get_text()
+    assert title.startswith("Fig. 4: running-average success (w = 2), mean over seeds, band: lowest to highest seed")
+    assert "fudrl_rho0.05_lam80: 1 seed; furl_rho1.0: 1 seed; sac: 2 seeds" in title
+    assert "FuD-RL in reds, FuRL in blues, SAC in green" in title
+    legend = [t.get_text() for t in ax.get_legend().get_texts()]
+    assert legend == ["fudrl_rho0.05_lam80 (1 seed)", "furl_rho1.0 (1 seed)", "sac (2 seeds)", "mean TTFS step",
+                      "lowest to highest seed"]
+    # the identical curves are named in the panel, and each setting has a marker of its own
+    assert any(t.get_text() == "same curve: fudrl_rho0.05_lam80 = furl_rho1.0" for t in ax.texts)
+    markers = [line.get_marker() for line in ax.get_lines() if line.get_marker() not in ("None", "")]
+    assert len(markers) == 3 and len(set(markers)) == 3
+    # SAC's band spans its seeds: 0% to 100% at every episode
+    band = [c for c in ax.collections if len(c.get_paths())]
+    assert len(band) == 1
+    ys = band[0].get_paths()[0].vertices[:, 1]
+    assert ys.min() == pytest.approx(0) and ys.max() == pytest.approx(100)
+    # one dashed line at each setting's mean TTFS step: FuRL and FuD-RL at 1000 (episode 2), SAC at 500 (seed 1)
+    dashed = sorted(line.get_xdata()[0] for line in ax.get_lines() if line.get_linestyle() == "--")
+    assert dashed == [500, 1000, 1000]
+
+
+def test_fig3_says_no_success(tmp_path):
+    root = tmp_path / "runs"
+    make_run(root, "door-open", "furl_scratch_rho0.05", 0, [0, 1, 0, 0])
+    make_run(root, "door-open", "furl_scratch_rho0.05", 1, [0, 0, 0, 0, 0, 0])
+    fig = report.curves_figure(settings_of(root), [report.FIG3_EXP], ["door-open"], 2, "Fig. 3", per_seed=True)
+    ax = fig.axes[0]
+    legend = [t.get_text() for t in ax.get_legend().get_texts()]
+    assert legend == ["seed 0", "seed 1: no success in 6 episodes", "TTFS (first success)"]
+    assert [t.get_text() for t in ax.texts] == ["no success: seed 1"]
+    assert "one line per seed, 2 seeds" in fig._suptitle.get_text()
+
+
+def trace(values_P: list, values_D: list) -> dict:
+    return {"step": np.arange(1, len(values_P) + 1, dtype=float), "r_P": np.array(values_P),
+            "r_D": np.array(values_D)}
+
+
+def test_fig6_axes_are_cosines_and_a_narrow_range_is_zoomed_with_its_scale(tmp_path):
+    run = report.Run(tmp_path, "fudrl_rho0.05_lam80", "door-open", 0, 0, [], [], None)
+    # r_P spans 0.3000 to 0.3010 (noise of 0.001), r_D spans -0.9 to 0.9
+    traces = {"positive": trace([0.3, 0.3005, 0.301], [0.9, 0.8, -0.9]),
+              "negative": trace([0.3002, 0.3008, 0.3001], [0.6, 0.4, -0.2])}
+    fig = report.traces_figure(run, traces, 0.5)
+    ax_p, ax_d = fig.axes[:2]
+    assert ax_p.get_ylabel() == "r_P (cosine)" and ax_d.get_ylabel() == "r_D (cosine)"
+    assert ax_p.get_ylim() == (-1.05, 1.05) and ax_d.get_ylim() == (-1.05, 1.05)
+    assert len(ax_d.child_axes) == 0  # r_D's range 1.8 needs no zoom
+    (inset,) = ax_p.child_axes
+    assert inset.get_title() == "zoom: r_P from 0.3 to 0.301 (range 0.001)"
+    low, high = inset.get_ylim()
+    assert low < 0.3 and high > 0.301 and high - low < 0.002
+    # 2 steps of the positive episode and 1 of the negative have r_D > 0.5
+    assert "high-r_D steps: positive episode 2, negative episode 1" in ax_p.get_title()
+
+
+def test_fig6_without_a_positive_episode(tmp_path):
+    run = report.Run(tmp_path, "fudrl_rho0.05_lam80", "door-open", 0, 0, [], [], None)
+    fig = report.traces_figure(run, {"negative": trace([0.1, 0.2], [0.7, 0.1])}, 0.5)
+    assert fig.axes[0].get_title().endswith("negative episode 1; no positive episode (the run had no success)")
+    root = tmp_path / "runs"
+    make_run(root, "door-open", "fudrl_rho0.05_lam80", 0, [0, 0, 0, 0], traces={"last_failure": [0.6, 0.1]})
+    text = report.main(["--runs", str(root), "--out", str(tmp_path / "out"), "--window", "2", "--no-figures"])
+    assert "positive episode: none (the run had no success), negative episode: 1" in text
