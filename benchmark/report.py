@@ -55,6 +55,7 @@ import numpy as np
 HERE = Path(__file__).resolve().parent
 TASKS = ["drawer-open", "door-open", "window-open", "window-close", "push", "button-press-topdown"]
 DEFAULT_BUDGET = 500_000  # the paper's training budget, used for runs without summary.json
+PAPER_EPISODES = 1000  # "All runs use a horizon of 1,000 episodes" (Sec. V-C): Table I's "never" means in 1,000
 
 
 def load_paper_budgets(path: Path = HERE / "paper_tables.json") -> dict:
@@ -407,10 +408,11 @@ def ras_table(title: str, rows: dict, settings: dict, budget, w: int, paper=None
 
 
 def short_runs(runs: dict, budget) -> list:
-    """The runs that ended before their budget, as lines for the console."""
+    """The runs of the RAS tables (all but Table I's) that ended before their budget, as lines for the console."""
+    ttfs_only = set(TABLES["table1"][2])
     return [f"{r.task} `{r.exp_name}` seed {r.seed}: {steps_text([r.end_steps[-1]])} of "
             f"{steps_text([r.budget(budget)])} steps ({r.path.name})"
-            for _, r in sorted(runs.items()) if r.is_short(budget)]
+            for _, r in sorted(runs.items()) if r.is_short(budget) and r.exp_name not in ttfs_only]
 
 
 def ttfs_table(title: str, rows: dict, settings: dict, paper=None) -> str:
@@ -426,8 +428,12 @@ def ttfs_table(title: str, rows: dict, settings: dict, paper=None) -> str:
             runs = settings[exp_name].get(task, [])
             values = [r.ttfs() for r in runs if r.ttfs() is not None]
             text = f"{np.mean(values):.0f} ± {np.std(values):.0f}" if values else "none"
-            if len(values) < len(runs):
-                text += f" ({len(runs) - len(values)}/{len(runs)} never)"
+            never = [r for r in runs if r.ttfs() is None]
+            if never:
+                short = sorted(len(r.successes) for r in never if len(r.successes) < PAPER_EPISODES)
+                within = "" if not short else f", {short[0]}" + (f"-{short[-1]}" if short[-1] != short[0] else "") + \
+                    f" of the paper's {PAPER_EPISODES:,} episodes"
+                text += f" ({len(never)}/{len(runs)} never{within})"
             if paper is not None and values:
                 p = paper_entry(*paper, label, task)
                 text += "" if p is None else f" vs {p[0]:.0f} ± {p[1]:.0f} ({np.mean(values) - p[0]:+.0f})"
@@ -443,15 +449,20 @@ def colors(exp_names: list) -> dict:
     """FuD-RL in reds, FuRL in blues, SAC in green (Fig. 4); anything else from tab10."""
     import matplotlib
 
-    families = {"fudrl": "Reds", "furl": "Blues"}
     out, others = {}, iter(matplotlib.colormaps["tab10"].colors)
-    for prefix, cmap in families.items():
-        members = [e for e in exp_names if e.split("_")[0] == prefix]
+    for prefix, cmap in (("fudrl", "Reds"), ("furl", "Blues")):
+        members = [e for e in exp_names if family(e) == prefix]
         for i, e in enumerate(members):
             out[e] = matplotlib.colormaps[cmap](0.45 + 0.5 * (i + 1) / (len(members) + 1))
     for e in exp_names:
-        out.setdefault(e, "tab:green" if e == "sac" else next(others))
+        out.setdefault(e, "tab:green" if family(e) == "sac" else next(others))
     return out
+
+
+def family(exp_name: str) -> Optional[str]:
+    """The method of a kit exp name, whose colours Fig. 4 uses: "fudrl", "furl", "sac", or None."""
+    prefix = exp_name.split("_")[0]
+    return prefix if prefix in ("fudrl", "furl") else "sac" if exp_name == "sac" else None
 
 
 def mean_curve(runs: list, w: int) -> tuple:
@@ -558,7 +569,7 @@ def curves_figure(settings: dict, exp_names: list, tasks: list, w: int, name: st
     if per_seed:
         what = f"one line per seed, {seeds_text([n for ns in seeds.values() for n in ns])}"
     else:
-        families = [text for prefix, text in FAMILIES.items() if any(e.split("_")[0] == prefix for e in seeds)]
+        families = [text for prefix, text in FAMILIES.items() if any(family(e) == prefix for e in seeds)]
         what = ", ".join(["mean over seeds"] + (["band: lowest to highest seed"] if band_drawn else []) + families)
         what += "\n" + textwrap.fill("; ".join(f"{e}: {seeds_text(n)}" for e, n in seeds.items()), 110)
     fig.suptitle(f"{name}: running-average success (w = {w}), {what}", fontsize=10)

@@ -150,7 +150,9 @@ def test_ras_table_values_and_best_marking(text):
 
 
 def test_ttfs_table_mean_and_std(text):
-    assert table_row(text, "FuRL rho=0.05 (`furl_scratch_rho0.05`)") == ["4 ± 2 (1/3 never)", "3 ± 0"]
+    # seed 2 never succeeded, in a run of 8 episodes where the paper's ran 1,000
+    assert table_row(text, "FuRL rho=0.05 (`furl_scratch_rho0.05`)") == [
+        "4 ± 2 (1/3 never, 8 of the paper's 1,000 episodes)", "3 ± 0"]
 
 
 def test_unfinished_and_duplicate_runs(text):
@@ -191,7 +193,8 @@ def test_compare_prints_paper_numbers(runs_root, tmp_path):
     # an average over 2 tasks is not set against the paper's over 6
     assert table_row(out, "FuD-RL lam=80 (`fudrl_rho0.05_lam80`)")[2] == "62.5 (2/6 tasks) (paper 78.2, 6 tasks)"
     # Table I: door-open 4 ± 2 against the paper's 420 ± 335
-    assert table_row(out, "FuRL rho=0.05 (`furl_scratch_rho0.05`)")[0] == "4 ± 2 (1/3 never) vs 420 ± 335 (-416)"
+    assert table_row(out, "FuRL rho=0.05 (`furl_scratch_rho0.05`)")[0] == \
+        "4 ± 2 (1/3 never, 8 of the paper's 1,000 episodes) vs 420 ± 335 (-416)"
     # Fig. 6: each count beside the paper's for the same kind of episode (443 positive, 58 negative)
     assert "positive episode: 7 (paper: 443), negative episode: 1 (paper: 58); the paper's counts are of door-open" in out
 
@@ -299,13 +302,14 @@ def test_short_runs_are_marked_in_the_table_and_on_the_console(tmp_path, capsys)
     make_run(root, "door-open", "sac", 0, [0] * 198 + [1, 1], budget=100_000)  # RAS at episode 200: 100%
     make_run(root, "door-open", "sac", 1, [0] * 398 + [1, 0], budget=200_000)  # RAS at episode 400: 50%
     make_run(root, "door-open", "furl_rho1.0", 0, [0] * 400, budget=200_000)
+    make_run(root, "door-open", "furl_scratch_rho0.05", 0, [0] * 4)  # Table I: TTFS only, no RAS to mark
     text = report.main(["--runs", str(root), "--out", str(tmp_path / "out"), "--window", "2", "--no-figures"])
     assert table_row(text, "SAC (`sac`)")[0] == "75.0 (short: 100k-200k of 200k, 1/2 seeds)"
     assert table_row(text, "SAC (`sac`)")[1].endswith("(short runs)")
     assert table_row(text, "FuRL rho=1.0 (`furl_rho1.0`)")[0] == "0.0 (at 200k)"
     err = capsys.readouterr().err
     assert "1 run ended before the budget" in err and "door-open `sac` seed 0: 100k of 200k steps" in err
-    assert "seed 1" not in err
+    assert "seed 1" not in err and "furl_scratch" not in err
 
 
 def test_cells_at_different_steps_are_marked_and_not_bold(tmp_path):
@@ -406,6 +410,15 @@ def test_fig4_title_legend_band_and_hidden_curves(tmp_path):
     # one dashed line at each setting's mean TTFS step: FuRL and FuD-RL at 1000 (episode 2), SAC at 500 (seed 1)
     dashed = sorted(line.get_xdata()[0] for line in ax.get_lines() if line.get_linestyle() == "--")
     assert dashed == [500, 1000, 1000]
+
+
+def test_only_the_kits_sac_is_called_sac_in_green(tmp_path):
+    root = tmp_path / "runs"
+    make_run(root, "door-open", "sac_baseline", 0, [0, 0, 1, 1])  # no positives: it keeps its name
+    fig = report.curves_figure(settings_of(root), ["sac_baseline"], ["door-open"], 2, "Other settings")
+    assert "SAC in green" not in fig._suptitle.get_text()
+    assert fig.axes[0].get_lines()[0].get_color() != "tab:green"
+    assert report.colors(["sac", "sac_furl", "furl_rho1.0"])["sac"] == "tab:green"
 
 
 def test_fig3_says_no_success(tmp_path):
