@@ -507,7 +507,8 @@ def curves_figure(settings: dict, exp_names: list, tasks: list, w: int, name: st
         return None
     ncols = min(max_cols, len(tasks))
     nrows = -(-len(tasks) // ncols)
-    fig, axes = plt.subplots(nrows, ncols, figsize=(max(4.5 * ncols, 7), 3.2 * nrows + 1.0), squeeze=False)
+    width = max(4.5 * ncols, 7)
+    fig, axes = plt.subplots(nrows, ncols, figsize=(width, 3.2 * nrows + 1.0), squeeze=False, layout="constrained")
     color = colors(exp_names)
     seeds = {}  # setting -> numbers of seeds plotted, one per panel
     handles, ttfs_drawn, band_drawn = {}, False, False
@@ -566,14 +567,14 @@ def curves_figure(settings: dict, exp_names: list, tasks: list, w: int, name: st
     if band_drawn:
         labels["lowest to highest seed"] = Patch(color="grey", alpha=0.2)
     axes.flat[0].legend(labels.values(), labels.keys(), fontsize=7)
+    lines = [f"{name}: running-average success (w = {w}), "]
     if per_seed:
-        what = f"one line per seed, {seeds_text([n for ns in seeds.values() for n in ns])}"
+        lines[0] += f"one line per seed, {seeds_text([n for ns in seeds.values() for n in ns])}"
     else:
         families = [text for prefix, text in FAMILIES.items() if any(family(e) == prefix for e in seeds)]
-        what = ", ".join(["mean over seeds"] + (["band: lowest to highest seed"] if band_drawn else []) + families)
-        what += "\n" + textwrap.fill("; ".join(f"{e}: {seeds_text(n)}" for e, n in seeds.items()), 110)
-    fig.suptitle(f"{name}: running-average success (w = {w}), {what}", fontsize=10)
-    fig.tight_layout()
+        lines[0] += ", ".join(["mean over seeds"] + (["band: lowest to highest seed"] if band_drawn else []) + families)
+        lines.append("; ".join(f"{e}: {seeds_text(n)}" for e, n in seeds.items()))
+    fig.suptitle("\n".join(textwrap.fill(line, int(11 * width)) for line in lines), fontsize=10)
     return fig
 
 
