@@ -391,7 +391,7 @@ def test_fig4_title_legend_band_and_hidden_curves(tmp_path):
     make_run(root, "door-open", "fudrl_rho0.05_lam80", 0, [0, 1, 0, 0])
     fig = report.curves_figure(settings_of(root), report.FIG4_EXPS, ["door-open"], 2, "Fig. 4", max_cols=1)
     ax = fig.axes[0]
-    title = fig._suptitle.get_text()
+    title = " ".join(fig._suptitle.get_text().split())  # wrapped to the figure's width
     assert title.startswith("Fig. 4: running-average success (w = 2), mean over seeds, band: lowest to highest seed")
     assert "fudrl_rho0.05_lam80: 1 seed; furl_rho1.0: 1 seed; sac: 2 seeds" in title
     assert "FuD-RL in reds, FuRL in blues, SAC in green" in title
