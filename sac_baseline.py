@@ -22,7 +22,7 @@ import torch.nn as nn
 import torch.nn.functional as F
 import tyro
 
-from fudrl_utils import checks, positives_file, records, resume
+from fudrl_utils import checks, positives_file, records, resume, training_run
 
 # The default texts of a task (--goal-text and --baseline-text replace them). The paper's six tasks: goal text l_g
 # (FuRL code) and task-specific baseline text l_b (authors' code); then FuRL's goal texts of four more tasks, which
@@ -304,31 +304,10 @@ class ReplayBuffer:
 
 
 # TRY NOT TO MODIFY: argument checks (fudrl_utils/checks.py)
-ARG_RANGES = {  # every float must also be finite
-    "seed": "[0, 4294967295]", "video_interval": "[1, inf)", "checkpoint_every": "[0, inf)",
-    "total_timesteps": "[1, inf)",
-    "buffer_size": "[1, inf)", "gamma": "[0, 1]", "tau": "(0, 1]", "batch_size": "[1, inf)",
-    "learning_starts": "[0, inf)", "policy_lr": "(0, inf)", "q_lr": "(0, inf)", "alpha_lr": "(0, inf)",
-    "target_entropy_scale": "[0, inf)", "num_preload": "[1, inf)", "log_every": "[1, inf)", "ras_window": "[1, inf)",
-}
-
-
 def check_args(args: Args) -> None:
     """Every bad input is one line here, before anything heavy runs or anything is written."""
-    checks.check_ranges(args, ARG_RANGES)
-    checks.check_exp_name(args.exp_name)
-    if args.total_timesteps <= args.learning_starts:
-        checks.fail(f"--total-timesteps ({args.total_timesteps}) must exceed --learning-starts "
-                    f"({args.learning_starts}): "
-                    "no update would ever run")
-    if args.buffer_size < args.batch_size:
-        checks.fail(f"--buffer-size {args.buffer_size} must hold a batch ({args.batch_size})")
-    checks.check_fits_memory(args.buffer_size * 4 * (2 * 39 + 4 + 2), f"--buffer-size {args.buffer_size}", args.cuda)
-    if args.track:
-        checks.check_importable("wandb", "track")
-    checks.check_file(args.preload_positives, "--preload-positives")
-    if args.resume is None:
-        checks.check_writable_dir(args.output_dir, "--output-dir")
+    holds = f"a batch ({args.batch_size})"
+    checks.check_run_args(args, checks.RUN_RANGES, args.batch_size, holds, row_bytes=4 * (2 * 39 + 4 + 2))
     args.task = checks.resolve_task(args.task)  # last: it imports MetaWorld for its list of tasks
 
 
@@ -336,34 +315,15 @@ def check_args(args: Args) -> None:
 EPISODE_FIELDS = ["global_step", "episode", "success", "first_success_step", "episodic_return", "wall_time"]
 
 
-def log_episode(writer, log, run_dir: Path, args, success: list, global_step: int, elapsed: float,
-                frames: list) -> dict:
-    """One finished episode: its row of episodes.csv."""
-    success = np.asarray(success, dtype=bool)
-    row = {
-        "global_step": global_step,
-        "episode": len(log) + 1,
-        "success": int(success.any()),  # success at any step (authors' code)
-        "first_success_step": int(np.argmax(success)) + 1 if success.any() else "",
-        "episodic_return": float(success.sum() - len(success)),  # r_task = success - 1 per step
-        "wall_time": round(elapsed, 2),
-    }
-    records.log_episode(writer, log, run_dir, row, args.ras_window, frames=frames)
-    return row
-
-
 def main(args: Args) -> dict:
     # TRY NOT TO MODIFY: checks, then the run folder (a start that fails writes nothing)
-    ckpt = None
-    if args.resume is not None:
-        args, ckpt = resume.resume_args(args, Args(), Path(__file__).stem)
+    args, ckpt = resume.resume_args(args, Args(), Path(__file__).stem) if args.resume else (args, None)
     check_args(args)
     preload = None
     if args.preload_positives and ckpt is None:  # read and check before any heavy work: the state part only
-        preload = positives_file.load(args.preload_positives, args.task, args.seed, args.num_preload, MAX_EPISODE_STEPS)
-        positives_file.check_fits(preload, args.buffer_size)
+        preload = positives_file.load_for_run(args, MAX_EPISODE_STEPS)
     device = records.pick_device(args.cuda)
-    run_dir, writer, start = records.open_run(args, device, ckpt)
+    run = training_run.Run(args, __file__, device, ckpt)
 
     # TRY NOT TO MODIFY: seeding
     random.seed(args.seed)
@@ -383,29 +343,19 @@ def main(args: Args) -> dict:
         print(f"preloaded {len(preload['episodes'])} successful episodes of {preload['path']} ({len(rb)} transitions) "
               "into the replay buffer")
     obs, _ = env.reset()
-    ep_success, frames, elapsed = [], [], 0.0
+    ep_success, frames, episode = [], [], 0
 
-    # TRY NOT TO MODIFY: checkpoints, resume
-    saves = resume.Checkpointer(run_dir, __file__, args, env, dims=(obs_dim, act_dim, None),
-                                nets={"agent": agent, "rb": rb},
-                                agent={"actor": agent.actor, "qf": agent.qf})
-    if ckpt is not None:  # the state of the step boundary the checkpoint was written at
-        loop = saves.restore(ckpt)
-        elapsed, obs, ep_success = loop["elapsed"], loop["obs"], loop["ep_success"]
-    keep_rows = ckpt["loop"]["log_rows"] if ckpt else None
-    log = records.EpisodeLog(run_dir / "episodes.csv", EPISODE_FIELDS, keep_rows=keep_rows)
-    start_step = ckpt["loop"]["global_step"] if ckpt else 0
-    progress = records.Progress(args.total_timesteps, start_step, elapsed, learning_starts=args.learning_starts)
-    stop = resume.Preemption()
-    loop_state = lambda: {"elapsed": progress.elapsed(), "obs": obs, "ep_success": ep_success,  # noqa: E731
-                          "log_rows": len(log)}
+    # TRY NOT TO MODIFY: checkpoints and resume of these objects
+    loop = run.track(env, nets={"agent": agent, "rb": rb}, agent={"actor": agent.actor, "qf": agent.qf},
+                     dims=(obs_dim, act_dim, None), fields=EPISODE_FIELDS, close=(render,),
+                     loop_state=lambda: {"obs": obs, "ep_success": ep_success})
+    if loop is not None:
+        obs, ep_success, episode = loop["obs"], loop["ep_success"], loop["log_rows"]
 
     # TRY NOT TO MODIFY: start the game
     if render is not None:
         render.after_reset()
-    steps_done = start_step
-    for global_step in range(start_step, args.total_timesteps):
-        steps_done = global_step + 1
+    for global_step in range(run.start_step, args.total_timesteps):
         # ALGO LOGIC: put action logic here
         if global_step < args.learning_starts:
             action = env.action_space.sample()
@@ -418,12 +368,13 @@ def main(args: Args) -> dict:
         r_task = success - 1.0  # FuRL: sparse reward in {-1, 0}; MetaWorld's dense reward is never used
         rb.add(obs, action, r_task, next_obs, terminated)  # done = terminated only: truncation bootstraps
         ep_success.append(bool(success))
-        if render is not None and len(log) % args.video_interval == 0:
+        if render is not None and episode % args.video_interval == 0:
             frames.append(render())
         obs = next_obs
 
         if terminated or truncated:
-            log_episode(writer, log, run_dir, args, ep_success, global_step + 1, progress.elapsed(), frames)
+            episode += 1  # the episode's return: r_task = success - 1 per step
+            run.episode_end(global_step + 1, ep_success, sum(ep_success) - len(ep_success), frames)
             (obs, _), ep_success, frames = env.reset(), [], []
             if render is not None:
                 render.after_reset()
@@ -432,35 +383,10 @@ def main(args: Args) -> dict:
         if global_step >= args.learning_starts:
             batch = rb.sample(args.batch_size)
             losses = agent.update(batch["obs"], batch["actions"], batch["r_task"], batch["next_obs"], batch["dones"])
+            run.log_scalars(global_step, {f"losses/{k}": v for k, v in losses.items()})
+        run.step_end(global_step, terminated or truncated)  # progress, checkpoints, preemption
 
-            if (global_step + 1) % args.log_every == 0:  # the only host syncs of the training loop
-                for name, value in losses.items():
-                    writer.add_scalar(f"losses/{name}", value.item(), global_step + 1)
-
-        # TRY NOT TO MODIFY: progress, checkpoints, preemption (at a step boundary)
-        if (global_step + 1) % args.log_every == 0:
-            sps = progress.mark(global_step + 1)
-            ras = records.running_average_success(log.successes, args.ras_window)[-1] if len(log) else 0.0
-            print(progress.line(global_step + 1, sps, success=f"{ras:.3f}"), flush=True)
-            writer.add_scalar("charts/SPS", sps, global_step + 1)
-        periodic = args.checkpoint_every > 0 and (terminated or truncated) and len(log) % args.checkpoint_every == 0
-        if periodic or stop.requested:
-            saves.save(global_step + 1, loop_state())
-            if stop.requested:
-                stop.exit(run_dir, log, writer, *([render] if render else []))
-
-    # TRY NOT TO MODIFY: the run's records
-    stop.restore()
-    saves.finish(steps_done, loop_state())
-    if render is not None:
-        render.close()
-    wall_time, sps = progress.elapsed(), progress.rate(steps_done)
-    summary = records.write_summary(run_dir, args, log, sps, wall_time, start)
-    log.close()
-    writer.close()
-    print(f"done: {run_dir} ras_at_budget={summary['ras_at_budget']} ttfs={summary['ttfs']} sps={sps:.1f} "
-          f"wall_time={records.hms(wall_time)}")
-    return summary
+    return run.finish()
 
 
 if __name__ == "__main__":

@@ -25,7 +25,7 @@ import torch.nn as nn
 import torch.nn.functional as F
 import tyro
 
-from fudrl_utils import PROJECT_VERSION, checks, positives_file, records, resume, tower, weights
+from fudrl_utils import checks, positives_file, records, resume, tower, training_run, weights
 
 # The default texts of a task (--goal-text and --baseline-text replace them). The paper's six tasks: goal text l_g
 # (FuRL code) and task-specific baseline text l_b (authors' code); then FuRL's goal texts of four more tasks, which
@@ -251,9 +251,8 @@ def run_expert(env, task: str) -> None:
                 "no goal image o_g")
 
 
-def goal_frame(env, render: FrameRenderer, task: str) -> np.ndarray:
-    """o_g: the first successful frame of MetaWorld's scripted expert in the training env itself (same seed)."""
-    run_expert(env, task)
+def goal_frame(render: FrameRenderer) -> np.ndarray:
+    """o_g: the frame of the training env where run_expert left it, at the scripted expert's first success."""
     return render()
 
 
@@ -273,7 +272,7 @@ class VLM:
         self.model = model.to(device).eval().requires_grad_(False)  # float32 weights; normalisation stays float32
         self.tokenizer, self.id, self.device, self.dtype, self.resize = tokenizer, vlm_id, device, dtype, resize
         self.fingerprint = weights.fingerprint(model)
-        self.dim = int(self.encode_texts(["a robot arm"]).shape[-1])
+        self.dim, self.dtype_name = int(self.encode_texts(["a robot arm"]).shape[-1]), str(dtype).split(".")[-1]
         self.tower = tower.ImageTower(self.model.visual, self.image_size, device, dtype)  # encode_image, unnormalised
 
     @torch.no_grad()
@@ -334,21 +333,9 @@ class DirectionalHeads(RewardHeads):
     def __init__(self, d_image: int, d_text: int):
         super().__init__(2 * d_image, d_text)
 
-    def changes(self, s, deltas: list, d, reversed_too: bool = False) -> tuple:
-        """(r_D(directional_input(s, delta), d) for delta in deltas): several changes scored at the same states, as
-        both sides of Eqs. 4 and 7 are, without building x_t. f^D_I's first layer is W x_t + b = W_s norm(s_t) +
-        W_Delta norm(Delta s_t) + b (W = [W_s | W_Delta]), so W_s norm(s_t) + b is computed once for all the changes.
-        The values of the plain forward to float32 rounding, with a quarter less work in that layer.
-
-        `reversed_too`: then also each reversed change -delta (Eq. 7's), after all the deltas. norm(-Delta) =
-        -norm(Delta), so its product with W_Delta is the same one with the sign flipped, exactly: no second product."""
-        first, rest = self.f_I.net[0], self.f_I.net[1:]
-        W_s, W_delta = first.weight.split(s.shape[-1], dim=1)
-        at_s = F.linear(F.normalize(s, dim=-1), W_s, first.bias)
-        along = [F.linear(F.normalize(delta, dim=-1), W_delta) for delta in deltas]
-        along += [-a for a in along] if reversed_too else []
-        h = torch.cat([at_s + a for a in along])
-        return F.cosine_similarity(rest(h), self.f_L(d), dim=-1).chunk(len(along))
+    def forward(self, s, delta_s, d):
+        """Eq. 2: r_D(x_t) = cos(f^D_I(x_t), f^D_L(d)), x_t = norm(s_t) (+) norm(Delta s_t), for the change delta_s."""
+        return super().forward(directional_input(s, delta_s), d)
 
 
 def positional_loss_stage1(r_P, dist_to_goal, l2_margin: float, delta: float):
@@ -374,32 +361,25 @@ def directional_input(s, delta):
     return torch.cat([F.normalize(s, dim=-1), F.normalize(delta, dim=-1)], dim=-1)
 
 
-def directional_loss_negative(r_D, s, s_k, s_g, d, with_observed: bool = False):
+def directional_loss_negative(r_D, s, s_k, s_g, d):
     """Eq. 4: mean(r_D(s (+) norm(s - s_{t-k})) - r_D(s (+) norm(s_g - s))): at the same s, the goal-ward proxy must
-    outscore the observed (unsuccessful) change. Raw differences, no hinge (paper and authors' code). `with_observed`:
-    also return r_D of the observed changes (in Stage 1 they are the SAC reward's)."""
-    observed, goalward = r_D.changes(s, [s - s_k, s_g - s], d)  # at the same states: one call of the heads
-    loss = (observed - goalward).mean()
-    return (loss, observed) if with_observed else loss
+    outscore the observed (unsuccessful) change. Raw differences, no hinge (paper and authors' code)."""
+    return (r_D(s, s - s_k, d) - r_D(s, s_g - s, d)).mean()
 
 
 def directional_loss_positive(r_D, s, s_k, d):
     """Eq. 7: mean(r_D(s (+) norm(s_{t-k} - s)) - r_D(s (+) norm(s - s_{t-k}))): on a positive, the reverse of the
     observed change must score lower than the change itself. Raw differences, no hinge."""
-    observed, reverse = r_D.changes(s, [s - s_k], d, reversed_too=True)  # one call, one product with W_Delta
-    return (reverse - observed).mean()
+    return (r_D(s, s_k - s, d) - r_D(s, s - s_k, d)).mean()
 
 
 def head_losses(stage: int, pos_heads, dir_heads, batch: dict, positives, negatives, s_g, g, d, args):
-    """The ranking losses of the current stage, one per stream (L = L^P + L^D, Algorithm 1), and the replay batch's
-    (r_P, r_D) where the losses computed them (Stage 1 ranks the batch itself: the SAC reward takes them from there,
-    as the authors' code takes them from the loss's output), else None."""
-    if stage == 1:  # Stage 1: the replay batch itself
+    """The ranking losses of the current stage, one per stream (L = L^P + L^D, Algorithm 1): Stage 1 ranks the
+    replay batch itself, Stage 2 the positive and negative rings."""
+    if stage == 1:
         r_P = pos_heads(batch["s"], g)
         loss_P = positional_loss_stage1(r_P, batch["dist_to_goal"], args.l2_margin, args.rank_margin)  # Eq. 3
-        loss_D, r_D = directional_loss_negative(dir_heads, batch["s"], batch["s_k"], s_g, d,  # Eq. 4
-                                                with_observed=True)
-        return loss_P, loss_D, (r_P, r_D)
+        return loss_P, directional_loss_negative(dir_heads, batch["s"], batch["s_k"], s_g, d)  # Eq. 4
     pos = positives.sample(args.batch_size)  # anchors: valid positives only (in-episode index >= lag_gap)
     neg = negatives.sample(args.batch_size) if len(negatives) > 0 else None
     frames = [pos["s"], pos["lag"]] + ([neg["s"]] if neg is not None else [])
@@ -408,7 +388,7 @@ def head_losses(stage: int, pos_heads, dir_heads, batch: dict, positives, negati
     loss_D = directional_loss_positive(dir_heads, pos["s"], pos["s_k"], d)  # Eq. 7
     if neg is not None:
         loss_D = loss_D + directional_loss_negative(dir_heads, neg["s"], neg["s_k"], s_g, d)  # Eq. 4 on the negatives
-    return loss_P, loss_D, None
+    return loss_P, loss_D
 
 
 def shaped_reward(r_task, r_P, r_D, rho: float, lam: float):
@@ -704,45 +684,41 @@ def relay_acts(t: int, relay_freq: int, episode: int) -> bool:
     return (t // relay_freq + episode) % 2 == 1
 
 
-# TRY NOT TO MODIFY: argument checks (fudrl_utils/checks.py)
-ARG_RANGES = {  # every float must also be finite
-    "seed": "[0, 4294967295]", "video_interval": "[1, inf)", "checkpoint_every": "[0, inf)",
-    "total_timesteps": "[1, inf)",
-    "buffer_size": "[1, inf)", "gamma": "[0, 1]", "tau": "(0, 1]", "batch_size": "[1, inf)",
-    "learning_starts": "[0, inf)", "policy_lr": "(0, inf)", "q_lr": "(0, inf)", "alpha_lr": "(0, inf)",
-    "target_entropy_scale": "[0, inf)", "num_preload": "[1, inf)", "log_every": "[1, inf)", "ras_window": "[1, inf)",
-    "rho": "[0, inf)", "lam": "[0, inf)", "k": f"[1, {MAX_EPISODE_STEPS - 1}]", "rd_high_threshold": "[-1, 1]",
-    "head_lr": "(0, inf)", "l2_margin": "[0, inf)", "rank_margin": "[0, inf)",
-    "lag_gap": f"[1, {MAX_EPISODE_STEPS - 1}]",
-    "ranking_buffer_size": "[1, inf)", "relay_off_positives": "[1, inf)", "relay_noise": "[0, inf)",
-    "stop_after_successes": "[1, inf)",
+def act(agent: "SAC", obs: np.ndarray, device, noise: Optional[float] = None) -> np.ndarray:
+    """The agent's sampled action; `noise` (the relay agent's): plus N(0, noise^2), clipped to the action box."""
+    a = agent.act(torch.as_tensor(obs, dtype=torch.float32, device=device)[None])[0]
+    return a.cpu().numpy() if noise is None else (a + noise * torch.randn_like(a)).clamp(-1, 1).cpu().numpy()
+
+
+def stage_of(positives: "RankingBuffer") -> int:
+    """Stage 2 once a valid positive anchor (in-episode index >= lag_gap) is stored, Stage 1 before."""
+    return 2 if positives.num_valid() > 0 else 1
+
+
+# TRY NOT TO MODIFY: argument checks (the generic ones: fudrl_utils/checks.py)
+ARG_RANGES = {
+    **checks.RUN_RANGES, "rho": "[0, inf)", "lam": "[0, inf)", "k": f"[1, {MAX_EPISODE_STEPS - 1}]",
+    "rd_high_threshold": "[-1, 1]", "head_lr": "(0, inf)", "l2_margin": "[0, inf)", "rank_margin": "[0, inf)",
+    "lag_gap": f"[1, {MAX_EPISODE_STEPS - 1}]", "ranking_buffer_size": "[1, inf)", "relay_off_positives": "[1, inf)",
+    "relay_noise": "[0, inf)", "stop_after_successes": "[1, inf)",
 }
 
 
 def check_args(args: Args) -> None:
     """Every bad input is one line here, before anything heavy runs or anything is written."""
-    checks.check_ranges(args, ARG_RANGES)
-    checks.check_exp_name(args.exp_name)
-    if args.total_timesteps <= args.learning_starts:
-        checks.fail(f"--total-timesteps ({args.total_timesteps}) must exceed --learning-starts "
-                    f"({args.learning_starts}): "
-                    "no update would ever run")
-    if args.buffer_size < max(args.batch_size, MAX_EPISODE_STEPS + args.k):
-        checks.fail(f"--buffer-size {args.buffer_size} must hold a batch ({args.batch_size}) and an episode plus k")
     row_bytes = 4 * (2 * 39 + 4 + 3) + 4 + 2 * (64 if args.vlm == "random:tiny" else 1024)  # a LIV-sized embedding
-    checks.check_fits_memory(args.buffer_size * row_bytes, f"--buffer-size {args.buffer_size}", args.cuda)
-    if args.track:
-        checks.check_importable("wandb", "track")
-    checks.check_file(args.preload_positives, "--preload-positives")
+    holds = f"a batch ({args.batch_size}) and an episode plus k"
+    checks.check_run_args(args, ARG_RANGES, max(args.batch_size, MAX_EPISODE_STEPS + args.k), holds, row_bytes)
     checks.check_file(args.vlm_checkpoint, "--vlm-checkpoint")
     weights.check_vlm_name(args.vlm, args.vlm_checkpoint)
     if args.resume is None:
-        checks.check_writable_dir(args.output_dir, "--output-dir")
         checks.check_new_file(args.save_positives, "--save-positives", args.overwrite)
     args.task = checks.resolve_task(args.task)  # last: it imports MetaWorld for its list of tasks
     goal_text, baseline_text = TASK_TEXTS.get(args.task, (None, None))
     args.goal_text = checks.task_text(args.goal_text, goal_text, args.task, "--goal-text")
     args.baseline_text = checks.task_text(args.baseline_text, baseline_text, args.task, "--baseline-text")
+    checks.check_text_length(args.goal_text, "--goal-text")
+    checks.check_text_length(args.baseline_text, "--baseline-text")
 
 
 # TRY NOT TO MODIFY: the loop's bookkeeping
@@ -776,54 +752,35 @@ def preload_episodes(preload: dict, rb, ep, positives, negatives, s_g, args) -> 
           f"{len(positives)} positive frames, {positives.num_valid()} valid anchors; rule {args.preload_rule})")
 
 
-def log_episode(writer, log, run_dir: Path, args, ep: EpisodeFrames, global_step: int, stage: int, relay_on: bool,
-                elapsed: float, frames: list) -> dict:
-    """One finished episode: its row of episodes.csv, with the directional diagnostic (Sec. V-F), and its trace."""
+def log_episode(run, args, ep: EpisodeFrames, global_step: int, stage: int, relay_on: bool, frames: list) -> bool:
+    """One finished episode, with the means of the rewards of the time and the directional diagnostic (Sec. V-F).
+    Returns whether the run stops here."""
     r_P, r_D = ep.r_P[: ep.t].cpu().numpy(), ep.r_D[: ep.t].cpu().numpy()  # one host sync per episode
     success = np.asarray(ep.success, dtype=bool)
     r_D_high = int((r_D > args.rd_high_threshold).sum())  # steps with high r_D
-    row = {
-        "global_step": global_step,
-        "episode": len(log) + 1,
-        "success": int(success.any()),  # success at any step (authors' code)
-        "first_success_step": int(np.argmax(success)) + 1 if success.any() else "",
-        "episodic_return": round(float(shaped_reward(success.sum() - ep.t, r_P.sum(), r_D.sum(), args.rho,
-                                                     args.lam)), 4),
-        "r_P_mean": round(float(r_P.mean()), 6),
-        "r_D_mean": round(float(r_D.mean()), 6),
-        "r_D_high_count": r_D_high,
-        "r_D_high_frac": round(r_D_high / len(r_D), 4),
-        "stage": stage,
-        "relay": int(relay_on),
-        "wall_time": round(elapsed, 2),
-    }
-    trace = {"r_P": r_P, "r_D": r_D, "success": success}
-    records.log_episode(writer, log, run_dir, row, args.ras_window, trace, frames,
-                        charts=("stage", "relay"), rewards=("r_P_mean", "r_D_mean", "r_D_high_count", "r_D_high_frac"))
-    return row
+    episodic_return = shaped_reward(success.sum() - ep.t, r_P.sum(), r_D.sum(), args.rho, args.lam)
+    return run.episode_end(global_step, success, episodic_return, frames, {"r_P": r_P, "r_D": r_D},
+                           (ep.transitions, ep.emb[: ep.t + 1]), r_P_mean=round(float(r_P.mean()), 6),
+                           r_D_mean=round(float(r_D.mean()), 6), r_D_high_count=r_D_high,
+                           r_D_high_frac=round(r_D_high / len(r_D), 4), stage=stage, relay=int(relay_on))
 
 
 def main(args: Args) -> dict:
-    # TRY NOT TO MODIFY: checks, then the run folder (a start that fails writes nothing)
-    ckpt = None
-    if args.resume is not None:
-        args, ckpt = resume.resume_args(args, Args(), Path(__file__).stem)
+    # TRY NOT TO MODIFY: checks and the scripted expert's rollout, then the run folder (a failed start writes nothing)
+    args, ckpt = resume.resume_args(args, Args(), Path(__file__).stem) if args.resume else (args, None)
     check_args(args)
     texts = {"goal_text": args.goal_text, "baseline_text": args.baseline_text}  # l_g, l_b
     preload = None
-    if args.preload_positives and ckpt is None:  # read and check before any heavy work
-        preload = positives_file.load(args.preload_positives, args.task, args.seed, args.num_preload,
-                                      MAX_EPISODE_STEPS, args.vlm)
-        positives_file.check_pipeline(preload["meta"], image_pipeline(args))
-        positives_file.check_texts(preload["meta"], texts)
-        positives_file.check_fits(preload, args.buffer_size)
-    run_expert(make_env(args.task, args.seed), args.task)  # o_g's rollout, now: a failing expert writes nothing
+    if args.preload_positives and ckpt is None:
+        preload = positives_file.load_for_run(args, MAX_EPISODE_STEPS, image_pipeline(args), texts)
+    env = make_env(args.task, args.seed)
+    run_expert(env, args.task)  # o_g's rollout, once: a failing expert writes nothing; o_g is rendered below
     device = records.pick_device(args.cuda)
     vlm = load_vlm(args.vlm, args.vlm_checkpoint, args.seed, device, args.vlm_dtype)  # no weights: one line, in seconds
     if preload is not None:
         positives_file.check_vlm(preload["meta"], vlm.dim, vlm.fingerprint, args.vlm)
-    vlm_line = f"{args.vlm} ({vlm.dim}-d, image tower in {str(vlm.dtype).split('.')[-1]})"
-    run_dir, writer, start = records.open_run(args, device, ckpt, {"VLM": vlm_line, **texts})
+    vlm_line = f"{args.vlm} ({vlm.dim}-d, image tower in {vlm.dtype_name})"
+    run = training_run.Run(args, __file__, device, ckpt, {"VLM": vlm_line, **texts})  # the run folder, its records
 
     # TRY NOT TO MODIFY: seeding
     random.seed(args.seed)
@@ -831,17 +788,15 @@ def main(args: Args) -> dict:
     torch.manual_seed(args.seed)
     torch.backends.cudnn.deterministic = args.torch_deterministic
 
-    env = make_env(args.task, args.seed)
-    obs_dim, act_dim = env.observation_space.shape[0], env.action_space.shape[0]
-
     # ALGO LOGIC: Algorithm 1's Init: the heads, the agents, s_g = phi_I(o_g), g = phi_L(l_g), d = g - b
+    obs_dim, act_dim = env.observation_space.shape[0], env.action_space.shape[0]
     pos_heads = RewardHeads(vlm.dim, vlm.dim).to(device)  # f^P_I, f^P_L
     dir_heads = DirectionalHeads(vlm.dim, vlm.dim).to(device)  # f^D_I on x_t, f^D_L on d
     head_optimizer = torch.optim.Adam([*pos_heads.parameters(), *dir_heads.parameters()], lr=args.head_lr, fused=True)
     agent = SAC(obs_dim, act_dim, args, device)  # the VLM agent: evaluated and logged
     relay_agent = SAC(obs_dim, act_dim, args, device) if args.relay else None  # learns from r_task only
     render = FrameRenderer(env, args.render_quality)  # after the optimizers: see FrameRenderer
-    s_g = vlm.encode_images(goal_frame(env, render, args.task)[None])  # (1, d)
+    s_g = vlm.encode_images(goal_frame(render)[None])  # (1, d): the env is where run_expert left it
     g = vlm.encode_texts([args.goal_text])  # (1, d)
     d = g - vlm.encode_texts([args.baseline_text])  # Eq. 1: d = g - b, the desired change on the text side
     rb = EmbeddingReplayBuffer(args.buffer_size, obs_dim, act_dim, vlm.dim, device, args.k)
@@ -849,51 +804,33 @@ def main(args: Args) -> dict:
     ep = EpisodeFrames(vlm.dim, device)
     if preload is not None:
         preload_episodes(preload, rb, ep, positives, negatives, s_g, args)
-    stage = 2 if positives.num_valid() > 0 else 1  # Stage 2 once a valid positive anchor exists, for good
+    stage = stage_of(positives)  # for good, once it is 2
     relay_on = args.relay and len(positives) < args.relay_off_positives
     obs = reset_episode(env, render, vlm, rb, ep)
-    relay_freq, frames, elapsed = random.choice(RELAY_FREQS), [], 0.0
+    relay_freq, frames, episode = random.choice(RELAY_FREQS), [], 0
 
-    # TRY NOT TO MODIFY: positives file, checkpoints, resume
-    saver = None
-    if args.save_positives:
-        meta = {"task": args.task, "seed": args.seed, "vlm": args.vlm, "vlm_fingerprint": vlm.fingerprint,
-                "emb_dim": vlm.dim, "image": image_pipeline(args), "project_version": PROJECT_VERSION, **texts}
-        saver = positives_file.Writer(args.save_positives, meta)
-        if ckpt is None:  # --overwrite: an old file must not outlive a run that saves nothing
-            Path(args.save_positives).unlink(missing_ok=True)
-    saves = resume.Checkpointer(run_dir, __file__, args, env, dims=(obs_dim, act_dim, vlm.dim),
-        nets={"agent": agent, "relay_agent": relay_agent, "pos_heads": pos_heads, "dir_heads": dir_heads,
-              "head_optimizer": head_optimizer, "rb": rb, "positives": positives, "negatives": negatives, "ep": ep},
-        agent={"actor": agent.actor, "qf": agent.qf, "pos_heads": pos_heads, "dir_heads": dir_heads})
-    if ckpt is not None:  # the state of the step boundary the checkpoint was written at
-        loop = saves.restore(ckpt)
-        elapsed, stage, relay_on, obs, relay_freq = (loop[k] for k in ("elapsed", "stage", "relay_on", "obs",
-                                                                       "relay_freq"))
-        if saver is not None:
-            saver.episodes = loop["saved_episodes"]
-    keep_rows = ckpt["loop"]["log_rows"] if ckpt else None
-    log = records.EpisodeLog(run_dir / "episodes.csv", EPISODE_FIELDS, keep_rows=keep_rows)
-    start_step = ckpt["loop"]["global_step"] if ckpt else 0
-    progress = records.Progress(args.total_timesteps, start_step, elapsed, learning_starts=args.learning_starts)
-    stop = resume.Preemption()
-    loop_state = lambda: {"elapsed": progress.elapsed(), "stage": stage, "relay_on": relay_on, "obs": obs,  # noqa: E731
-                          "relay_freq": relay_freq, "log_rows": len(log), "saved_episodes": saver and saver.episodes}
+    # TRY NOT TO MODIFY: the positives file, checkpoints and resume of these objects
+    run.save_positives(vlm, image_pipeline(args), texts)  # --save-positives
+    loop = run.track(env, nets={"agent": agent, "relay_agent": relay_agent, "pos_heads": pos_heads,
+                                "dir_heads": dir_heads, "head_optimizer": head_optimizer, "rb": rb,
+                                "positives": positives, "negatives": negatives, "ep": ep},
+                     agent={"actor": agent.actor, "qf": agent.qf, "pos_heads": pos_heads, "dir_heads": dir_heads},
+                     dims=(obs_dim, act_dim, vlm.dim), fields=EPISODE_FIELDS, close=(render,),
+                     loop_state=lambda: {"stage": stage, "relay_on": relay_on, "obs": obs, "relay_freq": relay_freq})
+    if loop is not None:
+        stage, relay_on, obs, relay_freq, episode = (loop[k] for k in ("stage", "relay_on", "obs", "relay_freq",
+                                                                       "log_rows"))
     print(f"stage {stage}, relay {'on' if relay_on else 'off'}")
 
     # TRY NOT TO MODIFY: start the game
-    steps_done = start_step
-    for global_step in range(start_step, args.total_timesteps):
-        steps_done = global_step + 1
-        # ALGO LOGIC: put action logic here; relay exploration alternates the agents in blocks of relay_freq steps
-        use_relay = relay_on and relay_acts(ep.t, relay_freq, len(log))
+    for global_step in range(run.start_step, args.total_timesteps):
+        # ALGO LOGIC: act: at random first, then the VLM agent, or the relay agent in its blocks of relay_freq steps
         if global_step < args.learning_starts:
             action = env.action_space.sample()
-        elif use_relay:
-            a = relay_agent.act(torch.as_tensor(obs, dtype=torch.float32, device=device)[None])[0]
-            action = (a + args.relay_noise * torch.randn_like(a)).clamp(-1, 1).cpu().numpy()
+        elif relay_on and relay_acts(ep.t, relay_freq, episode):
+            action = act(relay_agent, obs, device, noise=args.relay_noise)
         else:
-            action = agent.act(torch.as_tensor(obs, dtype=torch.float32, device=device)[None])[0].cpu().numpy()
+            action = act(agent, obs, device)
 
         # TRY NOT TO MODIFY: execute the game, encode the next frame, store the transition
         next_obs, _, terminated, truncated, info = env.step(action)
@@ -904,86 +841,43 @@ def main(args: Args) -> dict:
         s = vlm.encode_images(frame[None])[0]  # transition t carries s_{t+1} = e(o_{t+1})
         s_k = store_frame(rb, ep, i, s, s_g[0], args.k)
         with torch.no_grad():  # the rewards of the time, for the log only: SAC recomputes its rewards
-            r_P_now, r_D_now = pos_heads(s[None], g)[0], dir_heads(directional_input(s, s - s_k)[None], d)[0]
-        ep.add(i, s, bool(success), r_P_now, r_D_now, (obs, action, next_obs, success) if saver else None)
-        if args.capture_video and len(log) % args.video_interval == 0:
+            r_P_now, r_D_now = pos_heads(s[None], g)[0], dir_heads(s[None], (s - s_k)[None], d)[0]
+        ep.add(i, s, bool(success), r_P_now, r_D_now, (obs, action, next_obs, success) if args.save_positives else None)
+        if args.capture_video and episode % args.video_interval == 0:
             frames.append(frame)
         obs = next_obs
 
         if terminated or truncated:
             # ALGO LOGIC: the episode's frames go to the positive or negative ring; Stage 2 and relay-off are for good
             add_episode_to_ranking_buffers(ep, positives, negatives, args.lag_gap, args.k)
-            stage = 2 if positives.num_valid() > 0 else 1
+            stage = stage_of(positives)
             relay_on = relay_on and len(positives) < args.relay_off_positives
-
-            # TRY NOT TO MODIFY: record the episode, then start the next one
-            row = log_episode(writer, log, run_dir, args, ep, global_step + 1, stage, relay_on, progress.elapsed(),
-                              frames)
-            if row["success"] and saver is not None:
-                saver.add(ep.transitions, ep.emb[: ep.t + 1])
-            if args.stop_after_successes is not None and sum(log.successes) >= args.stop_after_successes:
-                print(f"stopping: {sum(log.successes)} successful episodes (--stop-after-successes)")
+            episode += 1
+            if log_episode(run, args, ep, global_step + 1, stage, relay_on, frames):
                 break
             obs, relay_freq, frames = reset_episode(env, render, vlm, rb, ep), random.choice(RELAY_FREQS), []
 
         # ALGO LOGIC: training: one head update and one SAC update per env step
         if global_step >= args.learning_starts:
             batch = rb.sample(args.batch_size)
-            loss_P, loss_D, batch_r = head_losses(stage, pos_heads, dir_heads, batch, positives, negatives, s_g, g, d,
-                                                  args)
-            with torch.no_grad():  # the SAC reward from the stored embeddings, with the heads before this step's update
-                if batch_r is None:
-                    r_P = pos_heads(batch["s"], g)
-                    (r_D,) = dir_heads.changes(batch["s"], [batch["s"] - batch["s_k"]], d)  # Eq. 2
-                else:  # Stage 1: the losses' own forward of the batch
-                    r_P, r_D = (r.detach() for r in batch_r)
+            with torch.no_grad():  # Eq. 8's reward from the stored embeddings, with the heads before this step's update
+                r_P, r_D = pos_heads(batch["s"], g), dir_heads(batch["s"], batch["s"] - batch["s_k"], d)
                 rewards = shaped_reward(batch["r_task"], r_P, r_D, args.rho, args.lam)
+            loss_P, loss_D = head_losses(stage, pos_heads, dir_heads, batch, positives, negatives, s_g, g, d, args)
             head_optimizer.zero_grad()
             (loss_P + loss_D).backward()  # L = L^P + L^D
             head_optimizer.step()
             losses = agent.update(batch["obs"], batch["actions"], rewards, batch["next_obs"], batch["dones"])
             if relay_on:  # the relay agent: same batch, task reward only
                 relay_agent.update(batch["obs"], batch["actions"], batch["r_task"], batch["next_obs"], batch["dones"])
+            run.log_scalars(global_step, {**{f"losses/{k}": v for k, v in losses.items()},
+                                          f"losses/head_positional_stage{stage}": loss_P,
+                                          f"losses/head_directional_stage{stage}": loss_D,
+                                          "rewards/r_P_batch_mean": r_P.mean(), "rewards/r_D_batch_mean": r_D.mean()})
+        run.step_end(global_step, terminated or truncated, stage=stage)  # progress, checkpoints, preemption
 
-            if (global_step + 1) % args.log_every == 0:  # the only host syncs of the training loop
-                losses.update({f"head_positional_stage{stage}": loss_P, f"head_directional_stage{stage}": loss_D})
-                for name, value in losses.items():
-                    writer.add_scalar(f"losses/{name}", value.item(), global_step + 1)
-                writer.add_scalar("rewards/r_P_batch_mean", r_P.mean().item(), global_step + 1)
-                writer.add_scalar("rewards/r_D_batch_mean", r_D.mean().item(), global_step + 1)
-
-        # TRY NOT TO MODIFY: progress, checkpoints, preemption (at a step boundary)
-        if (global_step + 1) % args.log_every == 0:
-            sps = progress.mark(global_step + 1)
-            ras = records.running_average_success(log.successes, args.ras_window)[-1] if len(log) else 0.0
-            print(progress.line(global_step + 1, sps, success=f"{ras:.3f}", stage=stage), flush=True)
-            writer.add_scalar("charts/SPS", sps, global_step + 1)
-        periodic = args.checkpoint_every > 0 and (terminated or truncated) and len(log) % args.checkpoint_every == 0
-        if periodic or stop.requested:
-            saves.save(global_step + 1, loop_state())
-            if stop.requested:
-                stop.exit(run_dir, log, writer, render)
-
-    # TRY NOT TO MODIFY: the run's records
-    stop.restore()
-    saves.finish(steps_done, loop_state())
-    render.close()
-    wall_time, sps = progress.elapsed(), progress.rate(steps_done)
-    extra = {**start, "vlm_dim": vlm.dim, "vlm_dtype": str(vlm.dtype).split(".")[-1],
-             "vlm_fingerprint": vlm.fingerprint,
-             "positive_frames": len(positives), "negative_frames": len(negatives)}
-    if saver is not None:
-        extra.update(positives_saved=len(saver.episodes), positives_asked=args.stop_after_successes)
-        if args.stop_after_successes is not None and len(saver.episodes) < args.stop_after_successes:
-            where = f"are in {args.save_positives}" if saver.episodes else "were saved: no positives file was written"
-            print(f"warning: Stage 1 came short: {len(saver.episodes)} of the {args.stop_after_successes} successful "
-                  f"episodes asked for {where} (the budget ran out first)")
-    summary = records.write_summary(run_dir, args, log, sps, wall_time, extra)
-    log.close()
-    writer.close()
-    print(f"done: {run_dir} ras_at_budget={summary['ras_at_budget']} ttfs={summary['ttfs']} sps={sps:.1f} "
-          f"wall_time={records.hms(wall_time)}")
-    return summary
+    return run.finish({"vlm_dim": vlm.dim, "vlm_dtype": vlm.dtype_name, "vlm_fingerprint": vlm.fingerprint,
+                       "positive_frames": len(positives), "negative_frames": len(negatives)})
 
 
 if __name__ == "__main__":

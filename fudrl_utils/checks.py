@@ -166,3 +166,44 @@ def check_fits_memory(nbytes: int, what: str, cuda: bool) -> None:
         total, where = os.sysconf("SC_PHYS_PAGES") * os.sysconf("SC_PAGE_SIZE"), "this machine's memory"
     if nbytes > total:
         fail(f"{what} needs {nbytes / 1e9:.1f} GB, more than {where} ({total / 1e9:.1f} GB)")
+
+
+# What every script checks: the SAC and run settings (a script adds its own ranges to these)
+RUN_RANGES = {  # every float must also be finite
+    "seed": "[0, 4294967295]", "video_interval": "[1, inf)", "checkpoint_every": "[0, inf)",
+    "total_timesteps": "[1, inf)",
+    "buffer_size": "[1, inf)", "gamma": "[0, 1]", "tau": "(0, 1]", "batch_size": "[1, inf)",
+    "learning_starts": "[0, inf)", "policy_lr": "(0, inf)", "q_lr": "(0, inf)", "alpha_lr": "(0, inf)",
+    "target_entropy_scale": "[0, inf)", "num_preload": "[1, inf)", "log_every": "[1, inf)", "ras_window": "[1, inf)",
+}
+
+
+def check_run_args(args, ranges: dict, buffer_rows: int, buffer_holds: str, row_bytes: int) -> None:
+    """The checks of every script, in one line each: the ranges, the exp name, a budget past learning_starts, a
+    replay buffer of at least `buffer_rows` rows (`buffer_holds` says what they are for) that fits in memory at
+    `row_bytes` a row, wandb when tracked, the positives file, a writable output folder."""
+    check_ranges(args, ranges)
+    check_exp_name(args.exp_name)
+    if args.total_timesteps <= args.learning_starts:
+        fail(f"--total-timesteps ({args.total_timesteps}) must exceed --learning-starts ({args.learning_starts}): "
+             "no update would ever run")
+    if args.buffer_size < buffer_rows:
+        fail(f"--buffer-size {args.buffer_size} must hold {buffer_holds}")
+    check_fits_memory(args.buffer_size * row_bytes, f"--buffer-size {args.buffer_size}", args.cuda)
+    if args.track:
+        check_importable("wandb", "track")
+    check_file(args.preload_positives, "--preload-positives")
+    if args.resume is None:
+        check_writable_dir(args.output_dir, "--output-dir")
+
+
+def check_text_length(text: str, flag_name: str) -> None:
+    """A text longer than the VLM's context (CLIP's 77 tokens, start and end included) would be cut without a word
+    by open_clip's tokenizer: refuse it, with its count."""
+    from open_clip.tokenizer import _tokenizer
+
+    limit = 77
+    n = len(_tokenizer.encode(text)) + 2  # with the start and end tokens
+    if n > limit:
+        fail(f"{flag_name}: {text[:40]!r}... is {n} tokens long, over the VLM's context of {limit} (start and end "
+             "included); the tokenizer would cut it: shorten it")

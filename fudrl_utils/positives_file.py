@@ -76,6 +76,19 @@ def load(path: str, task: str, seed: int, num_episodes: Optional[int], episode_s
     return {"meta": meta, "episodes": episodes, "path": path}
 
 
+def load_for_run(args, episode_steps: int, pipeline: Optional[dict] = None, texts: Optional[dict] = None) -> dict:
+    """--preload-positives read and checked before any heavy work: task, seed, episodes, the replay buffer's room,
+    and for a VLM script (`pipeline` given) the VLM label, the image pipeline and the texts. The VLM's weights are
+    checked once it is loaded (`check_vlm`)."""
+    vlm = args.vlm if pipeline is not None else None
+    preload = load(args.preload_positives, args.task, args.seed, args.num_preload, episode_steps, vlm)
+    if pipeline is not None:
+        check_pipeline(preload["meta"], pipeline)
+        check_texts(preload["meta"], texts)
+    check_fits(preload, args.buffer_size)
+    return preload
+
+
 def check_fits(preload: dict, buffer_size: int) -> None:
     n = sum(len(ep["success"]) for ep in preload["episodes"])
     if n > buffer_size:

@@ -117,18 +117,33 @@ def package_versions() -> dict:
     return out
 
 
-def git_commit() -> Optional[str]:
-    """HEAD of this checkout, with "-dirty" when it has uncommitted changes."""
+def git_state() -> dict:
+    """HEAD of this checkout and whether tracked files have uncommitted changes (None, None outside git)."""
     try:
         here = Path(__file__).resolve().parents[1]
 
         def git(*cmd):
-            return subprocess.run(["git", *cmd], cwd=here, capture_output=True, text=True, timeout=5).stdout
+            return subprocess.run(["git", *cmd], cwd=here, capture_output=True, text=True, timeout=5).stdout.strip()
 
-        commit = git("rev-parse", "HEAD").strip()
-        return (commit + ("-dirty" if git("status", "--porcelain", "--untracked-files=no").strip() else "")) or None
+        commit = git("rev-parse", "HEAD") or None
+        return {"git_commit": commit, "git_dirty": bool(git("status", "--porcelain", "--untracked-files=no"))
+                if commit else None}
     except Exception:
-        return None
+        return {"git_commit": None, "git_dirty": None}
+
+
+START = "start.json"  # the run's start record, written as the run folder is made
+
+
+def write_start(run_dir: Path, args) -> dict:
+    """The code a run starts with (commit and dirty flag), recorded at once in the run folder: a tree changed during
+    a long run, or a run killed before its end, still tells which code made it. A resumed run keeps its record."""
+    path = run_dir / START
+    if path.is_file():
+        return json.loads(path.read_text())
+    start = {**git_state(), "started": time.strftime("%Y-%m-%dT%H:%M:%S%z"), "args": asdict(args)}
+    path.write_text(json.dumps(start, indent=2))
+    return start
 
 
 def write_summary(run_dir: Path, args, log: EpisodeLog, sps: float, wall_time: float, extra: dict) -> dict:
@@ -144,9 +159,13 @@ def write_summary(run_dir: Path, args, log: EpisodeLog, sps: float, wall_time: f
         "sps": sps,
         "wall_time_s": round(wall_time, 1),
         "versions": package_versions(),
-        "git_commit": git_commit(),
         **extra,
     }
+    start = json.loads((run_dir / START).read_text()) if (run_dir / START).is_file() else {}
+    summary.update(git_commit=start.get("git_commit"), git_dirty=start.get("git_dirty"))
+    end = git_state()
+    if (end["git_commit"], end["git_dirty"]) != (summary["git_commit"], summary["git_dirty"]):
+        summary["git_at_end"] = end  # the tree changed while the run ran
     tmp = run_dir / "summary.json.tmp"
     tmp.write_text(json.dumps(summary, indent=2))
     os.replace(tmp, run_dir / "summary.json")
@@ -201,8 +220,8 @@ def start_block(run_dir: Path, device: torch.device, cuda_asked: bool, extra: Op
             "load_avg_1min": round(load, 2)}
     print("-" * 100)
     print(f"run folder    {run_dir}")
-    print(f"device        {info['device_name']}" + (" (CUDA)" if device.type == "cuda" else
-                                                    f" (native bfloat16: {'yes' if info['cpu_native_bf16'] else 'no'})"))
+    bf16 = f"native bfloat16: {'yes' if info['cpu_native_bf16'] else 'no'}"
+    print(f"device        {info['device_name']} ({'CUDA' if device.type == 'cuda' else bf16})")
     if device.type == "cpu" and cuda_asked:
         print("              CUDA is not available: THIS RUN IS ON THE CPU (pass --no-cuda to silence this line)")
     print(f"torch threads {info['torch_threads']} on {cores} cores; load average {load:.2f}")
@@ -278,6 +297,7 @@ def open_run(args, device: torch.device, ckpt: Optional[dict], extra: Optional[d
     (continued without duplicate steps on resume). Returns (run_dir, writer, start info)."""
     run_name = f"{args.task}__{args.exp_name}__{args.seed}__{int(time.time())}"
     run_dir = Path(args.resume) if ckpt else make_run_dir(args.output_dir, run_name)
+    write_start(run_dir, args)
     info = start_block(run_dir, device, args.cuda, extra)
     if args.track:
         import wandb

@@ -161,7 +161,7 @@ def without_rendering(module, monkeypatch) -> None:
     """Run `module.main` without MuJoCo rendering: FakeRenderer frames, and a random goal frame o_g in place of
     the scripted expert's episode. Everything else (env, VLM, heads, SAC, buffers, records) is the script's own."""
     monkeypatch.setattr(module, "FrameRenderer", FakeRenderer)
-    monkeypatch.setattr(module, "goal_frame", lambda env, render, task: render())
+    monkeypatch.setattr(module, "run_expert", lambda env, task: None)
 
 
 # ---------------------------------------------------------------------------------------------------------------

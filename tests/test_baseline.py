@@ -20,9 +20,9 @@ from fudrl_utils import positives_file
 
 
 def git_head():
+    """(HEAD, whether tracked files have uncommitted changes), asked of git here."""
     git = lambda *cmd: subprocess.run(["git", *cmd], cwd=ROOT, capture_output=True, text=True).stdout.strip()  # noqa: E731
-    dirty = git("status", "--porcelain", "--untracked-files=no")
-    return git("rev-parse", "HEAD") + ("-dirty" if dirty else "")
+    return git("rev-parse", "HEAD"), bool(git("status", "--porcelain", "--untracked-files=no"))
 
 
 @pytest.mark.runs("base")
@@ -57,7 +57,9 @@ def test_smoke_run_outputs(runs):
     assert summary["ttfs"] == (successes.index(1) + 1 if 1 in successes else None)
     assert summary["sps"] > 0
     assert summary["versions"]["torch"] == torch.__version__ and torch.__version__.startswith(version("torch"))
-    assert summary["git_commit"] == git_head()
+    assert (summary["git_commit"], summary["git_dirty"]) == git_head()  # recorded at start, in start.json too
+    start = json.loads((run.run_dir / "start.json").read_text())
+    assert (start["git_commit"], start["git_dirty"]) == git_head() and start["args"]["task"] == "door-open"
 
 
 @pytest.mark.runs("base_preload")

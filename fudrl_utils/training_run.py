@@ -1,0 +1,128 @@
+"""A run's life around the training loop: its folder, log, progress, checkpoints, preemption and records.
+
+The scripts' `main` holds the algorithm; one `Run` holds the rest, behind four calls:
+
+    run = Run(args, __file__, device, ckpt, start_lines)    # the run folder, the start block, TensorBoard
+    loop = run.track(env, nets, agent, dims, loop_state)     # checkpoints of these objects; on resume, put back
+    run.episode_end(global_step, success, ...)               # episodes.csv, the console, TensorBoard, positives
+    run.step_end(global_step, episode_ended)                 # progress, checkpoints, preemption at the boundary
+    run.finish(extra)                                        # summary.json
+
+It reads nothing of the method: the script hands it the episode's fields and the loop's counters.
+"""
+from pathlib import Path
+from typing import Callable, Optional
+
+import numpy as np
+
+from . import PROJECT_VERSION, positives_file, records, resume
+
+
+class Run:
+    def __init__(self, args, script_file: str, device, ckpt: Optional[dict], start_lines: Optional[dict] = None):
+        self.args, self.script, self.ckpt = args, script_file, ckpt
+        self.dir, self.writer, self.start = records.open_run(args, device, ckpt, start_lines)
+        self.saver, self.to_close = None, []
+
+    def save_positives(self, vlm, pipeline: dict, texts: dict) -> None:
+        """--save-positives (if given): every successful episode goes to the positives file, rewritten after each
+        one, with what it was made with (the VLM, the image pipeline, the texts)."""
+        if not self.args.save_positives:
+            return
+        args = self.args
+        meta = {"task": args.task, "seed": args.seed, "vlm": args.vlm, "vlm_fingerprint": vlm.fingerprint,
+                "emb_dim": vlm.dim, "image": pipeline, "project_version": PROJECT_VERSION, **texts}
+        self.saver = positives_file.Writer(args.save_positives, meta)
+        if self.ckpt is None:  # --overwrite: an old file must not outlive a run that saves nothing
+            Path(self.args.save_positives).unlink(missing_ok=True)
+
+    def track(self, env, nets: dict, agent: dict, dims: tuple, fields: list, loop_state: Callable[[], dict],
+              close: tuple = ()) -> Optional[dict]:
+        """Checkpoint `nets` (and `agent` into agent.pt) with the loop's counters that `loop_state()` returns; on
+        resume put their state back and return the counters the checkpoint holds. `close`: what a signal's exit
+        and the end of the run close (the renderer)."""
+        self.saves = resume.Checkpointer(self.dir, self.script, self.args, env, nets=nets, agent=agent, dims=dims)
+        loop = self.saves.restore(self.ckpt) if self.ckpt is not None else None
+        if loop is not None and self.saver is not None:
+            self.saver.episodes = loop["saved_episodes"]
+        self.log = records.EpisodeLog(self.dir / "episodes.csv", fields, keep_rows=loop and loop["log_rows"])
+        self.start_step = self.steps_done = loop["global_step"] if loop else 0
+        self.progress = records.Progress(self.args.total_timesteps, self.start_step, loop["elapsed"] if loop else 0.0,
+                                         learning_starts=self.args.learning_starts)
+        self.stop = resume.Preemption()
+        self.loop_state, self.to_close = loop_state, [c for c in close if c is not None]
+        return loop
+
+    def state(self) -> dict:
+        saved = self.saver and self.saver.episodes
+        return {**self.loop_state(), "elapsed": self.progress.elapsed(), "log_rows": len(self.log),
+                "saved_episodes": saved}
+
+    def episode_end(self, global_step: int, success: np.ndarray, episodic_return: float, frames: list,
+                    trace: Optional[dict] = None, transitions: Optional[tuple] = None, **fields) -> bool:
+        """A finished episode everywhere it goes (episodes.csv, its reward trace, the console, TensorBoard: fields
+        named r_* under rewards/, stage and relay under charts/, the GIF), and a successful one into the positives
+        file (`transitions`: the episode's (obs, action, next_obs, success) and its frame embeddings). Returns
+        whether the run stops here (--stop-after-successes)."""
+        self.steps_done = global_step
+        success = np.asarray(success, dtype=bool)
+        row = {"global_step": global_step, "episode": len(self.log) + 1,
+               "success": int(success.any()),  # success at any step (authors' code)
+               "first_success_step": int(np.argmax(success)) + 1 if success.any() else "",
+               "episodic_return": round(float(episodic_return), 4), **fields,
+               "wall_time": round(self.progress.elapsed(), 2)}
+        records.log_episode(self.writer, self.log, self.dir, row, self.args.ras_window,
+                            trace and {**trace, "success": success}, frames,
+                            charts=[k for k in fields if k in ("stage", "relay")],
+                            rewards=[k for k in fields if k.startswith("r_")])
+        if row["success"] and self.saver is not None:
+            self.saver.add(*transitions)
+        wanted = getattr(self.args, "stop_after_successes", None)
+        if wanted is not None and sum(self.log.successes) >= wanted:
+            print(f"stopping: {sum(self.log.successes)} successful episodes (--stop-after-successes)")
+            return True
+        return False
+
+    def log_scalars(self, global_step: int, scalars: dict) -> None:
+        """Every --log-every steps: the tensors of `scalars` ({tag: value}) to TensorBoard (the loop's only host
+        syncs)."""
+        if (global_step + 1) % self.args.log_every == 0:
+            for tag, value in scalars.items():
+                self.writer.add_scalar(tag, value.item(), global_step + 1)
+
+    def step_end(self, global_step: int, episode_ended: bool, **shown) -> None:
+        """At the step boundary: the progress line every --log-every steps (with `shown`), a checkpoint every
+        --checkpoint-every episodes, and on SIGTERM / SIGINT a checkpoint and the exit."""
+        step = self.steps_done = global_step + 1
+        if step % self.args.log_every == 0:
+            sps = self.progress.mark(step)
+            ras = records.running_average_success(self.log.successes, self.args.ras_window)[-1] if self.log else 0.0
+            print(self.progress.line(step, sps, success=f"{ras:.3f}", **shown), flush=True)
+            self.writer.add_scalar("charts/SPS", sps, step)
+        every = self.args.checkpoint_every
+        if every > 0 and episode_ended and len(self.log) % every == 0 or self.stop.requested:
+            self.saves.save(step, self.state())
+            if self.stop.requested:
+                self.stop.exit(self.dir, self.log, self.writer, *self.to_close)
+
+    def finish(self, extra: Optional[dict] = None) -> dict:
+        """The end: the last checkpoint or agent.pt, summary.json, and the closing line."""
+        self.stop.restore()
+        self.saves.finish(self.steps_done, self.state())
+        for thing in self.to_close:
+            thing.close()
+        wall_time, sps = self.progress.elapsed(), self.progress.rate(self.steps_done)
+        extra = {**self.start, **(extra or {})}
+        if self.saver is not None:
+            saved, asked = len(self.saver.episodes), self.args.stop_after_successes
+            extra.update(positives_saved=saved, positives_asked=asked)
+            if asked is not None and saved < asked:
+                where = f"are in {self.args.save_positives}" if saved else "were saved: no positives file was written"
+                print(f"warning: Stage 1 came short: {saved} of the {asked} successful episodes asked for {where} "
+                      "(the budget ran out first)")
+        summary = records.write_summary(self.dir, self.args, self.log, sps, wall_time, extra)
+        self.log.close()
+        self.writer.close()
+        print(f"done: {self.dir} ras_at_budget={summary['ras_at_budget']} ttfs={summary['ttfs']} sps={sps:.1f} "
+              f"wall_time={records.hms(wall_time)}")
+        return summary
