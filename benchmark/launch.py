@@ -48,6 +48,8 @@ class Options:
     workers: int = 1
     """runs at once on this machine; with more than 1, each run's output goes to OUTPUT_DIR/logs/{run}.log and each
     gets OMP_NUM_THREADS = cores / workers (unless set)"""
+    exp_names: tuple[str, ...] = ()
+    """only the rows of the experiment with these exp names (default: every row)"""
     seeds: tuple[int, ...] = PAPER_SEEDS
     tasks: tuple[str, ...] = PAPER_TASKS
     """any MetaWorld v3 task names, short or -v3"""
@@ -265,10 +267,15 @@ def build_runs(opts: Options) -> list:
     texts = task_texts(opts, tasks)
     check_texts(experiment, tasks, texts)
 
+    rows = [row for row in experiment.rows if not opts.exp_names or row.exp_name in opts.exp_names]
+    unknown = sorted(set(opts.exp_names) - {row.exp_name for row in experiment.rows})
+    if unknown:
+        fail(f"--exp-names {' '.join(unknown)}: not a row of {opts.experiment} "
+             f"({', '.join(row.exp_name for row in experiment.rows)})")
     runs = []
     for task in tasks:
         for seed in opts.seeds:
-            for row in experiment.rows:
+            for row in rows:
                 runs.append(make_run(opts, experiment, row, task, seed, texts.get(task, {}), extra))
     return runs
 

@@ -139,6 +139,8 @@ def test_options(commands):
     assert all(c["python"] == "py" and c["--output-dir"] == "/tmp/x" and c["--total-timesteps"] == "1000"
                for c in cmds)
     assert all(c["--preload-positives"] == f"/p/{c['--task']}__1.npz" and c["--num-preload"] == "7" for c in cmds)
+    cmds = commands("table3", "--exp-names", "sac", "fudrl_rho0.05_lam80", "--seeds", "2", "--tasks", "push")
+    assert [(c["script"], c["--exp-name"]) for c in cmds] == [(SAC, "sac"), (FUDRL, "fudrl_rho0.05_lam80")]
 
 
 def test_extra_goes_to_the_scripts_that_take_it(launch):
@@ -167,6 +169,9 @@ def test_extra_goes_to_the_scripts_that_take_it(launch):
                   "table4, table5, table6, table7, or positives\n"),
     (("table1", "--tasks", "door-opne"), "error: unknown task 'door-opne': not a MetaWorld v3 task (closest: "),
     (("table1", "--workers", "0"), "error: --workers must be a positive integer, got 0\n"),
+    (("table3", "--exp-names", "sac", "fudrl"),
+     "error: --exp-names fudrl: not a row of table3 (sac, furl_rho1.0, fudrl_rho0.05_lam30, fudrl_rho0.05_lam80, "
+     "fudrl_rho0.05_lam150)\n"),
     (("table3", "--tasks", "door-close", "--goal-texts", "door-close=close a door"),
      "error: task 'door-close' has no baseline text l_b for sac_fudrl.py: give it with --baseline-texts "
      "door-close='...' or in --texts-file ({\"door-close\": {\"baseline_text\": \"...\"}})\n"),
