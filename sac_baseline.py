@@ -319,9 +319,7 @@ def main(args: Args) -> dict:
     # TRY NOT TO MODIFY: checks, then the run folder (a start that fails writes nothing)
     args, ckpt = resume.resume_args(args, Args(), Path(__file__).stem) if args.resume else (args, None)
     check_args(args)
-    preload = None
-    if args.preload_positives and ckpt is None:  # read and check before any heavy work: the state part only
-        preload = positives_file.load_for_run(args, MAX_EPISODE_STEPS)
+    preload = positives_file.load_for_run(args, ckpt, MAX_EPISODE_STEPS)  # None: nothing to preload
     device = records.pick_device(args.cuda)
     run = training_run.Run(args, __file__, device, ckpt)
 
@@ -383,7 +381,7 @@ def main(args: Args) -> dict:
         if global_step >= args.learning_starts:
             batch = rb.sample(args.batch_size)
             losses = agent.update(batch["obs"], batch["actions"], batch["r_task"], batch["next_obs"], batch["dones"])
-            run.log_scalars(global_step, {f"losses/{k}": v for k, v in losses.items()})
+            run.log_scalars(global_step, losses)
         run.step_end(global_step, terminated or truncated)  # progress, checkpoints, preemption
 
     return run.finish()

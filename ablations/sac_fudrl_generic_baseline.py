@@ -770,17 +770,14 @@ def main(args: Args) -> dict:
     args, ckpt = resume.resume_args(args, Args(), Path(__file__).stem) if args.resume else (args, None)
     check_args(args)
     texts = {"goal_text": args.goal_text, "baseline_text": args.baseline_text}  # l_g, l_b
-    preload = None
-    if args.preload_positives and ckpt is None:
-        preload = positives_file.load_for_run(args, MAX_EPISODE_STEPS, image_pipeline(args), texts)
+    preload = positives_file.load_for_run(args, ckpt, MAX_EPISODE_STEPS, image_pipeline(args), texts)  # or None
     env = make_env(args.task, args.seed)
     run_expert(env, args.task)  # o_g's rollout, once: a failing expert writes nothing; o_g is rendered below
     device = records.pick_device(args.cuda)
     vlm = load_vlm(args.vlm, args.vlm_checkpoint, args.seed, device, args.vlm_dtype)  # no weights: one line, in seconds
     if preload is not None:
         positives_file.check_vlm(preload["meta"], vlm.dim, vlm.fingerprint, args.vlm)
-    vlm_line = f"{args.vlm} ({vlm.dim}-d, image tower in {vlm.dtype_name})"
-    run = training_run.Run(args, __file__, device, ckpt, {"VLM": vlm_line, **texts})  # the run folder, its records
+    run = training_run.Run(args, __file__, device, ckpt, vlm, texts)  # the run folder and its records
 
     # TRY NOT TO MODIFY: seeding
     random.seed(args.seed)
@@ -816,10 +813,11 @@ def main(args: Args) -> dict:
                                 "positives": positives, "negatives": negatives, "ep": ep},
                      agent={"actor": agent.actor, "qf": agent.qf, "pos_heads": pos_heads, "dir_heads": dir_heads},
                      dims=(obs_dim, act_dim, vlm.dim), fields=EPISODE_FIELDS, close=(render,),
-                     loop_state=lambda: {"stage": stage, "relay_on": relay_on, "obs": obs, "relay_freq": relay_freq})
-    if loop is not None:
+                     loop_state=lambda: {"stage": stage, "relay_on": relay_on, "obs": obs, "relay_freq": relay_freq,
+                                         "episode": episode})
+    if loop is not None:  # resumed: the loop's counters at the checkpoint
         stage, relay_on, obs, relay_freq, episode = (loop[k] for k in ("stage", "relay_on", "obs", "relay_freq",
-                                                                       "log_rows"))
+                                                                        "episode"))
     print(f"stage {stage}, relay {'on' if relay_on else 'off'}")
 
     # TRY NOT TO MODIFY: start the game
@@ -870,10 +868,8 @@ def main(args: Args) -> dict:
             losses = agent.update(batch["obs"], batch["actions"], rewards, batch["next_obs"], batch["dones"])
             if relay_on:  # the relay agent: same batch, task reward only
                 relay_agent.update(batch["obs"], batch["actions"], batch["r_task"], batch["next_obs"], batch["dones"])
-            run.log_scalars(global_step, {**{f"losses/{k}": v for k, v in losses.items()},
-                                          f"losses/head_positional_stage{stage}": loss_P,
-                                          f"losses/head_directional_stage{stage}": loss_D,
-                                          "rewards/r_P_batch_mean": r_P.mean(), "rewards/r_D_batch_mean": r_D.mean()})
+            losses.update({f"head_positional_stage{stage}": loss_P, f"head_directional_stage{stage}": loss_D})
+            run.log_scalars(global_step, losses, rewards={"r_P_batch_mean": r_P.mean(), "r_D_batch_mean": r_D.mean()})
         run.step_end(global_step, terminated or truncated, stage=stage)  # progress, checkpoints, preemption
 
     return run.finish({"vlm_dim": vlm.dim, "vlm_dtype": vlm.dtype_name, "vlm_fingerprint": vlm.fingerprint,

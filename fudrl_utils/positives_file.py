@@ -76,10 +76,14 @@ def load(path: str, task: str, seed: int, num_episodes: Optional[int], episode_s
     return {"meta": meta, "episodes": episodes, "path": path}
 
 
-def load_for_run(args, episode_steps: int, pipeline: Optional[dict] = None, texts: Optional[dict] = None) -> dict:
+def load_for_run(args, ckpt: Optional[dict], episode_steps: int, pipeline: Optional[dict] = None,
+                 texts: Optional[dict] = None) -> Optional[dict]:
     """--preload-positives read and checked before any heavy work: task, seed, episodes, the replay buffer's room,
     and for a VLM script (`pipeline` given) the VLM label, the image pipeline and the texts. The VLM's weights are
-    checked once it is loaded (`check_vlm`)."""
+    checked once it is loaded (`check_vlm`). None without --preload-positives, and on resume (`ckpt`: the replay
+    buffer comes back from the checkpoint)."""
+    if not args.preload_positives or ckpt is not None:
+        return None
     vlm = args.vlm if pipeline is not None else None
     preload = load(args.preload_positives, args.task, args.seed, args.num_preload, episode_steps, vlm)
     if pipeline is not None:

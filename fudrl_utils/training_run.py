@@ -2,7 +2,7 @@
 
 The scripts' `main` holds the algorithm; one `Run` holds the rest, behind four calls:
 
-    run = Run(args, __file__, device, ckpt, start_lines)    # the run folder, the start block, TensorBoard
+    run = Run(args, __file__, device, ckpt, vlm, texts)     # the run folder, the start block, TensorBoard
     loop = run.track(env, nets, agent, dims, loop_state)     # checkpoints of these objects; on resume, put back
     run.episode_end(global_step, success, ...)               # episodes.csv, the console, TensorBoard, positives
     run.step_end(global_step, episode_ended)                 # progress, checkpoints, preemption at the boundary
@@ -19,9 +19,11 @@ from . import PROJECT_VERSION, positives_file, records, resume
 
 
 class Run:
-    def __init__(self, args, script_file: str, device, ckpt: Optional[dict], start_lines: Optional[dict] = None):
+    def __init__(self, args, script_file: str, device, ckpt: Optional[dict], vlm=None, texts: Optional[dict] = None):
+        """`vlm` and `texts` (l_g, l_b): shown in the start block of a VLM script."""
         self.args, self.script, self.ckpt = args, script_file, ckpt
-        self.dir, self.writer, self.start = records.open_run(args, device, ckpt, start_lines)
+        lines = {"VLM": f"{args.vlm} ({vlm.dim}-d, image tower in {vlm.dtype_name})", **texts} if vlm else None
+        self.dir, self.writer, self.start = records.open_run(args, device, ckpt, lines)
         self.saver, self.to_close = None, []
 
     def save_positives(self, vlm, pipeline: dict, texts: dict) -> None:
@@ -83,12 +85,13 @@ class Run:
             return True
         return False
 
-    def log_scalars(self, global_step: int, scalars: dict) -> None:
-        """Every --log-every steps: the tensors of `scalars` ({tag: value}) to TensorBoard (the loop's only host
-        syncs)."""
+    def log_scalars(self, global_step: int, losses: dict, rewards: Optional[dict] = None) -> None:
+        """Every --log-every steps: the tensors of `losses` and `rewards` ({name: value}) to TensorBoard under
+        losses/ and rewards/ (the training loop's only host syncs)."""
         if (global_step + 1) % self.args.log_every == 0:
-            for tag, value in scalars.items():
-                self.writer.add_scalar(tag, value.item(), global_step + 1)
+            for prefix, scalars in (("losses", losses), ("rewards", rewards or {})):
+                for name, value in scalars.items():
+                    self.writer.add_scalar(f"{prefix}/{name}", value.item(), global_step + 1)
 
     def step_end(self, global_step: int, episode_ended: bool, **shown) -> None:
         """At the step boundary: the progress line every --log-every steps (with `shown`), a checkpoint every

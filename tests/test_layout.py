@@ -1,0 +1,42 @@
+"""The scripts' layout: main stays short enough to read as Algorithm 1 and the files near CleanRL's size; --help never
+changes by accident (every flag's name, default and help text, against the files in tests/data/help/)."""
+import ast
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+VLM_SCRIPTS = ["sac_furl.py", "sac_fudrl.py", "ablations/sac_fudrl_dir_only.py",
+               "ablations/sac_fudrl_no_positional.py", "ablations/sac_fudrl_generic_baseline.py"]
+SCRIPTS = ["sac_baseline.py", *VLM_SCRIPTS]
+NON_BLANK = {"sac_fudrl.py": 760, "sac_furl.py": 680, "sac_baseline.py": 380}  # CleanRL's SAC: 324 lines in all
+MAIN_LINES = {"sac_baseline.py": 75, **{script: 110 for script in VLM_SCRIPTS}}  # the baseline's in proportion
+
+
+def main_lines(path: Path) -> int:
+    """Lines of `def main` from its `def` to its last statement."""
+    (main,) = [n for n in ast.parse(path.read_text()).body if isinstance(n, ast.FunctionDef) and n.name == "main"]
+    return main.end_lineno - main.lineno + 1
+
+
+@pytest.mark.parametrize("script", SCRIPTS)
+def test_sizes(script):
+    lines = (ROOT / script).read_text().splitlines()
+    assert len(lines) <= 900, f"{script}: {len(lines)} lines"
+    parent = NON_BLANK.get(script, NON_BLANK["sac_fudrl.py"] + 10)  # an ablation: its parent and its marked lines
+    assert sum(1 for line in lines if line.strip()) <= parent
+    assert main_lines(ROOT / script) <= MAIN_LINES[script]
+
+
+@pytest.mark.parametrize("script", SCRIPTS)
+def test_help_is_unchanged(script):
+    """`--help` at 120 columns, as tests/data/help/ holds it: a flag renamed, a default or a help text changed fails
+    here. After a deliberate change, rewrite the file with `COLUMNS=120 python SCRIPT --help > FILE`."""
+    env = {**os.environ, "COLUMNS": "120"}
+    out = subprocess.run([sys.executable, script, "--help"], cwd=ROOT, env=env, capture_output=True, text=True)
+    assert out.returncode == 0, out.stderr
+    assert out.stdout == (ROOT / "tests" / "data" / "help" / f"{Path(script).stem}.txt").read_text()
+
