@@ -1,4 +1,4 @@
-# make setup | test | test-fast | run | demo    (extra script arguments: make run ARGS="--seed 1")
+# make setup | test | test-fast | test-no-bf16 | run | demo    (extra script arguments: make run ARGS="--seed 1")
 
 PYTHON ?= python3
 VENV := .venv
@@ -9,18 +9,12 @@ TEST_FAST_CMD := $(PY) -m pytest -q -m "not slow" tests
 GL_PACKAGES := libegl1 libgl1 libegl-mesa0 libgl1-mesa-dri libglx-mesa0 libglvnd0
 SUDO := $(shell [ "$$(id -u)" = 0 ] || echo sudo)
 
-ifneq ($(wildcard sac_fudrl.py),)
 RUN_CMD := $(PY) sac_fudrl.py --task door-open --lam 80
 DEMO_CMD := $(PY) sac_fudrl.py --task door-open --vlm random:tiny --render-quality fast \
 	--total-timesteps 3000 --learning-starts 1000
 DEMO_NOTE := Its VLM has random weights (--vlm random:tiny): the VLM reward is meaningless.
-else
-RUN_CMD := $(PY) sac_baseline.py --task door-open
-DEMO_CMD := $(PY) sac_baseline.py --task door-open --total-timesteps 3000 --learning-starts 1000
-DEMO_NOTE := sac_fudrl.py is missing, so this runs the SAC baseline (task reward only, no VLM).
-endif
 
-.PHONY: setup gl-libs test test-fast run demo
+.PHONY: setup gl-libs test test-fast test-no-bf16 run demo
 
 setup: gl-libs $(STAMP)
 
@@ -46,6 +40,11 @@ test: setup
 # the edit loop: everything but the end-to-end runs (tests marked slow)
 test-fast: setup
 	$(TEST_FAST_CMD)
+
+# the suite as a CPU without native bfloat16 runs it (AVX2, as an AMD Zen 2): oneDNN capped, and the code's own
+# question (fudrl_utils.records.cpu_has_bf16) answers no, so the float32 image tower and its tests run
+test-no-bf16: setup
+	ONEDNN_MAX_CPU_ISA=AVX2 $(TEST_CMD)
 
 run: setup
 	$(RUN_CMD) $(ARGS)

@@ -3,7 +3,7 @@
 The "FuRL" rows of the FuD-RL paper ("Rewarding Change Beyond State: Directional VLM Rewards for
 Sample-Efficient Robot RL"), Tables I-III; the parent of sac_fudrl.py.
 Run:   python sac_furl.py --task door-open --rho 1.0 --seed 0
-Docs:  README.md (settings, implementation details, outputs). Plumbing (weights, files, records): fudrl_utils/.
+Docs:  README.md, docs/implementation.md (details, deviations). Plumbing (weights, files, records): fudrl_utils/.
 """
 import os
 
@@ -163,7 +163,7 @@ def make_env(task: str, seed: int):
 class FrameRenderer:
     """The corner2 camera at 256x256, turned upright and centre-cropped to 192x192 RGB (FuRL's view).
 
-    `fast` turns off MSAA, shadows and reflections (about 8x faster on a CPU, nearly the same picture);
+    `fast` turns off MSAA, shadows and reflections (several times faster on a CPU, nearly the same picture);
     `default` keeps MetaWorld's XML settings. One renderer per process: two MuJoCo GL contexts in one
     process corrupt each other's frames. Make it after the networks and their optimizers: importing triton (which
     torch's optimizers do on first use) once a Mesa EGL context exists crashes the process.
@@ -409,7 +409,7 @@ class SAC:
         self.qf = TwinQ(obs_dim, act_dim).to(device)
         self.qf_target = TwinQ(obs_dim, act_dim).to(device)
         self.qf_target.load_state_dict(self.qf.state_dict())
-        fused = True  # one fused kernel per optimizer step: several times faster than the default, on CPU and GPU
+        fused = True  # one fused kernel per optimizer step instead of one per parameter
         self.q_optimizer = torch.optim.Adam(self.qf.parameters(), lr=args.q_lr, fused=fused)
         self.actor_optimizer = torch.optim.Adam(self.actor.parameters(), lr=args.policy_lr, fused=fused)
         self.target_entropy = -args.target_entropy_scale * act_dim

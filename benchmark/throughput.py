@@ -57,7 +57,7 @@ Runs start from scratch (Stage 1, relay exploration on) unless `--preload`: then
 positives file (6 successful episodes of random fp16 embeddings: 3,000 positive frames under the scripts' default
 --preload-rule whole-episode, 2,940 of them valid anchors) and measure Stage 2 with relay off; the `stage` column
 says what was measured. Torch threads are left as the scripts leave them (set OMP_NUM_THREADS to change them, and
-OMP_WAIT_POLICY=ACTIVE to keep them spinning between frames: see README's "Throughput"; the header prints both and the
+OMP_WAIT_POLICY=ACTIVE to keep them spinning between frames: see docs/throughput.md; the header prints both and the
 machine's load average). An episode ends every 500 steps, and its end (logging, ranking
 buffers, reset) is in the window as often as it falls there (`episode_ends` in the JSON).
 """
