@@ -374,9 +374,8 @@ def test_array_task_passes_sigterm_on_and_requeues(tmp_path, state, requeued):
     fake.chmod(0o755)
     job = job_file(tmp_path, [run_entry(["true"]), run_entry([str(fake), "sac_furl.py", "--seed", "1"])])
     proc = array_task(job, fake_slurm(tmp_path, squeue_out=state), task_id=1)
-    for _ in range(200):
-        if (tmp_path / "started").exists():
-            break
+    end = time.time() + 120
+    while not (tmp_path / "started").exists() and time.time() < end:  # its trap set
         time.sleep(0.05)
     proc.send_signal(signal.SIGTERM)  # what --signal=B:TERM@LEAD sends the batch shell
     out, _ = proc.communicate(timeout=30)

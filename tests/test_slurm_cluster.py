@@ -218,6 +218,9 @@ class Submitted:
         return out
 
     def submit_all(self) -> None:
+        # the partition down while submitting (jobs queue, none starts), as on a busy cluster: Stage 1 is still
+        # queued when the Stage-2 table is submitted, however slowly the launcher starts here
+        self.cluster.run("scontrol", "update", "PartitionName=debug", "State=DOWN")
         # (b) seed 0 preempted by its 1-minute limit and the uninterrupted reference of seed 0; (c) seed 1 cancelled
         procs = {"preempt": self.launch("table1", "--seeds", 0, "--budget", PREEMPTED_BUDGET, "--time", 1,
                                         "--signal-lead", 40, "--extra", f"{TRAIN} --learning-starts 500"),
@@ -237,6 +240,7 @@ class Submitted:
             "table7", "--seeds", 0, 1, "--num-positives", 1, "--budget", 150,
             "--extra", f"{TRAIN} --learning-starts 100"))
         self.stage2_queued = self.cluster.run("squeue", "-h", "-j", self.jobs["stage2"], "-o", "%T|%r|%E").stdout
+        self.cluster.run("scontrol", "update", "PartitionName=debug", "State=UP")
 
     def job(self, job_id: str) -> list:
         """scontrol's record of each task of a job array: [{"ArrayTaskId": ..., "JobState": ...}, ...]."""
@@ -336,7 +340,7 @@ def test_stage2_waits_for_stage1_and_fails_in_one_line_where_it_came_short(submi
     s = submitted
     assert f"after job(s) {', '.join(sorted([s.jobs['expert'], s.jobs['stage1']]))}" in s.stage2_out.splitlines()[0]
     state, reason, dependency = s.stage2_queued.strip().split("|")
-    assert (state, reason) == ("PENDING", "Dependency"), s.stage2_queued
+    assert state == "PENDING" and reason in ("Dependency", "PartitionDown"), s.stage2_queued
     assert f"afterany:{s.jobs['expert']}" in dependency and f"afterany:{s.jobs['stage1']}" in dependency
     stage1_ends = [epoch(t["EndTime"]) for name in ("expert", "stage1") for t in s.wait(name)]
     assert [t["JobState"] for name in ("expert", "stage1") for t in s.job(s.jobs[name])] == ["COMPLETED"] * 2
