@@ -9,16 +9,16 @@ folder name and `episodes.csv` and listed under the tables. A folder that cannot
 not valid JSON or not a run's, episodes.csv missing beside a summary, cut short or not numbers) is skipped with
 a one-line warning naming it; the last line of the output counts them.
 
-Expected exp names (the benchmark/*.sh scripts set them; TABLES maps them to the paper's rows):
-    furl_scratch_rho0.05                 Table I, Fig. 3     table1.sh
-    furl_stage1_rho0.05                  Table I (the same runs, stopped after 50 successes)   stage1.sh
-    furl_rho{0.05,0.25,1.0,2.0,4.0}      Table II, Fig. 4    table2.sh
+Expected exp names (benchmark/launch.py EXPERIMENT sets them; TABLES maps them to the paper's rows):
+    furl_scratch_rho0.05                 Table I, Fig. 3     table1
+    furl_stage1_rho0.05                  Table I (the same runs, stopped after 50 successes)   stage1
+    furl_rho{0.05,0.25,1.0,2.0,4.0}      Table II, Fig. 4    table2
     sac, furl_rho1.0,
-    fudrl_rho0.05_lam{30,80,150}         Table III, Fig. 4   table3.sh
-    fudrl_generic_rho0.05_lam80          Tables IV, V, VI    table4.sh
-    fudrl_nopos_rho0.05_lam80            Table V             table5.sh
-    fudrl_generic_rho{1.0_lam4,2.0_lam2} Table VI            table6.sh
-    fudrl_dironly_rho0.05_lam30          Table VII           table7.sh
+    fudrl_rho0.05_lam{30,80,150}         Table III, Fig. 4   table3
+    fudrl_generic_rho0.05_lam80          Tables IV, V, VI    table4
+    fudrl_nopos_rho0.05_lam80            Table V             table5
+    fudrl_generic_rho{1.0_lam4,2.0_lam2} Table VI            table6
+    fudrl_dironly_rho0.05_lam30          Table VII           table7
 A finished run under its script's default exp name (sac_baseline, sac_furl, sac_fudrl, or an ablation's file name:
 a script started without --exp-name) is given the name above that its script and flags (summary.json's args) make:
 `sac_fudrl.py --rho 0.05 --lam 80 --preload-positives F` is fudrl_rho0.05_lam80, `sac_furl.py` without preloaded

@@ -351,6 +351,29 @@ def test_setting_name_from_the_script_and_its_flags():
             "fudrl_dironly_rho0.05_lam30", "furl_scratch_rho0.05", "furl_stage1_rho0.05"} <= rows
 
 
+def test_setting_name_gives_every_launcher_row_its_exp_name():
+    """Each row of benchmark/experiments.py, run by hand with the same script and flags but no --exp-name (so under
+    the script's file name), gets the exp name the launcher gives it."""
+    spec = importlib.util.spec_from_file_location("experiments", ROOT / "benchmark" / "experiments.py")
+    experiments = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(experiments)
+    checked = 0
+    for experiment in experiments.EXPERIMENTS.values():
+        for row in experiment.rows:
+            if row.script.startswith("tools/"):
+                continue
+            flags = dict(zip(row.flags[::2], row.flags[1::2]))
+            args = {k.lstrip("-"): float(v) for k, v in flags.items()}
+            if experiment.preloads:
+                args.update(preload_positives="positives/door-open__0.npz", num_preload=50)
+            if experiment.saves == experiments.STAGE1_SAVES:
+                args.update(save_positives="positives/door-open__0.npz", stop_after_successes=50)
+            script = Path(row.script).name[: -len(".py")]
+            assert report.setting_name(script, args) == row.exp_name, (row, args)
+            checked += 1
+    assert checked == 18  # stage1 1, table1 1, table2 5, table3 5, table4 1, table5 1, table6 3, table7 1
+
+
 def test_runs_under_default_exp_names_fill_the_rows(tmp_path):
     """Runs of the scripts started without --exp-name: exp names sac_baseline, sac_furl, sac_fudrl and the
     ablations' file names, in the rows their flags make."""

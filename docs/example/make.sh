@@ -17,8 +17,8 @@ VLM=(--vlm random:tiny --render-quality fast)
 
 # 10 episodes of MetaWorld's scripted expert: the positives the Stage-2 runs below preload
 "$PY" tools/expert_positives.py --task door-open --seed 0 "${VLM[@]}" --episodes 10 --out "$POSITIVES"
-# Table I, Fig. 3: FuRL rho=0.05 from scratch, through the kit
-bash benchmark/table1.sh --tasks door-open --seeds 0 --budget 2000 --output-dir "$RUNS" \
+# Table I, Fig. 3: FuRL rho=0.05 from scratch, through the launcher
+"$PY" benchmark/launch.py table1 --tasks door-open --seeds 0 --budget 2000 --output-dir "$RUNS" \
     --extra "${VLM[*]} --learning-starts 1000"
 # started by hand, without --exp-name: the report puts them in the rows of their script and flags
 "$PY" sac_fudrl.py --task door-open --seed 0 --total-timesteps 2000 "${VLM[@]}" --learning-starts 1000 \
