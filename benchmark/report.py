@@ -37,8 +37,8 @@ steps, the paper's training budget), after the paper's tasks; an average over th
 
 Marks in the RAS tables: `(short: 100k of 200k)`, the cell's runs ended before the budget (at 100k steps, the budget
 200k) and are scored at their last episode, also listed on the console; `(at 100k)`, the step the cell's runs are
-scored at, where the cells of its column (or the seeds of the cell) differ: such a column has no bold entry, nor
-has Avg unless every row has the same tasks at the same steps. With --compare, `vs P (D)` where ours is the paper's
+scored at, where the cells of its column, the seeds of the cell or (--budget run) the runs of its row differ: such
+a column has no bold entry, nor has Avg unless every row has the same tasks at the same steps. With --compare, `vs P (D)` where ours is the paper's
 metric (scored at the paper's budget, and for Avg all six tasks); elsewhere `(paper P)`, without a difference.
 """
 import argparse
@@ -369,6 +369,8 @@ def ras_table(title: str, rows: dict, settings: dict, budget, w: int, paper=None
     for exp_name, by_task in cells.items():
         label = rows[exp_name]
         row = [f"{label} (`{exp_name}`)" if label != exp_name else f"`{exp_name}`"]
+        # --budget run: runs of different lengths in one row are scored at different steps
+        mixed = budget == "run" and len({c.budgets for c in by_task.values()}) > 1
         for t in columns:
             c = by_task.get(t)
             if c is None:
@@ -380,7 +382,7 @@ def ras_table(title: str, rows: dict, settings: dict, budget, w: int, paper=None
             if c.short:
                 seeds = f", {c.short}/{c.seeds} seeds" if c.short < c.seeds else ""
                 text += f" (short: {steps_text(c.steps)} of {steps_text(c.budgets)}{seeds})"
-            elif not one_step[t]:
+            elif not one_step[t] or mixed:
                 text += f" (at {steps_text(c.steps)})"
             p = None if paper is None else paper_entry(*paper, label, t)
             if p is not None:
@@ -395,6 +397,8 @@ def ras_table(title: str, rows: dict, settings: dict, budget, w: int, paper=None
             text += f" ({n}/{len(TASKS)} tasks)"
         if any(c.short for c in by_task.values()):
             text += " (short runs)"
+        elif mixed:
+            text += " (runs of different lengths)"
         p = None if paper is None or outside else paper_entry(*paper, label, "avg")
         if p is not None:
             ours = n == len(TASKS) and all(not c.short and c.steps == (PAPER_BUDGETS[t],) for t, c in by_task.items())
@@ -719,7 +723,7 @@ def build_report(runs: dict, out: Path, budget: Optional[int], w: int, threshold
                 f"{budget_text}, w = {w} episodes; mean over seeds. Best entry of each column in **bold**, where "
                 "the column's runs are scored at one step. `(short: 2k of 200k)`: the runs ended before the budget "
                 "(at 2k steps, the budget 200k) and are scored at their last episode; `(at 2k)`: the step the runs "
-                "are scored at, where the column's cells differ."
+                "are scored at, where the column's cells, the cell's seeds or the row's runs differ."
                 + (" Cells read `ours vs paper (ours - paper)` where ours is the paper's metric (RAS at the paper's "
                    "budget for the task, and Avg over its six tasks), else `(paper P)`, without a difference."
                    if compare else "")

@@ -328,6 +328,21 @@ def test_cells_at_different_steps_are_marked_and_not_bold(tmp_path):
     assert table_row(text, "FuRL rho=1.0 (`furl_rho1.0`)")[:2] == ["50.0", "50.0 (1/6 tasks)"]
 
 
+def test_a_row_of_runs_of_different_lengths_is_marked(tmp_path):
+    """--budget run, one row: door-open's run is 4 episodes (2k steps), push's 8 (4k); its cells and Avg say so.
+    At --budget 2000 both are scored at 2k: no mark."""
+    root = tmp_path / "runs"
+    make_run(root, "door-open", "sac", 0, [0, 0, 1, 1], budget=2000)  # w=2 at episode 4: 100%
+    make_run(root, "push", "sac", 0, [0, 0, 0, 0, 0, 0, 1, 0], budget=4000)  # at episode 8: 50%
+    text = report.main(["--runs", str(root), "--out", str(tmp_path / "out"), "--window", "2", "--budget", "run",
+                        "--no-figures"])
+    assert table_row(text, "SAC (`sac`)")[:3] == ["100.0 (at 2k)", "50.0 (at 4k)",
+                                                  "75.0 (2/6 tasks) (runs of different lengths)"]
+    text = report.main(["--runs", str(root), "--out", str(tmp_path / "out"), "--window", "2", "--budget", "2000",
+                        "--no-figures"])  # push at episode 4: 0%
+    assert table_row(text, "SAC (`sac`)")[:3] == ["100.0", "0.0", "50.0 (2/6 tasks)"]
+
+
 def test_setting_name_from_the_script_and_its_flags():
     stage2 = {"preload_positives": "positives/door-open__0.npz", "num_preload": 50}
     assert report.setting_name("sac_baseline", stage2) == "sac"
