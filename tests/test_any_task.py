@@ -319,8 +319,9 @@ def test_report_has_a_column_per_task_and_paper_numbers_only_where_the_paper_has
                         "--compare", "--no-figures"])
     table3 = text.split("### Table III")[1].split("###")[0]
     assert "| Setting | door-open | reach | Avg | seeds |" in table3
-    # the paper's SAC door-open: 35.2; no paper number for reach, nor for an average over a task outside the paper
-    assert "| SAC (`sac`) | 50.0 vs 35.2 (+14.8) | 0.0 | 25.0 (2 tasks, 1 not in the paper) | 1 |" in table3
+    # the paper's SAC door-open: 35.2, beside ours but not set against it (scored at 2,000 steps, the paper at its
+    # budget); no paper number for reach, nor for an average over a task outside the paper
+    assert "| SAC (`sac`) | 50.0 (paper 35.2) | 0.0 | 25.0 (2 tasks, 1 not in the paper) | 1 |" in table3
     table1 = text.split("### Table I.")[1].split("###")[0]
     assert "| Setting | door-open | reach |" in table1
     assert "| FuRL rho=0.05 (`furl_scratch_rho0.05`) | 2 ± 0 vs 420 ± 335 (-418) | 3 ± 0 |" in table1

@@ -347,7 +347,9 @@ def test_report_skips_broken_folders_and_reports_the_rest(sweep, tmp_path, capsy
     text = report.main(["--runs", str(sweep), "--out", str(tmp_path / "out"), "--window", "2", "--budget", "2000",
                         "--no-figures"])
     row = next(line for line in text.splitlines() if line.startswith("| SAC (`sac`)"))
-    assert [c.strip() for c in row.strip("|").split("|")][1:] == ["75.0", "100.0", "87.5 (2/6 tasks)", "1-2"]
+    # push's run stopped at step 1,500 of the 2,000 it is scored at: marked short, and the average with it
+    assert [c.strip() for c in row.strip("|").split("|")][1:] == ["75.0", "100.0 (short: 1.5k of 2k)",
+                                                                  "87.5 (2/6 tasks) (short runs)", "1-2"]
     assert "- `push__sac__0__1700000000`: 3 episodes, last step 1500" in text
     assert "Skipped: 7 folders that could not be read as runs" in text
     assert "Skipped: 7 folders" in (tmp_path / "out" / "report.md").read_text()
