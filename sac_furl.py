@@ -340,12 +340,14 @@ def head_losses(stage: int, pos_heads, batch: dict, positives, negatives, g, arg
     positive and negative rings."""
     if stage == 1:
         r_P = pos_heads(batch["s"], g)
-        return positional_loss_stage1(r_P, batch["dist_to_goal"], args.l2_margin, args.rank_margin)  # Eq. 3
+        loss_P = positional_loss_stage1(r_P, batch["dist_to_goal"], args.l2_margin, args.rank_margin)  # Eq. 3
+        return loss_P
     pos = positives.sample(args.batch_size)  # anchors: valid positives only (in-episode index >= lag_gap)
     neg = negatives.sample(args.batch_size) if len(negatives) > 0 else None
     frames = [pos["s"], pos["lag"]] + ([neg["s"]] if neg is not None else [])
     r_pos, r_lag, *r_neg = pos_heads(torch.cat(frames), g).chunk(len(frames))  # one call of the heads
-    return positional_loss_stage2(r_pos, r_lag, r_neg[0] if r_neg else None, args.rank_margin)  # Eq. 5
+    loss_P = positional_loss_stage2(r_pos, r_lag, r_neg[0] if r_neg else None, args.rank_margin)  # Eq. 5
+    return loss_P
 
 
 def shaped_reward(r_task, r_P, rho: float):
@@ -752,7 +754,7 @@ def main(args: Args) -> dict:
         frame = render()
         s = vlm.encode_images(frame[None])[0]  # transition t carries s_{t+1} = e(o_{t+1})
         store_frame(rb, i, s, s_g[0])
-        with torch.no_grad():  # the reward of the time, for the log only: SAC recomputes its rewards
+        with torch.no_grad():  # the rewards of the time, for the log only: SAC recomputes its rewards
             r_P_now = pos_heads(s[None], g)[0]
         ep.add(i, s, bool(success), r_P_now, (obs, action, next_obs, success) if args.save_positives else None)
         if args.capture_video and episode % args.video_interval == 0:

@@ -334,8 +334,18 @@ class DirectionalHeads(RewardHeads):
         super().__init__(2 * d_image, d_text)
 
     def forward(self, s, delta_s, d):
-        """Eq. 2: r_D(x_t) = cos(f^D_I(x_t), f^D_L(d)), x_t = norm(s_t) (+) norm(Delta s_t), for the change delta_s."""
-        return super().forward(directional_input(s, delta_s), d)
+        """Eq. 2: r_D(x_t) = cos(f^D_I(x_t), f^D_L(d)), x_t = directional_input(s_t, Delta s_t), for the change delta_s:
+        `super().forward(directional_input(s, delta_s), d)`. A tuple of changes at the same states s (both sides of Eqs.
+        4 and 7) gives a tuple of r_D, with f^D_I's first layer W x_t + b split at x_t's last d columns, the change's:
+        the part of s_t and b is taken once for all of them (the plain form's values to float32 rounding, tested; what
+        it saves: docs/throughput.md)."""
+        if not isinstance(delta_s, tuple):
+            return super().forward(directional_input(s, delta_s), d)
+        first, rest, n_s = self.f_I.net[0], self.f_I.net[1:], self.f_I.net[0].in_features - s.shape[-1]
+        x = [directional_input(s, delta) for delta in delta_s]
+        at_s = F.linear(x[0][:, :n_s], first.weight[:, :n_s], first.bias)  # the same in every x_t
+        h = torch.cat([at_s + F.linear(x_t[:, n_s:], first.weight[:, n_s:]) for x_t in x])
+        return F.cosine_similarity(rest(h), self.f_L(d), dim=-1).chunk(len(x))
 
 
 def positional_loss_stage1(r_P, dist_to_goal, l2_margin: float, delta: float):
@@ -364,13 +374,15 @@ def directional_input(s, delta):
 def directional_loss_negative(r_D, s, s_k, s_g, d):
     """Eq. 4: mean(r_D(s (+) norm(s - s_{t-k})) - r_D(s (+) norm(s_g - s))): at the same s, the goal-ward proxy must
     outscore the observed (unsuccessful) change. Raw differences, no hinge (paper and authors' code)."""
-    return (r_D(s, s - s_k, d) - r_D(s, s_g - s, d)).mean()
+    observed, goalward = r_D(s, (s - s_k, s_g - s), d)  # at the same states: one call of the heads
+    return (observed - goalward).mean()
 
 
 def directional_loss_positive(r_D, s, s_k, d):
     """Eq. 7: mean(r_D(s (+) norm(s_{t-k} - s)) - r_D(s (+) norm(s - s_{t-k}))): on a positive, the reverse of the
     observed change must score lower than the change itself. Raw differences, no hinge."""
-    return (r_D(s, s_k - s, d) - r_D(s, s - s_k, d)).mean()
+    reverse, observed = r_D(s, (s_k - s, s - s_k), d)  # at the same states: one call of the heads
+    return (reverse - observed).mean()
 
 
 def head_losses(stage: int, pos_heads, dir_heads, batch: dict, positives, negatives, s_g, g, d, args):
@@ -605,9 +617,8 @@ class RankingBuffer:
 
 def ranking_buffers(args, emb_dim: int, device):
     f16, d = torch.float16, (emb_dim,)
-    positives = RankingBuffer(
-        args.ranking_buffer_size, {"s": (d, f16), "lag": (d, f16), "s_k": (d, f16), "valid": ((), torch.bool)}, device
-    )
+    fields = {"s": (d, f16), "lag": (d, f16), "s_k": (d, f16), "valid": ((), torch.bool)}
+    positives = RankingBuffer(args.ranking_buffer_size, fields, device)
     negatives = RankingBuffer(args.ranking_buffer_size, {"s": (d, f16), "s_k": (d, f16)}, device)
     return positives, negatives
 
@@ -755,7 +766,8 @@ def preload_episodes(preload: dict, rb, ep, positives, negatives, s_g, args) -> 
 def log_episode(run, args, ep: EpisodeFrames, global_step: int, stage: int, relay_on: bool, frames: list) -> bool:
     """One finished episode, with the means of the rewards of the time and the directional diagnostic (Sec. V-F).
     Returns whether the run stops here."""
-    r_P, r_D = ep.r_P[: ep.t].cpu().numpy(), ep.r_D[: ep.t].cpu().numpy()  # one host sync per episode
+    r_P = ep.r_P[: ep.t].cpu().numpy()  # one host sync per episode
+    r_D = ep.r_D[: ep.t].cpu().numpy()
     success = np.asarray(ep.success, dtype=bool)
     r_D_high = int((r_D > args.rd_high_threshold).sum())  # steps with high r_D
     episodic_return = shaped_reward(success.sum() - ep.t, r_P.sum(), r_D.sum(), args.rho, args.lam)
@@ -858,7 +870,7 @@ def main(args: Args) -> dict:
         # ALGO LOGIC: training: one head update and one SAC update per env step
         if global_step >= args.learning_starts:
             batch = rb.sample(args.batch_size)
-            with torch.no_grad():  # Eq. 8's reward from the stored embeddings, with the heads before this step's update
+            with torch.no_grad():  # the SAC reward from the stored embeddings, with the heads before this step's update
                 r_P, r_D = pos_heads(batch["s"], g), dir_heads(batch["s"], batch["s"] - batch["s_k"], d)
                 rewards = shaped_reward(batch["r_task"], r_P, r_D, args.rho, args.lam)
             loss_P, loss_D = head_losses(stage, pos_heads, dir_heads, batch, positives, negatives, s_g, g, d, args)

@@ -379,7 +379,8 @@ def report_positives(opts: Options) -> None:
           f"{opts.output_dir}/*__{exp_name}__*/summary.json):")
     for task in tasks:
         for seed in opts.seeds:
-            done = [d for d in run_dirs(opts.output_dir, f"{task}__{exp_name}__{seed}") if (d / "summary.json").is_file()]
+            done = [d for d in run_dirs(opts.output_dir, f"{task}__{exp_name}__{seed}")
+                    if (d / "summary.json").is_file()]
             if not done:
                 unfinished += 1
                 print(f"  not finished: {task} seed {seed} (no summary.json)")

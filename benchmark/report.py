@@ -38,8 +38,9 @@ steps, the paper's training budget), after the paper's tasks; an average over th
 Marks in the RAS tables: `(short: 100k of 200k)`, the cell's runs ended before the budget (at 100k steps, the budget
 200k) and are scored at their last episode, also listed on the console; `(at 100k)`, the step the cell's runs are
 scored at, where the cells of its column, the seeds of the cell or (--budget run) the runs of its row differ: such
-a column has no bold entry, nor has Avg unless every row has the same tasks at the same steps. With --compare, `vs P (D)` where ours is the paper's
-metric (scored at the paper's budget, and for Avg all six tasks); elsewhere `(paper P)`, without a difference.
+a column has no bold entry, nor has Avg unless every row has the same tasks at the same steps. With --compare,
+`vs P (D)` where ours is the paper's metric (scored at the paper's budget, and for Avg all six tasks); elsewhere
+`(paper P)`, without a difference.
 """
 import argparse
 import csv
@@ -671,7 +672,8 @@ def traces_figure(run: Run, traces: dict, threshold: float):
     series = {"r_P": [], "r_D": []}
     for (kind, t), c in zip(traces.items(), ["tab:blue", "tab:orange"]):
         ax_p.plot(t["step"], t["r_P"], color=c, lw=1, label=f"{kind} episode")
-        ax_d.plot(t["step"], t["r_D"], color=c, lw=1, label=f"{kind} episode: {high[kind]} steps with r_D > {threshold}")
+        label = f"{kind} episode: {high[kind]} steps with r_D > {threshold}"
+        ax_d.plot(t["step"], t["r_D"], color=c, lw=1, label=label)
         for name in series:
             series[name].append((t["step"], t[name], c))
     ax_d.axhline(threshold, color="grey", lw=0.8, ls="--")

@@ -1,8 +1,9 @@
 """Write a positives file from MetaWorld's scripted expert: a quick, offline way to try the Stage-2 path.
 
 This is not the paper's protocol: the paper's positives are the first 50 successful episodes of a FuRL Stage-1
-run (`benchmark/stage1.sh`, or `sac_furl.py --save-positives ... --stop-after-successes 50`). Expert episodes are
-cleaner than an agent's, so results that start from them are not comparable with the paper's tables.
+run (`python benchmark/launch.py stage1`, or `sac_furl.py --save-positives ... --stop-after-successes 50`).
+Expert episodes are cleaner than an agent's, so results that start from them are not comparable with the paper's
+tables.
 
     python tools/expert_positives.py --task door-open --seed 0 --vlm random:tiny --render-quality fast \
         --episodes 6 --out positives/door-open__0__expert.npz
