@@ -1,6 +1,6 @@
 #!/usr/bin/env bash
-# Device check: what a GPU machine says about the project, in one command and one result file (sized for under
-# 8 minutes on a bare GPU machine). Steps, each timed, its exit status recorded; all run even when one fails, and the
+# Device check: what a GPU machine says about the project, in one command and one result file (sized for a short
+# session on a bare GPU machine; it has run only as its CPU dry run so far). Steps, each timed, its exit status recorded; all run even when one fails, and the
 # script exits 1 if any failed:
 #   wheels, gl-libraries  (a bare machine only) install the packages carried in .whl/ and the GL libraries in .gl/
 #                         (benchmark/device_wheels.sh downloads both)

@@ -1,14 +1,14 @@
 #!/usr/bin/env bash
-# Download, here, what benchmark/device_check.sh needs on a bare GPU machine of the device tool (its image has
-# Python 3.12 with PyTorch, but none of MuJoCo, MetaWorld, open_clip, tyro, and no network):
+# Download, here, what benchmark/device_check.sh needs on a bare GPU machine without network (an image with
+# Python 3.12 and PyTorch, but none of MuJoCo, MetaWorld, open_clip, tyro):
 #   .whl/  x86-64 wheels for CPython 3.12 of mujoco==3.3.0 metaworld==3.1.1 gymnasium==1.4.0
 #          open_clip_torch==4.3.0 tyro==1.0.17 tensorboard==2.22.0 and of their dependencies, at the versions of
 #          this checkout's .venv, except torch's own family and the packages the device image already holds
 #          (DEVICE_HAS below: there the image's version is used)
 #   .gl/   the GL loader libraries as Debian .deb files (libEGL and friends: MuJoCo renders through EGL)
-# Then name both in the device tool's `carry` and run `bash benchmark/device_check.sh` there: it installs the wheels
-# into /tmp/site (pip --target, PYTHONPATH) and unpacks the .deb files when it finds no .venv. Neither folder may be
-# committed (.gitignore: /.whl/ and /.gl/). Both travel with the working tree: 64 MiB in all; about 55 MiB now.
+# Then copy the checkout with both folders to that machine and run `bash benchmark/device_check.sh` there: it installs
+# the wheels into /tmp/site (pip --target, PYTHONPATH) and unpacks the .deb files when it finds no .venv. Neither
+# folder may be committed (.gitignore: /.whl/ and /.gl/); together with the checkout they are about 55 MiB.
 #
 # usage: bash benchmark/device_wheels.sh [--dest DIR] [--gl-dest DIR] [--no-gl]   (defaults .whl, .gl)
 set -euo pipefail
@@ -93,4 +93,4 @@ echo
 ls -l "$DEST"
 du -sh "$DEST"
 if ((GL)); then ls -l "$GL_DEST"; du -sh "$GL_DEST"; fi
-echo "name both in the device tool's carry ([\"$DEST\", \"$GL_DEST\"]): the working tree travels up to 64 MiB in all"
+echo "copy the checkout with $DEST and $GL_DEST to the offline machine, then run bash benchmark/device_check.sh there"
