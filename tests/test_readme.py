@@ -133,15 +133,16 @@ def test_readme_fits_a_first_read():
 
 
 def test_make_run_hours_follow_the_throughput_table():
-    """`make run` is sac_fudrl.py at its default budget: hours = budget / steps/s of the table's RN50 rows (random:RN50
-    costs what LIV costs). By hand for the table of 6.3, 15.9, 4.2 and 8.3 steps/s: 500,000 / 6.3 / 3600 = 22.05 h,
-    8.73 h, 33.07 h, 16.73 h, written to the hour from 10 h up and to a tenth below."""
+    """`make run` is sac_fudrl.py at its default budget from scratch: hours = budget / steps/s of the table's Stage-1
+    RN50 rows (random:RN50 costs what LIV costs). By hand for 6.3, 15.9, 2.3 and 3.8 steps/s: 500,000 / 6.3 / 3600 =
+    22.05 h, 8.73 h, 60.39 h, 36.55 h, written to the hour from 10 h up and to a tenth below."""
     budget = load_script("sac_fudrl.py").Args().total_timesteps
     rows = markdown_table(THROUGHPUT, "CPU")
     text = one_line(README)
     for config in ("fudrl-RN50-default", "fudrl-RN50-fast"):
         for dtype in ("bfloat16", "float32"):
-            (row,) = [r for r in rows if (r["config"], r["VLM dtype"]) == (config, dtype)]  # one CPU in the table
+            # `make run` starts from scratch: the Stage-1 row (one CPU per configuration and dtype)
+            (row,) = [r for r in rows if (r["config"], r["VLM dtype"], r["stage"]) == (config, dtype, "1")]
             sps = float(row["steps/s"])
             hours = budget / sps / 3600
             figure = f"{hours:.0f}" if hours >= 10 else f"{hours:.1f}"
@@ -152,9 +153,10 @@ def test_render_speedup_follows_the_throughput_table():
     """The fast rendering's speed-up stated in docs/throughput.md is the range of default / fast render ms over the
     rows that differ only in render quality."""
     rows = markdown_table(THROUGHPUT, "CPU")
-    by_key = {(r["CPU"], r["config"], r["VLM dtype"]): float(r["render"]) for r in rows if r["render"] != "-"}
-    ratios = [ms / by_key[(cpu, config.replace("-default", "-fast"), dtype)]
-              for (cpu, config, dtype), ms in by_key.items() if config.endswith("-default")]
+    by_key = {(r["CPU"], r["config"], r["stage"], r["VLM dtype"]): float(r["render"]) for r in rows
+              if r["render"] != "-"}
+    ratios = [ms / by_key[(cpu, config.replace("-default", "-fast"), stage, dtype)]
+              for (cpu, config, stage, dtype), ms in by_key.items() if config.endswith("-default")]
     assert ratios
     assert f"{min(ratios):.1f}-{max(ratios):.1f}x faster" in one_line(THROUGHPUT)
 
