@@ -1,11 +1,13 @@
-"""sac_fudrl.py's directional stream and its ablations on small hand-built tensors: x_t, Eq. 4, Eq. 7, the losses of
-each stage, the reward; and main's wiring (texts, head widths, the reward of before the heads' update), run for real
-with the rendering faked.
+"""sac_fudrl.py's directional stream and its ablations on small hand-built tensors: x_t, Eq. 2, Eq. 4, Eq. 7, the
+losses of each stage, the reward; and main's wiring (texts, head widths, the reward of before the heads' update), run
+for real with the rendering faked.
 
-Every expected value is worked out by hand in the comment next to it, from the paper's equations. The fake
-directional reward `first_of_change` returns the first component of norm(Delta s), the part of x_t right after
-norm(s_t), so the losses can be worked out on paper. DirectionalHeads.changes, which the losses call, is checked
-against the plain forward on x_t at the end of the Eq. 7 section.
+Every expected value is worked out by hand in the comment next to it, from the paper's equations. The losses are
+taken on real DirectionalHeads whose weights are set by hand so that r_D(s, Delta s, d) = cos(f_I(x_t), f_L(d)) reads
+the first component of norm(Delta s), the part of x_t right after norm(s_t) (`component_reading_heads`), so that
+they can be worked out on paper. Eq. 2 itself, the heads' forward, is checked against the cosine of the heads' own
+layers applied by hand at the end of the Eq. 7 section, and its tuple form (several changes at the same states, as
+Eqs. 4 and 7 call it) against the plain form.
 """
 import copy
 import math
@@ -30,25 +32,54 @@ def assert_close(actual: torch.Tensor, expected: list):
     torch.testing.assert_close(actual, torch.tensor(expected), atol=1e-6, rtol=0)
 
 
-class FakeDirectional:
-    """A fake r_D: `fn(x, d)` of x_t = module.directional_input(s, delta), called directly or through `changes` (the
-    API of the scripts' DirectionalHeads: several changes at the same states, and with `reversed_too` the reversed
-    ones after them), which records its calls."""
+def component_reading_heads(module=sd):
+    """module.DirectionalHeads(D, D) with hand-set weights: f_I(x) = (c_0, c_1, 0, ..., 0), where c = norm(Delta s)
+    is the change part of x_t (from column D of norm(s) (+) norm(Delta s); all of x in dir_only), through the hidden
+    units relu(c_0), relu(-c_0), relu(c_1), relu(-c_1); and f_L(d) = (1, 0, ..., 0) from a hidden bias of 1. So
+    r_D = cos(c, (1, 0)) = c_0 / |c| = c_0 for a non-zero change (|c| = 1), and 0 for a zero one (f_I = 0)."""
+    heads = module.DirectionalHeads(D, D)
+    start = heads.f_I.net[0].in_features - D  # 2: past norm(s_t); 0 in dir_only
+    with torch.no_grad():
+        for layer in (*heads.f_I.net[::2], *heads.f_L.net[::2]):
+            layer.weight.zero_()
+            layer.bias.zero_()
+        first, second = heads.f_I.net[0], heads.f_I.net[2]
+        for unit, (column, sign) in enumerate([(start, 1.0), (start, -1.0), (start + 1, 1.0), (start + 1, -1.0)]):
+            first.weight[unit, column] = sign
+        second.weight[0, 0], second.weight[0, 1] = 1.0, -1.0  # relu(c_0) - relu(-c_0) = c_0
+        second.weight[1, 2], second.weight[1, 3] = 1.0, -1.0  # c_1
+        heads.f_L.net[0].bias[0] = 1.0
+        heads.f_L.net[2].weight[0, 0] = 1.0
+    return heads
 
-    def __init__(self, fn, module=sd):
-        self.fn, self.module, self.calls = fn, module, []
 
-    def __call__(self, x, d):
-        return self.fn(x, d)
+class Recorded:
+    """Directional heads whose calls r_D(s, delta, d) are recorded; `changes` lists each change scored, with its
+    states and text side, whether it came alone or in a tuple of changes at the same states."""
 
-    def changes(self, s, deltas, d, reversed_too=False):
-        self.calls.append((s, deltas, d, reversed_too))
-        deltas = deltas + [-delta for delta in deltas] if reversed_too else deltas
-        return tuple(self.fn(self.module.directional_input(s, delta), d) for delta in deltas)
+    def __init__(self, heads):
+        self.heads, self.calls = heads, []
+
+    def __call__(self, s, delta, d):
+        self.calls.append((s, delta, d))
+        return self.heads(s, delta, d)
+
+    def changes(self) -> list:
+        return [(s, change, d) for s, delta, d in self.calls
+                for change in (delta if isinstance(delta, tuple) else (delta,))]
 
 
-# the first component of norm(Delta s) in x = norm(s) (+) norm(Delta s)
-first_of_change = FakeDirectional(lambda x, d: x[:, D])
+# r_D = the first component of norm(Delta s), with real heads
+first_of_change = component_reading_heads()
+
+
+def test_component_reading_heads_by_hand():
+    s = torch.tensor([[3.0, 4.0], [1.0, 1.0], [1.0, 1.0]])
+    delta = torch.tensor([[0.0, 2.0], [-3.0, 4.0], [0.0, 0.0]])
+    # norm(0, 2) = (0, 1) -> 0; norm(-3, 4) = (-0.6, 0.8) -> -0.6; a zero change -> 0 (not NaN)
+    with torch.no_grad():
+        assert_close(first_of_change(s, delta, torch.randn(1, D)), [0.0, -0.6, 0.0])
+        assert_close(component_reading_heads(dir_only)(s, delta, torch.randn(1, D)), [0.0, -0.6, 0.0])
 
 
 # ---------------------------------------------------------------------------------------------------------------
@@ -76,6 +107,7 @@ def test_dir_only_input_is_the_change_alone():
     assert_close(x, [[0.0, 1.0], [-1.0, 0.0]])  # norm(0, 2), norm(-5, 0)
 
 
+
 # ---------------------------------------------------------------------------------------------------------------
 # Eq. 4: mean(r_D(s (+) norm(s - s_{t-k})) - r_D(s (+) norm(s_g - s)))
 
@@ -97,20 +129,19 @@ def test_eq4_by_hand():
 
 
 def test_eq4_calls_r_D_at_the_same_state_with_d():
-    recording = FakeDirectional(lambda x, d: x[:, D])
+    recording = Recorded(first_of_change)
     sd.directional_loss_negative(recording, S, S_K, S_G, TEXT_D)
-    # both terms go through the heads in one call, at the same states: [observed change, goal-ward proxy]
-    assert len(recording.calls) == 1
-    s, (observed, proxy), d, reversed_too = recording.calls[0]
-    assert not reversed_too
-    assert s is S and d is TEXT_D  # the states, and the text side d = g - b, passed through untouched
-    assert_close(observed, [[1.0, 0.0], [0.0, -1.0]])  # s - s_k
-    assert_close(proxy, [[-1.0, 3.0], [0.0, 2.0]])  # s_g - s
+    # both terms at the same states, with the text side d = g - b passed through untouched
+    assert len(recording.changes()) == 2
+    assert all(s is S and d is TEXT_D for s, _, d in recording.changes())
+    changes = sorted(delta.tolist() for _, delta, _ in recording.changes())
+    # the observed change s - s_k and the goal-ward proxy s_g - s
+    assert changes == sorted([[[1.0, 0.0], [0.0, -1.0]], [[-1.0, 3.0], [0.0, 2.0]]])
 
 
 def test_eq4_in_dir_only_ablation():
-    # The same numbers: the change part is now all of x, so its first component is x[:, 0].
-    loss = dir_only.directional_loss_negative(FakeDirectional(lambda x, d: x[:, 0], dir_only), S, S_K, S_G, TEXT_D)
+    # The same numbers: the change part is now all of x, the heads read its first component x[:, 0].
+    loss = dir_only.directional_loss_negative(component_reading_heads(dir_only), S, S_K, S_G, TEXT_D)
     assert loss.item() == pytest.approx(EQ4, abs=1e-6)
 
 
@@ -126,16 +157,18 @@ def test_eq7_by_hand():
     # Eq. 7 = (-2 - 1.2) / 2 = -1.6
     loss = sd.directional_loss_positive(first_of_change, s, s_k, TEXT_D)
     assert loss.item() == pytest.approx(-1.6, abs=1e-6)
+    loss = dir_only.directional_loss_positive(component_reading_heads(dir_only), s, s_k, TEXT_D)
+    assert loss.item() == pytest.approx(-1.6, abs=1e-6)
 
 
-def test_eq7_scores_the_observed_change_and_its_reverse_in_one_call():
-    recording = FakeDirectional(lambda x, d: x[:, D])
+def test_eq7_scores_the_observed_change_and_its_reverse_at_the_same_state():
+    recording = Recorded(first_of_change)
     s, s_k = torch.tensor([[1.0, 0.0], [3.0, 4.0]]), torch.tensor([[0.0, 0.0], [1.0, 1.0]])
     sd.directional_loss_positive(recording, s, s_k, TEXT_D)
-    assert len(recording.calls) == 1
-    states, (observed,), d, reversed_too = recording.calls[0]
-    assert states is s and d is TEXT_D and reversed_too  # the reverse s_{t-k} - s is the heads' own sign flip
-    assert_close(observed, [[1.0, 0.0], [2.0, 3.0]])  # s - s_k
+    assert len(recording.changes()) == 2
+    assert all(states is s and d is TEXT_D for states, _, d in recording.changes())
+    changes = sorted(delta.tolist() for _, delta, _ in recording.changes())
+    assert changes == sorted([[[1.0, 0.0], [2.0, 3.0]], [[-1.0, 0.0], [-2.0, -3.0]]])  # s - s_k and s_k - s
 
 
 def test_eq7_zero_change_is_zero_not_nan():
@@ -157,51 +190,87 @@ def test_eq4_and_eq7_are_raw_differences_not_hinges():
     assert (loss_same.item(), loss_opposite.item()) == pytest.approx((0.0, -2.0))
 
 
-@pytest.mark.parametrize("module", [sd, dir_only], ids=["fudrl", "dir_only"])
-def test_changes_equal_the_plain_forward_on_x_t(module):
-    """DirectionalHeads.changes (W_s norm(s) taken once for all the changes) gives the values and the gradients of
-    the plain forward on x_t = directional_input(s, delta), row by row, to float32 rounding; and so do Eqs. 4 and 7
-    written with it, against the same equations on the concatenated inputs."""
+def with_random_biases(heads):
+    """The heads' biases drawn at random (the init's are zeros), so that a bias left out of a form shows."""
+    with torch.no_grad():
+        for layer in (*heads.f_I.net[::2], *heads.f_L.net[::2]):
+            layer.bias.normal_(0.0, 0.1)
+    return heads
+
+
+def head_by_hand(head, x):
+    """FuRL's head Linear -> ReLU -> Linear, applied from its weights."""
+    first, second = head.net[0], head.net[2]
+    return torch.relu(x @ first.weight.T + first.bias) @ second.weight.T + second.bias
+
+
+@pytest.mark.parametrize("module, change_only", [(sd, False), (dir_only, True), (no_positional, False),
+                                                  (generic_baseline, False)],
+                         ids=["fudrl", "dir_only", "no_positional", "generic_baseline"])  # fmt: skip
+def test_eq2_forward_is_the_cosine_of_the_heads_on_x_t(module, change_only):
+    """Eq. 2: DirectionalHeads.forward(s, delta, d) = cos(f_I(x_t), f_L(d)), x_t = s / |s| (+) delta / |delta| (the
+    change alone in dir_only), with the heads' layers applied by hand, on random heads and inputs."""
     torch.manual_seed(0)
     dim, n = 32, 64
-    heads = module.DirectionalHeads(dim, dim)
+    heads = with_random_biases(module.DirectionalHeads(dim, dim))
+    s, delta, d = torch.randn(n, dim), torch.randn(n, dim), torch.randn(1, dim)
+    unit = lambda v: v / v.pow(2).sum(-1, keepdim=True).sqrt()  # noqa: E731
+    x = unit(delta) if change_only else torch.cat([unit(s), unit(delta)], dim=-1)
+    a, b = head_by_hand(heads.f_I, x), head_by_hand(heads.f_L, d)
+    want = (a * b).sum(-1) / (a.pow(2).sum(-1).sqrt() * b.pow(2).sum(-1).sqrt())
+    with torch.no_grad():
+        got = heads(s, delta, d)
+    assert got.shape == (n,)
+    torch.testing.assert_close(got, want.detach(), rtol=0, atol=1e-6)
+    # the change matters: its reverse gives other values (and s matters too, except in dir_only)
+    with torch.no_grad():
+        assert (heads(s, -delta, d) - got).abs().max() > 1e-3
+        assert ((heads(torch.randn(n, dim), delta, d) - got).abs().max() > 1e-3) != change_only
+
+
+@pytest.mark.parametrize("module", [sd, dir_only], ids=["fudrl", "dir_only"])
+def test_eq2_on_a_tuple_of_changes_is_the_plain_form_on_each(module):
+    """A tuple of changes at the same states (both sides of Eqs. 4 and 7 in one call, the s_t part of f_I's first
+    layer taken once) gives, change by change, the plain forward's values and gradients, to float32 rounding."""
+    torch.manual_seed(0)
+    dim, n = 32, 64
+    heads = with_random_biases(module.DirectionalHeads(dim, dim))
     s, s_k, s_g, d = torch.randn(n, dim), torch.randn(n, dim), torch.randn(1, dim), torch.randn(1, dim)
+    changes = (s - s_k, s_g - s, s_k - s)
 
     def grads(loss):
         heads.zero_grad()
         loss.backward()
         return [p.grad.clone() for p in heads.parameters()]
 
-    def plain(*deltas):  # r_D on each x_t, the inputs built and concatenated
-        x = torch.cat([module.directional_input(s, delta) for delta in deltas])
-        return heads(x, d).chunk(len(deltas))
-
-    deltas = [s - s_k, s_g - s, s_k - s]
-    for got, want in zip(heads.changes(s, deltas, d), plain(*deltas)):
+    together = heads(s, changes, d)
+    alone = [heads(s, delta, d) for delta in changes]
+    assert isinstance(together, tuple) and len(together) == 3
+    for got, want in zip(together, alone):
+        assert got.shape == (n,)
         torch.testing.assert_close(got, want, rtol=0, atol=1e-6)
-    # the reversed changes come after the changes: the heads on -delta
-    both = heads.changes(s, deltas[:2], d, reversed_too=True)
-    assert len(both) == 4
-    for got, delta in zip(both, [s - s_k, s_g - s, s_k - s, s - s_g]):
-        torch.testing.assert_close(got, plain(delta)[0], rtol=0, atol=1e-6)
-    observed, goalward = plain(s - s_k, s_g - s)
-    want_eq4 = (observed - goalward).mean()
-    reverse, observed = plain(s_k - s, s - s_k)
-    want_eq7 = (reverse - observed).mean()
-    for got, want in ((module.directional_loss_negative(heads, s, s_k, s_g, d), want_eq4),
-                      (module.directional_loss_positive(heads, s, s_k, d), want_eq7)):
+    weights = torch.tensor([1.0, -2.0, 0.5])  # a loss that weighs the changes differently
+    for g_got, g_want in zip(grads(sum(w * r.sum() for w, r in zip(weights, heads(s, changes, d)))),
+                             grads(sum(w * r.sum() for w, r in zip(weights, alone)))):  # fmt: skip
+        torch.testing.assert_close(g_got, g_want, rtol=1e-5, atol=1e-6)
+    # Eqs. 4 and 7 as the scripts write them: their values and gradients on the plain form
+    def same_loss(got, want):
         torch.testing.assert_close(got, want, rtol=0, atol=1e-6)
         for g_got, g_want in zip(grads(got), grads(want)):
             torch.testing.assert_close(g_got, g_want, rtol=1e-5, atol=1e-6)
+
+    same_loss(module.directional_loss_negative(heads, s, s_k, s_g, d),
+              (heads(s, s - s_k, d) - heads(s, s_g - s, d)).mean())  # Eq. 4
+    same_loss(module.directional_loss_positive(heads, s, s_k, d),
+              (heads(s, s_k - s, d) - heads(s, s - s_k, d)).mean())  # Eq. 7
 
 
 # ---------------------------------------------------------------------------------------------------------------
 # Heads: the directional image head reads x_t (2d wide, d for dir-only), the text head reads d = g - b.
 
 
-def hand_set_heads(module, d_image: int, d_text: int, image_start: int):
-    """RewardHeads with f_I(x) = relu(x[image_start : image_start + 2]) and f_L(t) = relu(t[0:2]), zero-padded."""
-    heads = module.RewardHeads(d_image, d_text)
+def hand_set_heads(heads, image_start: int):
+    """Heads with f_I(x) = relu(x[image_start : image_start + 2]) and f_L(t) = relu(t[0:2]), zero-padded."""
     with torch.no_grad():
         for head, start in ((heads.f_I, image_start), (heads.f_L, 0)):
             first, second = head.net[0], head.net[2]
@@ -229,11 +298,11 @@ RHO, LAM = 0.05, 80.0
 
 
 def test_shaped_reward_by_hand():
-    pos_heads = hand_set_heads(sd, D, D, image_start=0)
-    dir_heads = hand_set_heads(sd, 2 * D, D, image_start=D)  # reads the norm(Delta s) half of x_t
+    pos_heads = hand_set_heads(sd.RewardHeads(D, D), image_start=0)
+    dir_heads = hand_set_heads(sd.DirectionalHeads(D, D), image_start=D)  # reads the norm(Delta s) half of x_t
     with torch.no_grad():
         r_P = pos_heads(EMB, G)
-        r_D = dir_heads(sd.directional_input(EMB, EMB - EMB_K), TEXT_CHANGE)
+        r_D = dir_heads(EMB, EMB - EMB_K, TEXT_CHANGE)
         assert (r_P.item(), r_D.item()) == pytest.approx((0.96, 0.8), abs=1e-6)
         rewards = sd.shaped_reward(R_TASK, r_P, r_D, RHO, LAM)
     assert rewards.item() == pytest.approx(2.248, abs=1e-5)
@@ -242,17 +311,18 @@ def test_shaped_reward_by_hand():
 
 
 def test_no_positional_reward_by_hand():
-    dir_heads = hand_set_heads(no_positional, 2 * D, D, image_start=D)
+    dir_heads = hand_set_heads(no_positional.DirectionalHeads(D, D), image_start=D)
     with torch.no_grad():
-        r_D = dir_heads(no_positional.directional_input(EMB, EMB - EMB_K), TEXT_CHANGE)
+        r_D = dir_heads(EMB, EMB - EMB_K, TEXT_CHANGE)
         rewards = no_positional.shaped_reward(R_TASK, torch.tensor([0.96]), r_D, RHO, LAM)  # r_P is left out
     assert rewards.item() == pytest.approx(2.2, abs=1e-5)
 
 
 def test_dir_only_reward_by_hand():
-    dir_heads = hand_set_heads(dir_only, D, D, image_start=0)  # x_t is norm(Delta s) = (0, 1) alone
+    dir_heads = hand_set_heads(dir_only.DirectionalHeads(D, D), image_start=0)  # x_t is norm(Delta s) = (0, 1) alone
+    assert dir_heads.f_I.net[0].in_features == D
     with torch.no_grad():
-        r_D = dir_heads(dir_only.directional_input(EMB, EMB - EMB_K), TEXT_CHANGE)
+        r_D = dir_heads(EMB, EMB - EMB_K, TEXT_CHANGE)
     assert r_D.item() == pytest.approx(0.8, abs=1e-6)
 
 
@@ -263,8 +333,9 @@ def test_episode_return_of_sums():
     assert no_positional.shaped_reward(-480.0, 100.0, 2.0, 0.05, 80.0) == pytest.approx(-472.0)
 
 
+
 # ---------------------------------------------------------------------------------------------------------------
-# head_losses: L^P + L^D of each stage (Algorithm 1)
+# head_losses: (L^P, L^D) of each stage (Algorithm 1)
 
 
 def first_component(x, text):
@@ -279,29 +350,9 @@ def test_head_losses_stage1_on_the_replay_batch():
     # The Eq. 4 example's S, S_K, S_G; r_P = first component = (1, 0). dist (0.5, 0.1): pair (1, 0) is ranked
     # (0.1 - 0.5 = -0.4 < -0.2): relu(0.25 - (0 - 1)) = 1.25 in row 1, so Eq. 3 = 1.25 / 2 = 0.625; L^D = Eq. 4
     batch = {"s": S, "s_k": S_K, "dist_to_goal": torch.tensor([0.5, 0.1])}
-    loss_P, loss_D, (r_P, r_D) = sd.head_losses(1, first_component, first_of_change, batch, None, None, S_G, None,
-                                                 TEXT_D, HEAD_ARGS)
+    loss_P, loss_D = sd.head_losses(1, first_component, first_of_change, batch, None, None, S_G, None, TEXT_D,
+                                    HEAD_ARGS)
     assert (loss_P.item(), loss_D.item()) == pytest.approx((0.625, EQ4), abs=1e-6)
-    # the batch's rewards of that forward: r_P = (1, 0); r_D of the observed changes (1, 0) and (0, -1): (1, 0)
-    assert r_P.tolist() == [1.0, 0.0] and r_D.tolist() == [1.0, 0.0]
-
-
-def test_stage1_rewards_from_the_losses_forward_are_the_separate_computation():
-    """Stage 1 takes the SAC reward's r_P and r_D from the losses' own forward of the replay batch: the same values,
-    to float32 rounding, as the heads run on the batch alone (the directional heads see it concatenated with the
-    goal-ward inputs there), and they carry gradients until main detaches them."""
-    torch.manual_seed(0)
-    dim, n = 16, 64
-    pos_heads, dir_heads = sd.RewardHeads(dim, dim), sd.DirectionalHeads(dim, dim)
-    batch = {"s": torch.randn(n, dim), "s_k": torch.randn(n, dim), "dist_to_goal": torch.rand(n)}
-    s_g, g, d = torch.randn(1, dim), torch.randn(1, dim), torch.randn(1, dim)
-    _, _, (r_P, r_D) = sd.head_losses(1, pos_heads, dir_heads, batch, None, None, s_g, g, d, HEAD_ARGS)
-    assert r_P.requires_grad and r_D.requires_grad
-    with torch.no_grad():
-        want_P = pos_heads(batch["s"], g)
-        want_D = dir_heads(sd.directional_input(batch["s"], batch["s"] - batch["s_k"]), d)
-    assert torch.equal(r_P.detach(), want_P)  # the very same call
-    torch.testing.assert_close(r_D.detach(), want_D, rtol=0, atol=1e-6)
 
 
 def test_head_losses_stage2_on_the_rings():
@@ -313,15 +364,14 @@ def test_head_losses_stage2_on_the_rings():
                   s_k=torch.tensor([[0.0, 0.0], [0.0, 1.0]]), valid=torch.tensor([True, False]))  # fmt: skip
     # no negative yet: Eq. 5's lag term relu(0.875 - 1 + 0.25) = 0.125;
     # Eq. 7: reverse norm(0 - (1, 0)) -> -1, observed (1, 0) -> 1: -1 - 1 = -2
-    loss_P, loss_D, batch_r = sd.head_losses(2, first_component, first_of_change, None, positives, negatives, S_G,
-                                             None, TEXT_D, HEAD_ARGS)
+    loss_P, loss_D = sd.head_losses(2, first_component, first_of_change, None, positives, negatives, S_G, None,
+                                    TEXT_D, HEAD_ARGS)
     assert (loss_P.item(), loss_D.item()) == pytest.approx((0.125, -2.0), abs=1e-6)
-    assert batch_r is None  # Stage 2 ranks the rings: the SAC reward needs its own forward of the batch
     negatives.add(s=torch.tensor([[1.0, 1.0]]), s_k=torch.tensor([[1.0, 0.0]]))
     # + Eq. 5's negative term relu(1 - 1 + 0.25) = 0.25: L^P = 0.375
     # + Eq. 4 on the negative: observed (0, 1) -> 0; goal-ward s_g - s = (-1, 2) -> -1/sqrt(5): 0 + 1/sqrt(5)
-    loss_P, loss_D, _ = sd.head_losses(2, first_component, first_of_change, None, positives, negatives, S_G, None,
-                                       TEXT_D, HEAD_ARGS)
+    loss_P, loss_D = sd.head_losses(2, first_component, first_of_change, None, positives, negatives, S_G, None,
+                                    TEXT_D, HEAD_ARGS)
     assert (loss_P.item(), loss_D.item()) == pytest.approx((0.375, -2 + 1 / math.sqrt(5)), abs=1e-6)
 
 
@@ -329,7 +379,8 @@ def test_head_losses_stage2_on_the_rings():
 # main, run for real with the rendering faked: the texts, the heads' widths, and the SAC reward from the heads of
 # before this step's head update (head_lr 0.05 and l2_margin 0, so that a head step changes the rewards visibly)
 
-GOAL, TASK_BASELINE, GENERIC = "open a door with a revolving joint", "closed door with a revolving joint", "robot arm beside table"
+GOAL, TASK_BASELINE = "open a door with a revolving joint", "closed door with a revolving joint"
+GENERIC = "robot arm beside table"
 
 
 def full_input(s, s_k):
@@ -364,19 +415,23 @@ def run_recorded(module, x_of, with_r_P: bool, monkeypatch, tmp_path, rho=0.7, l
         return seen["batch"]
 
     def recording_head_losses(stage, pos_heads, dir_heads, batch, positives, negatives, s_g, g, d, args):
+        seen.setdefault("heads_batches", []).append(batch is seen["batch"])  # the batch the agents learn from
         seen.update(before=copy.deepcopy((pos_heads, dir_heads)), heads=(pos_heads, dir_heads), g=g, d=d)
-        return head_losses(stage, pos_heads, dir_heads, batch, positives, negatives, s_g, g, d, args)
+        loss_P, loss_D = head_losses(stage, pos_heads, dir_heads, batch, positives, negatives, s_g, g, d, args)
+        return loss_P, loss_D
 
     def reward(heads, batch):
+        """Eq. 8 from the heads' parts: r_D = cos(f_I(x_t), f_L(d)) on the heads' own input x_t."""
         pos_heads, dir_heads = heads
-        r_D = dir_heads(x_of(batch["s"], batch["s_k"]), seen["d"])
+        r_D = F.cosine_similarity(dir_heads.f_I(x_of(batch["s"], batch["s_k"])), dir_heads.f_L(seen["d"]), dim=-1)
         return batch["r_task"] + rho * ((pos_heads(batch["s"], seen["g"]) if with_r_P else 0) + lam * r_D)
 
     def recording_update(agent, obs, actions, rewards, next_obs, dones):
         batch = seen["batch"]
         with torch.no_grad():
             before, after = reward(seen["before"], batch), reward(seen["heads"], batch)
-        calls.append({"relay": rewards is batch["r_task"], "rewards": rewards.clone(), "before": before, "after": after})
+        calls.append({"relay": rewards is batch["r_task"], "rewards": rewards.clone(), "before": before,
+                      "after": after})
         return update(agent, obs, actions, rewards, next_obs, dones)
 
     monkeypatch.setattr(module.VLM, "encode_texts", recording_encode_texts)
@@ -401,7 +456,9 @@ def test_main_wiring(variant, monkeypatch, tmp_path):
     # the heads' widths: f^P_I and f^L on 64-d embeddings; f^D_I on x_t, 2 x 64 wide (64 for the direction alone)
     pos_heads, dir_heads = seen["heads"]
     assert (pos_heads.f_I.net[0].in_features, pos_heads.f_L.net[0].in_features) == (64, 64)
-    assert dir_heads.f_I.net[0].in_features == (64 if x_of is change_only else 128) and dir_heads.f_L.net[0].in_features == 64
+    assert dir_heads.f_I.net[0].in_features == (64 if x_of is change_only else 128)
+    assert dir_heads.f_L.net[0].in_features == 64
+    assert seen["heads_batches"] == [True] * 4  # the heads train on the batch the agents learn from
     # steps 10-13: the agent (shaped rewards from the heads of before their update), then the relay agent (r_task)
     assert [c["relay"] for c in calls] == [False, True] * 4
     for c in calls[::2]:
@@ -416,7 +473,8 @@ def test_main_wiring(variant, monkeypatch, tmp_path):
 @pytest.mark.parametrize(
     "flag, value, message",
     [("k", 0, r"--k must lie in \[1, 499\], got 0"), ("lam", -1.0, r"--lam must lie in \[0, inf\), got -1.0"),
-     ("k", 500, r"--k must lie in \[1, 499\], got 500"), ("rd_high_threshold", 1.5, r"--rd-high-threshold must lie in \[-1, 1\]"),
+     ("k", 500, r"--k must lie in \[1, 499\], got 500"),
+     ("rd_high_threshold", 1.5, r"--rd-high-threshold must lie in \[-1, 1\]"),
      ("lam", float("nan"), "--lam must be a finite number, got nan")],
     ids=["k=0", "lam=-1", "k=500", "threshold=1.5", "lam=nan"],
 )  # fmt: skip

@@ -114,9 +114,8 @@ def test_head_losses_stage1_is_eq3_on_the_batch():
     batch = {"s": torch.tensor([[0.2], [0.0], [0.4]]), "dist_to_goal": torch.tensor([0.1, 0.5, 0.35])}
     # r_P = (0.2, 0.0, 0.4), the Eq. 3 example above with l2_margin 0.2 and delta 0.25: pairs (0,1) and (0,2) ranked,
     # hinges relu(0.25 - 0.2) = 0.05 and relu(0.25 + 0.2) = 0.45; row 0 sums to 0.5, the mean over 3 rows is 1/6
-    loss, r_P = sf.head_losses(1, first_component, batch, None, None, torch.zeros(1, 1), HEAD_ARGS)
+    loss = sf.head_losses(1, first_component, batch, None, None, torch.zeros(1, 1), HEAD_ARGS)
     assert loss.item() == pytest.approx(1 / 6, abs=1e-6)
-    assert torch.equal(r_P, torch.tensor([0.2, 0.0, 0.4]))  # the batch's r_P, which the SAC reward takes
 
 
 def test_head_losses_stage2_samples_valid_anchors_and_negatives():
@@ -127,11 +126,11 @@ def test_head_losses_stage2_samples_valid_anchors_and_negatives():
     positives.add(s=torch.tensor([[0.5], [0.875]]), lag=torch.tensor([[0.375], [0.0]]), valid=torch.tensor([True, False]))
     g = torch.zeros(1, 1)
     # no negative yet: the lag term alone, relu(0.375 - 0.5 + 0.25) = 0.125
-    loss, batch_r_P = sf.head_losses(2, first_component, None, positives, negatives, g, HEAD_ARGS)
-    assert loss.item() == pytest.approx(0.125) and batch_r_P is None  # Stage 2: the reward's own forward
+    loss = sf.head_losses(2, first_component, None, positives, negatives, g, HEAD_ARGS)
+    assert loss.item() == pytest.approx(0.125)
     negatives.add(s=torch.tensor([[0.625]]))
     # + the negative term relu(0.625 - 0.5 + 0.25) = 0.375: 0.5
-    assert sf.head_losses(2, first_component, None, positives, negatives, g, HEAD_ARGS)[0].item() == pytest.approx(0.5)
+    assert sf.head_losses(2, first_component, None, positives, negatives, g, HEAD_ARGS).item() == pytest.approx(0.5)
 
 
 # ---------------------------------------------------------------------------------------------------------------
@@ -218,7 +217,9 @@ def test_main_rewards_the_agent_with_the_heads_of_before_their_update(tmp_path, 
     def recording_head_losses(stage, pos_heads, batch, positives, negatives, g, args):
         seen.setdefault("heads_batches", []).append(batch is seen["batch"])  # the batch the agents learn from
         seen.update(before=copy.deepcopy(pos_heads), heads=pos_heads, g=g)
-        return head_losses(stage, pos_heads, batch, positives, negatives, g, args)
+        loss_P = head_losses(stage, pos_heads, batch, positives, negatives, g, args)
+        assert loss_P.dim() == 0  # L^P alone: the SAC reward is main's own no-grad forward of the batch
+        return loss_P
 
     def recording_update(agent, obs, actions, rewards, next_obs, dones):
         batch = seen["batch"]

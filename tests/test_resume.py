@@ -14,7 +14,9 @@ Every way a run can stop, against the session's uninterrupted run of the same co
     episodes.csv: the row goes, and TensorBoard shows each step once.
 An episode ends after every resume, so its row of episodes.csv (the return of the shaped reward from the restored
 heads, the r_P / r_D means) and the losses logged after the stop depend on the restored state: they must equal the
-uninterrupted run's, in every column but wall_time, and in steps and values.
+uninterrupted run's, in every column but wall_time, and in steps and values. And, in process for each script with
+ranking rings (FuRL, FuD-RL, the three ablations): the rings a resumed run holds are the checkpointed ones frame by
+frame, and so is every other object its checkpoint holds.
 """
 import ast
 import json
@@ -26,7 +28,7 @@ import pytest
 import torch
 import tyro
 
-from conftest import LOG_EVERY, REFERENCE, ROOT, RUN_SPECS, read_episodes, run_python
+from conftest import ABLATION_SCRIPTS, LOG_EVERY, REFERENCE, ROOT, RUN_SPECS, read_episodes, run_python
 
 CHAINS = list(REFERENCE)
 LOSSES = {  # the logged losses of each script: all of them depend on the restored networks, buffers and RNGs
@@ -272,9 +274,10 @@ def test_resume_below_the_checkpoints_step_is_refused(runs, tmp_path, capsys):
 
 
 def checkpointed_parts(script: str) -> tuple:
-    """The keys of the `nets` and `agent` dicts main hands to resume.Checkpointer, read off the script's syntax."""
+    """The keys of the `nets` and `agent` dicts main hands to run.track (its checkpoints), read off the script's
+    syntax."""
     tree_ = ast.parse((ROOT / script).read_text())
-    (call,) = [n for n in ast.walk(tree_) if isinstance(n, ast.Call) and ast.unparse(n.func) == "resume.Checkpointer"]
+    (call,) = [n for n in ast.walk(tree_) if isinstance(n, ast.Call) and ast.unparse(n.func) == "run.track"]
     parts = {kw.arg: sorted(k.value for k in kw.value.keys) for kw in call.keywords if kw.arg in ("nets", "agent")}
     return parts["nets"], parts["agent"]
 
@@ -289,6 +292,113 @@ def test_ablation_checkpoints_hold_what_fudrls_hold(ablation):
     assert agent == sorted(["actor", "qf", "pos_heads", "dir_heads"])
     furl_nets, furl_agent = checkpointed_parts("sac_furl.py")
     assert furl_nets == sorted(set(nets) - {"dir_heads"}) and furl_agent == sorted(set(agent) - {"dir_heads"})
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# What a resume puts back, by contents: each script with rings, run in process (rendering faked) for 3 steps with
+# both rings filled at creation, its checkpoint kept at the end, then resumed at that step (no step left to run)
+
+RING_SCRIPTS = ["sac_furl.py", "sac_fudrl.py", *ABLATION_SCRIPTS.values()]
+RING_SIZE = 64
+
+
+def fill_ring(ring, n: int, gen: torch.Generator) -> None:
+    """n frames of seeded random contents in every field of the ring (`valid`: about half of them)."""
+    ring.add(**{name: torch.rand(n, generator=gen) < 0.5 if value.dtype == torch.bool else
+                torch.randn(n, *value.shape[1:], generator=gen) for name, value in ring.data.items()})  # fmt: skip
+
+
+def contents(obj):
+    """Everything an object of the loop holds: a module's or optimizer's state dict, a tensor, or the attributes of
+    any other object, recursively; for a comparison with `assert_same`."""
+    if isinstance(obj, (torch.nn.Module, torch.optim.Optimizer)):
+        return contents(obj.state_dict())
+    if isinstance(obj, torch.Tensor):
+        return obj.detach().clone()
+    if isinstance(obj, dict):
+        return {k: contents(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [contents(v) for v in obj]
+    if isinstance(obj, (bool, int, float, str, type(None))):
+        return obj
+    if hasattr(obj, "__dict__") and not isinstance(obj, type):
+        return {k: contents(v) for k, v in vars(obj).items() if not isinstance(v, torch.device)}
+    return repr(type(obj))
+
+
+def assert_same(got, want, where: str) -> None:
+    if isinstance(want, torch.Tensor):
+        assert isinstance(got, torch.Tensor) and got.dtype == want.dtype and got.shape == want.shape, where
+        assert torch.equal(got, want), where
+    elif isinstance(want, dict):
+        assert isinstance(got, dict) and sorted(got, key=str) == sorted(want, key=str), where
+        for k in want:
+            assert_same(got[k], want[k], f"{where}[{k!r}]")
+    elif isinstance(want, list):
+        assert isinstance(got, list) and len(got) == len(want), where
+        for i, (a, b) in enumerate(zip(got, want)):
+            assert_same(a, b, f"{where}[{i}]")
+    else:
+        assert got == want, f"{where}: {got!r} != {want!r}"
+
+
+@pytest.mark.parametrize("script", RING_SCRIPTS)
+def test_resume_restores_the_rings_and_every_checkpointed_part_by_contents(script, monkeypatch, tmp_path):
+    """The resumed process's positive and negative rings hold the checkpointed frames, field by field (s, lag, s_k,
+    valid), with their write pointer, count and valid anchors: the positives ring 40 frames of 64, the negatives ring
+    50 + 30 = 80 frames, wrapped (pointer 80 - 64 = 16). And every object main checkpoints (agents, heads, their
+    optimizer, replay buffer, running episode) holds what it held at the checkpoint."""
+    from conftest import load_script, without_rendering
+    from fudrl_utils import tower
+
+    module = load_script(script)
+    without_rendering(module, monkeypatch)
+    monkeypatch.setattr(tower, "fuses_on_cpu", lambda visual, dtype: False)  # the image tower eager: no trace to build
+    rings, tracked = [], []
+    make_rings, track = module.ranking_buffers, module.training_run.Run.track
+
+    def recording_ranking_buffers(args, emb_dim, device):
+        positives, negatives = make_rings(args, emb_dim, device)
+        if not rings:  # the first run's rings: filled; the resumed run's: as made, to be restored
+            gen = torch.Generator().manual_seed(7)
+            fill_ring(positives, 40, gen)
+            fill_ring(negatives, 50, gen)
+            fill_ring(negatives, 30, gen)
+        rings.append((positives, negatives))
+        return positives, negatives
+
+    def recording_track(run, env, nets, *args, **kwargs):
+        loop = track(run, env, nets, *args, **kwargs)
+        tracked.append(nets)
+        return loop
+
+    monkeypatch.setattr(module, "ranking_buffers", recording_ranking_buffers)
+    monkeypatch.setattr(module.training_run.Run, "track", recording_track)
+    module.main(module.Args(vlm="random:tiny", render_quality="fast", output_dir=str(tmp_path / "runs"),
+                            total_timesteps=3, learning_starts=2, batch_size=8, buffer_size=1000,
+                            ranking_buffer_size=RING_SIZE, keep_checkpoint=True, save_model=False))  # fmt: skip
+    (run_dir,) = (tmp_path / "runs").iterdir()
+    before = contents(tracked[0])  # as the checkpoint at the end of the run holds them
+    module.main(module.Args(resume=str(run_dir)))
+    assert len(rings) == 2 and len(tracked) == 2
+    (positives, negatives), (restored_positives, restored_negatives) = rings
+    assert (positives.ptr, positives.count, negatives.ptr, negatives.count) == (40, 40, 16, 80)
+    assert 0 < positives.num_valid() < 40
+    for name, ring, restored in (("positives", positives, restored_positives),
+                                 ("negatives", negatives, restored_negatives)):  # fmt: skip
+        assert restored is not ring
+        assert (restored.ptr, restored.count, len(restored)) == (ring.ptr, ring.count, len(ring)), name
+        assert sorted(restored.data) == sorted(ring.data), name
+        for field, value in ring.data.items():
+            assert value[: len(ring)].any(), (name, field)  # the filled rows hold frames, not zeros
+            assert torch.equal(restored.data[field], value), (name, field)
+        assert restored.num_valid() == ring.num_valid(), name
+    assert torch.equal(restored_positives.valid_rows, positives.valid_rows)
+    assert sorted(restored_positives.data) == sorted(["s", "lag", "valid"] + (["s_k"] if "fudrl" in script else []))
+    assert tracked[1]["positives"] is restored_positives and tracked[1]["negatives"] is restored_negatives
+    after = contents(tracked[1])
+    for part in before:
+        assert_same(after[part], before[part], part)
 
 
 # ---------------------------------------------------------------------------------------------------------------
