@@ -9,6 +9,7 @@ import json
 import re
 import shlex
 import subprocess
+import sys
 from dataclasses import fields
 
 import pytest
@@ -247,15 +248,14 @@ def test_expert_positives_and_stage2_on_a_task_outside_the_paper(runs, capsys):
 # The benchmark scripts and the report
 
 
-def bench(name: str, *args) -> subprocess.CompletedProcess:
-    return subprocess.run(["bash", str(ROOT / "benchmark" / f"{name}.sh"), *map(str, args)], capture_output=True,
+def launch(*args) -> subprocess.CompletedProcess:
+    return subprocess.run([sys.executable, str(ROOT / "benchmark" / "launch.py"), *map(str, args)], capture_output=True,
                           text=True, timeout=120, cwd=ROOT)
 
 
-def test_benchmark_scripts_take_any_task_and_pass_the_texts(tmp_path):
-    texts = f"--goal-text '{OUTSIDE_GOAL}' --baseline-text '{OUTSIDE_BASELINE}'"
-    proc = bench("table3", "--dry-run", "--tasks", f"{OUTSIDE}-v3", "--seeds", 0, "--output-dir", tmp_path,
-                 "--extra", texts)
+def test_the_launcher_takes_any_task_and_gives_each_script_its_texts(tmp_path):
+    texts = ["--goal-texts", f"{OUTSIDE}={OUTSIDE_GOAL}", "--baseline-texts", f"{OUTSIDE}={OUTSIDE_BASELINE}"]
+    proc = launch("table3", "--dry-run", "--tasks", f"{OUTSIDE}-v3", "--seeds", 0, "--output-dir", tmp_path, *texts)
     assert proc.returncode == 0, proc.stderr
     commands = [shlex.split(line) for line in proc.stdout.splitlines()]
     assert len(commands) == 5  # sac, furl rho=1, fudrl lam 30, 80, 150
@@ -265,24 +265,20 @@ def test_benchmark_scripts_take_any_task_and_pass_the_texts(tmp_path):
         script = words[1]
         assert flags.get("--goal-text") == (None if script == "sac_baseline.py" else OUTSIDE_GOAL), script
         assert flags.get("--baseline-text") == (OUTSIDE_BASELINE if script == "sac_fudrl.py" else None), script
-    assert proc.stderr.splitlines() == [
-        "note: --goal-text is not passed to sac_baseline.py, which does not take it",
-        "note: --baseline-text is not passed to sac_baseline.py, which does not take it",
-        "note: --baseline-text is not passed to sac_furl.py, which does not take it",
-    ]
-    proc = bench("table4", "--dry-run", "--tasks", OUTSIDE, "--seeds", 0, "--extra", texts)
+    proc = launch("table4", "--dry-run", "--tasks", OUTSIDE, "--seeds", 0, *texts)
     (words,) = [shlex.split(line) for line in proc.stdout.splitlines()]
     assert words[1] == "ablations/sac_fudrl_generic_baseline.py" and "--baseline-text" not in words
     assert words[words.index("--goal-text") + 1] == OUTSIDE_GOAL
 
 
-def test_benchmark_scripts_refuse_an_unknown_task_and_an_unmatched_quote():
-    proc = bench("table1", "--dry-run", "--tasks", "push door-opne", "--seeds", 0)
+def test_the_launcher_refuses_an_unknown_task_and_an_unmatched_quote():
+    proc = launch("table1", "--dry-run", "--tasks", "push", "door-opne", "--seeds", 0)
     assert proc.returncode == 2 and proc.stdout == ""
     assert len(proc.stderr.splitlines()) == 1
     assert proc.stderr.startswith("error: unknown task 'door-opne': not a MetaWorld v3 task (closest: door-open")
-    proc = bench("table1", "--dry-run", "--tasks", "push", "--extra", "--goal-text 'push it")
-    assert proc.returncode == 2 and proc.stderr == "error: --extra has an unmatched quote: --goal-text 'push it\n"
+    proc = launch("table1", "--dry-run", "--tasks", "push", "--extra", "--goal-text 'push it")
+    assert proc.returncode == 2 and proc.stdout == "" and len(proc.stderr.splitlines()) == 1
+    assert proc.stderr.startswith("error: --extra") and "No closing quotation" in proc.stderr
 
 
 def load_report():
