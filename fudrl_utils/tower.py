@@ -47,14 +47,14 @@ class ImageTower:
         self.batch = visual.to(memory_format=torch.channels_last) if self.half else visual
         self.frame, self.build_seconds, self.fused = None, 0.0, False
         emulated_bf16_warning(device, dtype)
-        if device.type == "cpu" and (self.half or fuses_on_cpu(visual, dtype)):
+        fuse = device.type == "cpu" and fuses_on_cpu(visual, dtype)
+        if device.type == "cpu" and (self.half or fuse):
             t0 = time.time()
-            self.frame, self.fused = self.trace_one_frame(visual, image_size)
+            self.frame, self.fused = self.trace_one_frame(visual, image_size, fuse), fuse
             self.build_seconds = time.time() - t0
 
-    def trace_one_frame(self, visual, image_size: tuple):
+    def trace_one_frame(self, visual, image_size: tuple, fuse: bool):
         one = torch.zeros(1, 3, *image_size, device=self.device).contiguous(memory_format=torch.channels_last)
-        fuse = fuses_on_cpu(visual, self.dtype)
         was_on = torch.jit.onednn_fusion_enabled()
         torch.jit.enable_onednn_fusion(fuse)
         try:
@@ -67,7 +67,7 @@ class ImageTower:
                     frame(one)
         finally:
             torch.jit.enable_onednn_fusion(was_on)
-        return frame, fuse
+        return frame
 
     @torch.no_grad()
     def __call__(self, x: torch.Tensor) -> torch.Tensor:
