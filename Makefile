@@ -5,7 +5,7 @@ VENV := .venv
 PY := $(VENV)/bin/python
 STAMP := $(VENV)/.requirements.stamp
 TEST_CMD := $(PY) -m pytest -q tests
-TEST_FAST_CMD := $(PY) -m pytest -q -m "not slow" tests
+TEST_FAST_CMD := $(PY) -m pytest -q -n auto -m "not slow" tests
 GL_PACKAGES := libegl1 libgl1 libegl-mesa0 libgl1-mesa-dri libglx-mesa0 libglvnd0
 SUDO := $(shell [ "$$(id -u)" = 0 ] || echo sudo)
 
@@ -37,7 +37,7 @@ $(STAMP): requirements.txt | $(PY)
 test: setup
 	$(TEST_CMD)
 
-# the edit loop: everything but the end-to-end runs (tests marked slow)
+# the edit loop: everything but the end-to-end runs (tests marked slow), one pytest worker per core
 test-fast: setup
 	$(TEST_FAST_CMD)
 

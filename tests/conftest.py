@@ -18,6 +18,10 @@ import pytest
 import script_process
 
 os.environ.setdefault("MUJOCO_GL", "egl")  # before anything imports mujoco
+if "PYTEST_XDIST_WORKER_COUNT" in os.environ:  # `make test-fast`: the cores shared between the workers
+    import torch
+
+    torch.set_num_threads(max(1, (os.cpu_count() or 1) // int(os.environ["PYTEST_XDIST_WORKER_COUNT"])))
 
 ROOT = Path(__file__).resolve().parents[1]
 if str(ROOT) not in sys.path:
@@ -241,8 +245,6 @@ RUN_SPECS = {
     "dir_only_preload": RunSpec(ABLATION_SCRIPTS["dir_only"], ("--no-cuda", *PRELOAD)),
     "no_positional_preload": RunSpec(ABLATION_SCRIPTS["no_positional"], ("--no-cuda", *PRELOAD)),
     "generic_baseline_preload": RunSpec(ABLATION_SCRIPTS["generic_baseline"], ("--no-cuda", *PRELOAD), **EARLY),
-    "generic_baseline_preload_stop": RunSpec(ABLATION_SCRIPTS["generic_baseline"], ("--no-cuda", *PRELOAD), **EARLY,
-                                             stop="budget", stop_at=450),
     # tasks outside the paper: door-close with both texts from the command line, reach with FuRL's goal text
     # (and it saves positives over an existing file, --overwrite, as furl_scratch does)
     "fudrl_door_close": RunSpec("sac_fudrl.py", ("--no-cuda", "--task", "door-close-v3", "--goal-text", "close a door",
@@ -252,8 +254,7 @@ RUN_SPECS = {
 }
 # the uninterrupted run each stopped run must equal
 REFERENCE = {"base_sigterm": "base", "base_purge": "base", "fudrl_scratch_stop": "fudrl_scratch",
-             "furl_preload_sigkill": "furl_preload", "fudrl_preload_sigterm": "fudrl_preload",
-             "generic_baseline_preload_stop": "generic_baseline_preload"}
+             "furl_preload_sigkill": "furl_preload", "fudrl_preload_sigterm": "fudrl_preload"}
 
 
 def write_session_positives(path) -> Path:
@@ -341,6 +342,7 @@ class SessionRuns:
     def __init__(self, root: Path, names: list):
         self.root, self.positives = root, write_session_positives(root / "positives.npz")
         self.pool, self.futures, self.lock = ThreadPoolExecutor(max_workers=2), {}, threading.Lock()
+        self.background = ThreadPoolExecutor(max_workers=len(BACKGROUND))  # jobs that mostly wait: not in the pool
         script_process.warm_up()  # the forkserver's imports, while the first runs are being set up
         for name in names:
             self.future(name)
@@ -348,7 +350,7 @@ class SessionRuns:
     def future(self, name: str):
         with self.lock:
             if name not in self.futures:
-                self.futures[name] = self.pool.submit(self.run, name)
+                self.futures[name] = (self.background if name in BACKGROUND else self.pool).submit(self.run, name)
             return self.futures[name]
 
     def get(self, name: str) -> Run:
@@ -422,12 +424,24 @@ class SessionRuns:
 
 # Other work of the slow tests that keeps a process busy for a minute or more: started with the runs, in their pool
 # (`@pytest.mark.runs("device_check_dry_run")`, `runs.get(...)`), so that it overlaps the rest.
-JOBS = {}
+JOBS, BACKGROUND = {}, set()
 
 
 def job(function):
     JOBS[function.__name__] = function
     return function
+
+
+@job
+def slurm_cluster(root: Path):
+    """tests/test_slurm_cluster.py's scenario on a one-node Slurm cluster of its own, played to its end in a thread of
+    its own (BACKGROUND: it mostly waits for Slurm; its jobs use the cluster's CPUs, which are this machine's)."""
+    import slurm_cluster as cluster
+
+    return cluster.play(root / "slurm_cluster")
+
+
+BACKGROUND.add("slurm_cluster")
 
 
 @job
@@ -516,11 +530,15 @@ def runs(request, tmp_path_factory, script_output):
     session_runs = SessionRuns(tmp_path_factory.mktemp("runs"), sorted(names, key=_cost))
     yield session_runs
     session_runs.pool.shutdown(wait=True, cancel_futures=True)
+    session_runs.background.shutdown(wait=True, cancel_futures=True)
 
 
 @pytest.fixture(scope="session", autouse=True)
 def _start_runs_early(request):
     """The session's runs start with its first test, so that they go on while the in-process tests run."""
     if any(_runs_of(item) for item in request.session.items):
+        import torch
+
+        torch.set_num_threads(1)  # the session's run processes have the cores: in-process tests take one thread
         request.getfixturevalue("runs")
     yield

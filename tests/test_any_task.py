@@ -126,6 +126,7 @@ def test_metaworld_list_and_experts():
     assert all(f"{task}-v3" in metaworld.policies.ENV_POLICY_MAP for task in names)  # every task has an expert
 
 
+@pytest.mark.slow  # a process of its own
 def test_generic_baseline_ablations_keep_their_fixed_l_b(tmp_path):
     for script in GENERIC:
         args = checked(script, tmp_path, task="reach")
@@ -253,6 +254,7 @@ def launch(*args) -> subprocess.CompletedProcess:
                           text=True, timeout=120, cwd=ROOT)
 
 
+@pytest.mark.slow  # a process of its own
 def test_the_launcher_takes_any_task_and_gives_each_script_its_texts(tmp_path):
     texts = ["--goal-texts", f"{OUTSIDE}={OUTSIDE_GOAL}", "--baseline-texts", f"{OUTSIDE}={OUTSIDE_BASELINE}"]
     proc = launch("table3", "--dry-run", "--tasks", f"{OUTSIDE}-v3", "--seeds", 0, "--output-dir", tmp_path, *texts)
@@ -271,6 +273,7 @@ def test_the_launcher_takes_any_task_and_gives_each_script_its_texts(tmp_path):
     assert words[words.index("--goal-text") + 1] == OUTSIDE_GOAL
 
 
+@pytest.mark.slow  # a process of its own
 def test_the_launcher_refuses_an_unknown_task_and_an_unmatched_quote():
     proc = launch("table1", "--dry-run", "--tasks", "push", "door-opne", "--seeds", 0)
     assert proc.returncode == 2 and proc.stdout == ""

@@ -31,6 +31,7 @@ def test_sizes(script):
     assert main_lines(ROOT / script) <= MAIN_LINES[script]
 
 
+@pytest.mark.slow  # a process of its own
 @pytest.mark.parametrize("script", SCRIPTS)
 def test_help_is_unchanged(script):
     """`--help` at 120 columns, as tests/data/help/ holds it: a flag renamed, a default or a help text changed fails

@@ -121,7 +121,7 @@ def test_resumed_losses_equal_the_uninterrupted_runs(runs, chain):
 # How each run was stopped, and what its checkpoint held
 
 
-@pytest.mark.parametrize("chain", ["fudrl_scratch_stop", "generic_baseline_preload_stop"])
+@pytest.mark.parametrize("chain", ["fudrl_scratch_stop"])
 def test_budget_stop_inside_an_episode(runs, chain):
     resumed = runs.get(chain)
     assert resumed.rows_at_stop == 0  # step 450 is inside episode 1

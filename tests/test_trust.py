@@ -80,6 +80,7 @@ def test_an_unreadable_checkpoint_keeps_its_own_error(tmp_path, capsys):
                                                               "checkpoint.pt (")
 
 
+@pytest.mark.slow  # a process of its own
 def test_the_script_refuses_such_a_checkpoint(tmp_path):
     run_dir, marker = tmp_path / "run", tmp_path / "MARKER"
     run_dir.mkdir()
@@ -92,6 +93,7 @@ def test_the_script_refuses_such_a_checkpoint(tmp_path):
     assert not marker.exists()
 
 
+@pytest.mark.slow  # a process of its own
 def test_evaluate_refuses_an_agent_file_that_would_run_code(tmp_path, capsys):
     marker, path = tmp_path / "MARKER", tmp_path / "agent.pt"
     torch.save({"format": "fudrl-agent/1", "script": "sac_baseline.py", "args": {"task": "door-open"}, "obs_dim": 39,
@@ -371,6 +373,7 @@ def test_report_skips_broken_folders_and_reports_the_rest(sweep, tmp_path, capsy
     assert err[-1] == "skipped 7 of 10 folders: not readable runs (see the warnings above)"
 
 
+@pytest.mark.slow  # a process of its own
 def test_report_of_only_broken_folders_is_one_error(tmp_path):
     (tmp_path / "runs" / "x").mkdir(parents=True)
     (tmp_path / "runs" / "x" / "summary.json").write_text('{"args": ')

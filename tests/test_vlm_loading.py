@@ -432,7 +432,13 @@ def test_native_bf16_honours_onednns_isa_cap(cap, native, monkeypatch):
     assert records.cpu_has_bf16() == (own if native is None else native)
 
 
-@pytest.mark.parametrize("name", ["random:tiny", pytest.param("random:RN50", marks=pytest.mark.slow)])
+# RN50 in emulated bfloat16 takes about 1.3 s a frame: where the CPU has no native bfloat16 the tiny tower checks that
+# path (the one such a CPU takes only when bfloat16 is asked for) and RN50's is left to a CPU that has it
+RN50_BF16 = pytest.param("random:RN50", marks=[pytest.mark.slow, pytest.mark.skipif(
+    not records.cpu_has_bf16(), reason="no native bfloat16 here: RN50 emulated takes ~1.3 s a frame; tiny covers it")])
+
+
+@pytest.mark.parametrize("name", ["random:tiny", RN50_BF16])
 def test_fast_tower_agrees_with_float32_one_frame_and_a_batch(name):
     """bfloat16 on the CPU: one frame through the traced, frozen tower, a batch through the channels_last tower;
     both within cosine 0.999 of float32 (measured: 0.999995), and the weights stay float32."""

@@ -1,0 +1,317 @@
+"""A one-node Slurm cluster (Debian's slurm-wlm and munge) for tests/test_slurm_cluster.py, and the scenario it
+plays: benchmark/launch.py --slurm with its job arrays, started in a temporary folder: its own slurm.conf (through
+SLURM_CONF), spool, state and log folders and munge socket and key; slurmctld, slurmd and munged are stopped at the
+end, also when something fails.
+"""
+import os
+import shutil
+import signal
+import socket
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+DAEMONS = ("munged", "slurmctld", "slurmd")
+CLIENTS = ("sbatch", "squeue", "scontrol", "scancel")
+MISSING = [name for name in DAEMONS + CLIENTS if shutil.which(name) is None and not Path(f"/usr/sbin/{name}").exists()]
+SKIP = (f"needs Slurm and munge ({', '.join(MISSING)} not found): `apt-get install -y slurm-wlm munge` as root, then "
+        "`.venv/bin/python -m pytest -q tests/test_slurm_cluster.py`" if MISSING else
+        "the one-node Slurm cluster runs its daemons as root: run these tests as root" if os.geteuid() != 0 else "")
+
+
+def daemon(name: str) -> str:
+    return shutil.which(name) or f"/usr/sbin/{name}"
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+class Cluster:
+    """slurmctld + slurmd on localhost, one node of 2 CPUs, a munged of its own; everything under `root`."""
+
+    def __init__(self, root: Path):
+        self.root = root
+        self.host = socket.gethostname().split(".")[0]
+        self.env = {**os.environ, "SLURM_CONF": str(root / "slurm.conf")}
+        for name in ("SLURM_JOB_ID", "SLURM_ARRAY_JOB_ID", "SLURM_ARRAY_TASK_ID"):  # not inside another job
+            self.env.pop(name, None)
+        self.pids = {}
+
+    def write_config(self) -> None:
+        r = self.root
+        for d in ("state", "spool", "log", "munge"):
+            (r / d).mkdir(mode=0o700)
+        (r / "munge" / "munge.key").write_bytes(os.urandom(1024))
+        (r / "munge" / "munge.key").chmod(0o400)
+        (r / "plugstack.conf").write_text("")
+        (r / "slurm.conf").write_text(f"""\
+ClusterName=fudrltest
+SlurmctldHost={self.host}(127.0.0.1)
+SlurmctldPort={free_port()}
+SlurmdPort={free_port()}
+SlurmUser=root
+SlurmdUser=root
+AuthType=auth/munge
+CredType=cred/munge
+AuthInfo=socket={r}/munge/munge.socket,cred_expire=10
+StateSaveLocation={r}/state
+SlurmdSpoolDir={r}/spool
+SlurmctldPidFile={r}/slurmctld.pid
+SlurmdPidFile={r}/slurmd.pid
+SlurmctldLogFile={r}/log/slurmctld.log
+SlurmdLogFile={r}/log/slurmd.log
+PlugStackConfig={r}/plugstack.conf
+ProctrackType=proctrack/linuxproc
+TaskPlugin=task/none
+SelectType=select/cons_tres
+SelectTypeParameters=CR_CPU
+SchedulerType=sched/backfill
+SchedulerParameters=sched_interval=5
+JobCompType=jobcomp/none
+AccountingStorageType=accounting_storage/none
+JobAcctGatherType=jobacct_gather/none
+MpiDefault=none
+ReturnToService=2
+MinJobAge=3600
+KillWait=30
+InactiveLimit=0
+JobRequeue=1
+NodeName={self.host} NodeAddr=127.0.0.1 CPUs=2 RealMemory=4000 State=UNKNOWN
+PartitionName=debug Nodes={self.host} Default=YES MaxTime=INFINITE State=UP
+""")
+
+    def start(self) -> None:
+        self.write_config()
+        m = self.root / "munge"
+        self.spawn("munged", [daemon("munged"), "--foreground", "--force", f"--socket={m}/munge.socket",
+                              f"--key-file={m}/munge.key", f"--log-file={m}/munged.log", f"--pid-file={m}/munged.pid",
+                              f"--seed-file={m}/munged.seed"])
+        self.wait_for(lambda: (m / "munge.socket").exists(), "munged's socket")
+        self.spawn("slurmctld", [daemon("slurmctld"), "-D", "-i"])
+        self.spawn("slurmd", [daemon("slurmd"), "-D"])
+        self.wait_for(lambda: self.node_state().startswith("IDLE"), "the node to be idle")
+
+    def spawn(self, name: str, argv: list) -> None:
+        log = open(self.root / "log" / f"{name}.console", "w")
+        proc = subprocess.Popen(argv, env=self.env, stdout=log, stderr=subprocess.STDOUT, start_new_session=True)
+        self.pids[name] = proc
+
+    def wait_for(self, ready, what: str, timeout: float = 60) -> None:
+        end = time.time() + timeout
+        while time.time() < end:
+            for name, proc in self.pids.items():
+                if proc.poll() is not None:
+                    raise RuntimeError(f"{name} exited ({proc.returncode}) while waiting for {what}: "
+                                       f"{self.logs()}")
+            if ready():
+                return
+            time.sleep(0.5)
+        raise TimeoutError(f"no {what} in {timeout} s: {self.logs()}")
+
+    def logs(self) -> str:
+        return "\n".join(f"--- {p.name}\n{p.read_text()[-3000:]}" for p in sorted((self.root / "log").iterdir()))
+
+    def run(self, *argv, check: bool = True) -> subprocess.CompletedProcess:
+        return subprocess.run(list(argv), env=self.env, capture_output=True, text=True, check=check)
+
+    def node_state(self) -> str:
+        out = self.run("sinfo", "-h", "-N", "-o", "%T", check=False)
+        return out.stdout.strip().upper()
+
+    def own_processes(self, variable: str = "", program: str = "") -> list:
+        """Processes of this cluster's jobs (slurmstepd and what it runs): their environment names its slurm.conf
+        (and has `variable`, NAME=VALUE, and their command line `program`, where given). Not the daemons, nor their
+        own children (slurmctld's slurmscriptd)."""
+        mark, variable = f"SLURM_CONF={self.env['SLURM_CONF']}".encode(), variable.encode()
+        daemons = {proc.pid for proc in self.pids.values()} | {os.getpid()}
+        found = []
+        for entry in Path("/proc").iterdir():
+            if not entry.name.isdigit() or int(entry.name) in daemons:
+                continue
+            try:
+                if int((entry / "stat").read_text().rsplit(")", 1)[1].split()[1]) in daemons:  # its parent
+                    continue
+                environ = (entry / "environ").read_bytes().split(b"\0")
+                if mark in environ and (not variable or variable in environ) and program.encode() in (
+                        entry / "cmdline").read_bytes():
+                    found.append(int(entry.name))
+            except OSError:
+                pass
+        return found
+
+    def stop(self) -> None:
+        """Cancel every job, wait for its processes to end (KillWait), then stop the daemons; kill what is left."""
+        if "slurmctld" in self.pids:
+            self.run("scancel", "--full", "-u", "root", check=False)
+            end = time.time() + 45
+            while time.time() < end and (self.run("squeue", "-h", check=False).stdout.strip() or self.own_processes()):
+                time.sleep(1)
+        for name in ("slurmd", "slurmctld", "munged"):
+            proc = self.pids.get(name)
+            if proc is None or proc.poll() is not None:
+                continue
+            os.killpg(proc.pid, signal.SIGTERM)
+            try:
+                proc.wait(timeout=30)
+            except subprocess.TimeoutExpired:
+                os.killpg(proc.pid, signal.SIGKILL)
+                proc.wait()
+        for pid in self.own_processes():
+            try:
+                os.kill(pid, signal.SIGKILL)
+            except OSError:
+                pass
+
+
+# The submissions, all made at once, so that the cluster's 2 CPUs run them together.
+VLM = "--vlm random:tiny --render-quality fast --no-cuda"
+TRAIN = f"{VLM} --batch-size 32 --log-every 50"
+CHEAP = ("--gpus-per-task", "0", "--cpus", "1", "--mem", "400M", "--tasks", "door-open")
+# With --time 2 and --signal-lead 60 the SIGTERM comes 60-90 s into the task's start (slurmctld looks at time limits
+# every 30 s); the preempted run is paused from step PAUSE_AT on until it comes.
+PREEMPTED_BUDGET, PAUSE_AT = 1000, 550
+
+
+class Scenario:
+    """The submissions (a)-(d) on one cluster, played to the end by `play` in a thread of its own from the session's
+    start (tests/conftest.py's JOBS), so that its waits overlap the rest of the suite; the tests read its record."""
+
+    def __init__(self, cluster: Cluster, root: Path):
+        self.cluster, self.root = cluster, root
+        self.runs, self.ref, self.pos = root / "runs", root / "reference", root / "positives"
+        self.jobs = {}
+
+    def launch(self, name: str, *args, output_dir: Path = None) -> subprocess.Popen:
+        argv = [sys.executable, str(ROOT / "benchmark" / "launch.py"), name, "--slurm", *CHEAP, "--output-dir",
+                str(output_dir or self.runs), "--positives", str(self.pos), *map(str, args)]
+        return subprocess.Popen(argv, env={**self.cluster.env, "OMP_NUM_THREADS": "1"}, stdout=subprocess.PIPE,
+                                stderr=subprocess.PIPE, text=True)
+
+    def finish(self, name: str, proc: subprocess.Popen) -> str:
+        out, err = proc.communicate(timeout=600)
+        assert proc.returncode == 0, f"{name}: {out}\n{err}"
+        first = out.splitlines()[0]
+        assert first.startswith("submitted job "), out
+        self.jobs[name] = first.split()[2].rstrip(":")
+        return out
+
+    def submit_all(self) -> None:
+        # the partition down while submitting (jobs queue, none starts), as on a busy cluster: Stage 1 is still
+        # queued when the Stage-2 table is submitted, however slowly the launcher starts here
+        self.cluster.run("scontrol", "update", "PartitionName=debug", "State=DOWN")
+        # (b) seed 0 preempted by its 2-minute limit and the uninterrupted reference of seed 0; (c) seed 1 cancelled
+        procs = {"preempt": self.launch("table1", "--seeds", 0, "--budget", PREEMPTED_BUDGET, "--time", 2,
+                                        "--signal-lead", 60, "--extra", f"{TRAIN} --learning-starts 500"),
+                 "reference": self.launch("table1", "--seeds", 0, "--budget", PREEMPTED_BUDGET, "--time", 10,
+                                          "--extra", f"{TRAIN} --learning-starts 500", output_dir=self.ref),
+                 "cancel": self.launch("table1", "--seeds", 1, "--budget", PREEMPTED_BUDGET, "--time", 10,
+                                       "--extra", f"{TRAIN} --learning-starts 500"),
+                 # (a) Stage 1: seed 0 from the scripted expert (1 episode), seed 1 from a FuRL run too short to
+                 # succeed, so it writes no positives file
+                 "expert": self.launch("stage1-expert", "--seeds", 0, "--num-positives", 1, "--extra", VLM),
+                 "stage1": self.launch("stage1", "--seeds", 1, "--num-positives", 1, "--budget", 60,
+                                       "--extra", f"{TRAIN} --learning-starts 50")}
+        for name, proc in procs.items():
+            self.finish(name, proc)
+        # right after Stage 1, before its positives exist: the Stage-2 table waits for both Stage-1 jobs
+        self.stage2_out = self.finish("stage2", self.launch(
+            "table7", "--seeds", 0, 1, "--num-positives", 1, "--budget", 150,
+            "--extra", f"{TRAIN} --learning-starts 100"))
+        self.stage2_queued = self.cluster.run("squeue", "-h", "-j", self.jobs["stage2"], "-o", "%T|%r|%E").stdout
+        self.cluster.run("scontrol", "update", "PartitionName=debug", "State=UP")
+
+    def watch(self, timeout: float = 600) -> None:
+        """Until every job has ended: (b) the preempted run's first start is paused (SIGSTOP) once it has printed step
+        PAUSE_AT, and goes on (SIGCONT) once the time limit's SIGTERM, passed on by its job, is pending; after its first
+        checkpointed stop its limit is raised, so that the restart is not preempted again. (c) The cancelled run gets
+        scancel 2 s after its run folder appears. `self.paused` says what happened to (b)."""
+        out = self.runs / "slurm" / f"fudrl-table1_{self.jobs['preempt']}_0.out"
+        self.paused, pid, raised, cancelled, end = [], None, False, None, time.time() + timeout
+        while time.time() < end:
+            log = out.read_text() if out.exists() else ""
+            if not raised and "checkpoint written" in log:
+                self.cluster.run("scontrol", "update", f"JobId={self.jobs['preempt']}_0", "TimeLimit=10")
+                raised = True
+            if not pid and not raised and f"step {PAUSE_AT}/" in log:
+                (pid,) = self.cluster.own_processes(f"SLURM_ARRAY_JOB_ID={self.jobs['preempt']}", "sac_furl.py")
+                os.kill(pid, signal.SIGSTOP)
+                self.paused.append(f"step {PAUSE_AT}")
+            if pid and len(self.paused) == 1 and sigterm_pending(pid):
+                os.kill(pid, signal.SIGCONT)
+                self.paused.append("SIGTERM")
+            if cancelled is None and run_folders(self.runs, "door-open__furl_scratch_rho0.05__1"):
+                cancelled = time.time() + 2
+            if cancelled and cancelled < time.time():
+                self.cluster.run("scancel", self.jobs["cancel"])
+                cancelled = float("inf")
+            if all(self.ended(name) for name in self.jobs):
+                return
+            time.sleep(0.2)
+        if len(self.paused) == 1:
+            os.kill(pid, signal.SIGCONT)
+        raise TimeoutError(f"jobs still running after {timeout} s: {[(n, self.job(j)) for n, j in self.jobs.items()]}"
+                           f"\n{self.cluster.logs()}")
+
+    def ended(self, name: str) -> bool:
+        tasks = self.job(self.jobs[name])
+        return bool(tasks) and all(t["JobState"] not in ("PENDING", "RUNNING", "REQUEUED", "COMPLETING", "CONFIGURING")
+                                   for t in tasks)
+
+    def play(self) -> "Scenario":
+        """(a)-(c) submitted and watched to their end, then (d): --skip-done of three of them submits nothing. The
+        record: `records` (scontrol's of each job), `skip_done` (the launcher's outputs), `queue_before`/`_after`."""
+        self.submit_all()
+        self.watch()
+        self.records = {name: self.job(job_id) for name, job_id in self.jobs.items()}
+        self.queue_before = self.cluster.run("squeue", "-h", "-t", "all", "-o", "%A").stdout.split()
+        self.skip_done = []
+        for name, args in (("stage1-expert", ("--seeds", 0, "--num-positives", 1, "--extra", VLM)),
+                           ("table1", ("--seeds", 0, "--budget", PREEMPTED_BUDGET, "--extra", TRAIN)),
+                           ("table7", ("--seeds", 0, "--num-positives", 1, "--budget", 150, "--extra", TRAIN))):
+            self.skip_done.append(self.launch(name, "--skip-done", *args).communicate(timeout=600))
+        self.queue_after = self.cluster.run("squeue", "-h", "-t", "all", "-o", "%A").stdout.split()
+        return self
+
+    def job(self, job_id: str) -> list:
+        """scontrol's record of each task of a job array: [{"ArrayTaskId": ..., "JobState": ...}, ...]."""
+        out = self.cluster.run("scontrol", "-o", "show", "job", job_id).stdout
+        records = []
+        for line in out.splitlines():
+            fields = dict(word.split("=", 1) for word in line.split() if "=" in word)
+            records.append(fields)
+        task_id = lambda r: int(r["ArrayTaskId"]) if r.get("ArrayTaskId", "").isdigit() else -1  # noqa: E731
+        return sorted(records, key=task_id)  # a pending array not yet split: -1 ("0-1")
+
+    def log(self, name: str, task: int) -> str:
+        experiment = {"preempt": "table1", "reference": "table1", "cancel": "table1", "expert": "stage1-expert",
+                      "stage1": "stage1", "stage2": "table7"}[name]
+        root = self.ref if name == "reference" else self.runs
+        return (root / "slurm" / f"fudrl-{experiment}_{self.jobs[name]}_{task}.out").read_text()
+
+
+def sigterm_pending(pid: int) -> bool:
+    status = dict(line.split(":", 1) for line in Path(f"/proc/{pid}/status").read_text().splitlines())
+    return any(int(status[key], 16) & (1 << (signal.SIGTERM - 1)) for key in ("SigPnd", "ShdPnd"))
+
+
+
+
+def run_folders(root: Path, key: str) -> list:
+    return sorted(root.glob(f"{key}__*"))
+
+
+def play(root: Path) -> Scenario:
+    """Start the cluster under `root`, play the scenario to its end, stop the cluster."""
+    cluster = Cluster(root / "slurm")
+    (root / "slurm").mkdir(parents=True)
+    (root / "kit").mkdir()
+    try:
+        cluster.start()
+        return Scenario(cluster, root / "kit").play()
+    finally:
+        cluster.stop()
