@@ -342,7 +342,7 @@ class SessionRuns:
     def __init__(self, root: Path, names: list):
         self.root, self.positives = root, write_session_positives(root / "positives.npz")
         self.pool, self.futures, self.lock = ThreadPoolExecutor(max_workers=2), {}, threading.Lock()
-        self.background = ThreadPoolExecutor(max_workers=len(BACKGROUND))  # jobs that mostly wait: not in the pool
+        self.background = ThreadPoolExecutor(max_workers=len(BACKGROUND))  # jobs that mostly wait
         script_process.warm_up()  # the forkserver's imports, while the first runs are being set up
         for name in names:
             self.future(name)

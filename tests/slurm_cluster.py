@@ -173,8 +173,9 @@ VLM = "--vlm random:tiny --render-quality fast --no-cuda"
 TRAIN = f"{VLM} --batch-size 32 --log-every 50"
 CHEAP = ("--gpus-per-task", "0", "--cpus", "1", "--mem", "400M", "--tasks", "door-open")
 # With --time 2 and --signal-lead 60 the SIGTERM comes 60-90 s into the task's start (slurmctld looks at time limits
-# every 30 s); the preempted run is paused from step PAUSE_AT on until it comes.
-PREEMPTED_BUDGET, PAUSE_AT = 1000, 550
+# every 30 s); the preempted run is paused from step PAUSE_AT on until it comes. Updates from step 400 on, so that
+# they run before the stop, and the episode that ends at step 500 depends on the restored state.
+PREEMPTED_BUDGET, PAUSE_AT = 600, 450
 
 
 class Scenario:
@@ -206,11 +207,11 @@ class Scenario:
         self.cluster.run("scontrol", "update", "PartitionName=debug", "State=DOWN")
         # (b) seed 0 preempted by its 2-minute limit and the uninterrupted reference of seed 0; (c) seed 1 cancelled
         procs = {"preempt": self.launch("table1", "--seeds", 0, "--budget", PREEMPTED_BUDGET, "--time", 2,
-                                        "--signal-lead", 60, "--extra", f"{TRAIN} --learning-starts 500"),
+                                        "--signal-lead", 60, "--extra", f"{TRAIN} --learning-starts 400"),
                  "reference": self.launch("table1", "--seeds", 0, "--budget", PREEMPTED_BUDGET, "--time", 10,
-                                          "--extra", f"{TRAIN} --learning-starts 500", output_dir=self.ref),
+                                          "--extra", f"{TRAIN} --learning-starts 400", output_dir=self.ref),
                  "cancel": self.launch("table1", "--seeds", 1, "--budget", PREEMPTED_BUDGET, "--time", 10,
-                                       "--extra", f"{TRAIN} --learning-starts 500"),
+                                       "--extra", f"{TRAIN} --learning-starts 400"),
                  # (a) Stage 1: seed 0 from the scripted expert (1 episode), seed 1 from a FuRL run too short to
                  # succeed, so it writes no positives file
                  "expert": self.launch("stage1-expert", "--seeds", 0, "--num-positives", 1, "--extra", VLM),
@@ -238,11 +239,12 @@ class Scenario:
                 self.cluster.run("scontrol", "update", f"JobId={self.jobs['preempt']}_0", "TimeLimit=10")
                 raised = True
             if not pid and not raised and f"step {PAUSE_AT}/" in log:
-                (pid,) = self.cluster.own_processes(f"SLURM_ARRAY_JOB_ID={self.jobs['preempt']}", "sac_furl.py")
-                os.kill(pid, signal.SIGSTOP)
-                self.paused.append(f"step {PAUSE_AT}")
-            if pid and len(self.paused) == 1 and sigterm_pending(pid):
-                os.kill(pid, signal.SIGCONT)
+                found = self.cluster.own_processes(f"SLURM_ARRAY_JOB_ID={self.jobs['preempt']}", "sac_furl.py")
+                pid = found[0] if len(found) == 1 and signal_to(found[0], signal.SIGSTOP) else -1  # -1: it ended
+                if pid > 0:
+                    self.paused.append(f"step {PAUSE_AT}")
+            if pid and pid > 0 and len(self.paused) == 1 and sigterm_pending(pid):
+                signal_to(pid, signal.SIGCONT)
                 self.paused.append("SIGTERM")
             if cancelled is None and run_folders(self.runs, "door-open__furl_scratch_rho0.05__1"):
                 cancelled = time.time() + 2
@@ -253,7 +255,7 @@ class Scenario:
                 return
             time.sleep(0.2)
         if len(self.paused) == 1:
-            os.kill(pid, signal.SIGCONT)
+            signal_to(pid, signal.SIGCONT)
         raise TimeoutError(f"jobs still running after {timeout} s: {[(n, self.job(j)) for n, j in self.jobs.items()]}"
                            f"\n{self.cluster.logs()}")
 
@@ -295,8 +297,21 @@ class Scenario:
 
 
 def sigterm_pending(pid: int) -> bool:
-    status = dict(line.split(":", 1) for line in Path(f"/proc/{pid}/status").read_text().splitlines())
+    """Whether SIGTERM waits for the (stopped) process; True too once it is gone, so that nobody waits for it."""
+    try:
+        status = dict(line.split(":", 1) for line in Path(f"/proc/{pid}/status").read_text().splitlines())
+    except OSError:
+        return True
     return any(int(status[key], 16) & (1 << (signal.SIGTERM - 1)) for key in ("SigPnd", "ShdPnd"))
+
+
+def signal_to(pid: int, signum: int) -> bool:
+    """os.kill, False where the process has ended meanwhile."""
+    try:
+        os.kill(pid, signum)
+        return True
+    except ProcessLookupError:
+        return False
 
 
 
