@@ -422,8 +422,9 @@ class SessionRuns:
         return Run(name, run_dir, [first[0], second[0]], [first[1], second[1]], rows)
 
 
-# Other work of the slow tests that keeps a process busy for a minute or more: started with the runs, in their pool
-# (`@pytest.mark.runs("device_check_dry_run")`, `runs.get(...)`), so that it overlaps the rest.
+# Other work of the slow tests that takes a minute or more: started with the runs (`@pytest.mark.runs(
+# "device_check_dry_run")`, `runs.get(...)`), so that it overlaps the rest; in their pool, or in a thread of its own
+# where it mostly waits (BACKGROUND).
 JOBS, BACKGROUND = {}, set()
 
 

@@ -232,7 +232,7 @@ class Scenario:
         checkpointed stop its limit is raised, so that the restart is not preempted again. (c) The cancelled run gets
         scancel 2 s after its run folder appears. `self.paused` says what happened to (b)."""
         out = self.runs / "slurm" / f"fudrl-table1_{self.jobs['preempt']}_0.out"
-        self.paused, pid, raised, cancelled, end = [], None, False, None, time.time() + timeout
+        self.paused, pid, raised, cancelled, end = [], 0, False, None, time.time() + timeout  # pid -1: ended unpaused
         while time.time() < end:
             log = out.read_text() if out.exists() else ""
             if not raised and "checkpoint written" in log:
@@ -243,7 +243,7 @@ class Scenario:
                 pid = found[0] if len(found) == 1 and signal_to(found[0], signal.SIGSTOP) else -1  # -1: it ended
                 if pid > 0:
                     self.paused.append(f"step {PAUSE_AT}")
-            if pid and pid > 0 and len(self.paused) == 1 and sigterm_pending(pid):
+            if pid > 0 and len(self.paused) == 1 and sigterm_pending(pid):
                 signal_to(pid, signal.SIGCONT)
                 self.paused.append("SIGTERM")
             if cancelled is None and run_folders(self.runs, "door-open__furl_scratch_rho0.05__1"):
