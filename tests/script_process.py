@@ -13,6 +13,7 @@ as a subprocess instead.
 """
 import atexit
 import multiprocessing
+import multiprocessing.connection
 import os
 import runpy
 import signal
@@ -30,6 +31,10 @@ ROOT = Path(__file__).resolve().parents[1]
 PRELOAD = ["numpy", "torch", "torch.nn.functional", "torch.utils.tensorboard", "open_clip", "metaworld",
            "metaworld.policies", "mujoco", "gymnasium", "tyro"]
 _CONTEXT, _LOCK, _LOG_DIR = None, threading.Lock(), []
+# Reading a forked child's exit status is not thread-safe: Process.start() polls every earlier child (multiprocessing's
+# _cleanup), and two threads reading one child's status from the forkserver leave the second with EOF, which
+# multiprocessing reports as exit status 255 and may store over the real one. Every start and poll holds this lock.
+_STATUS_LOCK = threading.Lock()
 
 
 def warm_up():
@@ -127,16 +132,18 @@ class ScriptProcess:
             self.process = warm_up().Process(target=_run_script, args=(self.argv[0], self.argv[1:],
                                                                           str(self.stdout_path),
                                                                           str(self.stderr_path), env, str(cwd)))
-            self.process.start()
+            with _STATUS_LOCK:
+                self.process.start()
         self.pid, self.returncode = self.process.pid, None
 
     def poll(self):
         if self.returncode is None:
             if self.fresh:
                 self.returncode = self.process.poll()
-            elif not self.process.is_alive():
-                self.process.join()
-                self.returncode = self.process.exitcode
+            else:
+                with _STATUS_LOCK:
+                    if not self.process.is_alive():
+                        self.returncode = self.process.exitcode
         return self.returncode
 
     def wait(self, timeout: float = None) -> int:
@@ -145,8 +152,8 @@ class ScriptProcess:
                 self.process.wait(timeout)
             except subprocess.TimeoutExpired:
                 pass
-        else:
-            self.process.join(timeout)
+        else:  # the child's sentinel is readable once it has ended; its status is then read under the lock
+            multiprocessing.connection.wait([self.process.sentinel], timeout)
         if self.poll() is None:
             raise TimeoutError(f"pid {self.pid} still runs after {timeout} s")
         return self.returncode

@@ -1,0 +1,22 @@
+"""The forked processes' exit statuses, read from several threads at once (the session's runs, the bad-input probe's
+pool and the Slurm scenario all start and poll processes from threads of their own)."""
+from concurrent.futures import ThreadPoolExecutor
+
+import pytest
+from conftest import start_process
+
+
+@pytest.mark.slow  # processes of their own
+def test_each_forked_process_reports_its_own_exit_status_while_other_threads_start_and_poll():
+    # Each child exits with a status of its own (2..61, never 255, multiprocessing's "status unreadable"), and each
+    # thread polls its child in a tight loop while the others start theirs: 4 threads, 80 children.
+    def run(i: int) -> tuple:
+        proc = start_process("-c", f"raise SystemExit({2 + i % 60})")
+        while proc.poll() is None:
+            pass
+        return i, proc.returncode
+
+    with ThreadPoolExecutor(max_workers=4) as pool:
+        got = dict(pool.map(run, range(80)))
+    wrong = {i: code for i, code in got.items() if code != 2 + i % 60}
+    assert wrong == {}, f"{len(wrong)} of 80 children reported another status: {wrong}"
