@@ -336,8 +336,8 @@ def positional_loss_stage2(r_pos, r_lag, r_neg, delta: float):
 
 
 def head_losses(stage: int, pos_heads, batch: dict, positives, negatives, g, args):
-    """The ranking loss of the current stage (Algorithm 1): Stage 1 ranks the replay batch itself, Stage 2 the
-    positive and negative rings."""
+    """The current stage's ranking losses (Algorithm 1): Stage 1 ranks the replay batch itself, Stage 2 the positive
+    and negative rings."""
     if stage == 1:
         r_P = pos_heads(batch["s"], g)
         loss_P = positional_loss_stage1(r_P, batch["dist_to_goal"], args.l2_margin, args.rank_margin)  # Eq. 3
@@ -542,9 +542,9 @@ class RankingBuffer:
 
 def ranking_buffers(args, emb_dim: int, device):
     f16, d = torch.float16, (emb_dim,)
-    fields = {"s": (d, f16), "lag": (d, f16), "valid": ((), torch.bool)}
-    positives = RankingBuffer(args.ranking_buffer_size, fields, device)
-    negatives = RankingBuffer(args.ranking_buffer_size, {"s": (d, f16)}, device)
+    pos_fields, neg_fields = {"s": (d, f16), "lag": (d, f16), "valid": ((), torch.bool)}, {"s": (d, f16)}
+    positives = RankingBuffer(args.ranking_buffer_size, pos_fields, device)
+    negatives = RankingBuffer(args.ranking_buffer_size, neg_fields, device)
     return positives, negatives
 
 
@@ -661,6 +661,7 @@ def reset_episode(env, render: FrameRenderer, vlm: VLM, rb: EmbeddingReplayBuffe
 
 def preload_episodes(preload: dict, rb, ep, positives, negatives, s_g, args) -> None:
     """The Stage-2 protocol: the positives file's episodes into the replay buffer and the positive ring."""
+    whole = args.preload_rule == "whole-episode"
     for e in preload["episodes"]:
         emb = torch.as_tensor(e["emb"], device=rb.device).float()
         ep.reset(torch.as_tensor(e["reset_emb"], device=rb.device).float())
@@ -668,19 +669,19 @@ def preload_episodes(preload: dict, rb, ep, positives, negatives, s_g, args) -> 
             i = rb.add(e["obs"][t], e["actions"][t], float(e["success"][t]) - 1.0, e["next_obs"][t], False)
             store_frame(rb, i, emb[t], s_g[0])
             ep.add(i, emb[t], bool(e["success"][t]), 0.0)
-        add_episode_to_ranking_buffers(ep, positives, negatives, args.lag_gap, args.preload_rule == "whole-episode")
+        add_episode_to_ranking_buffers(ep, positives, negatives, args.lag_gap, whole)
     print(f"preloaded {len(preload['episodes'])} successful episodes of {preload['path']} ({len(rb)} transitions, "
           f"{len(positives)} positive frames, {positives.num_valid()} valid anchors; rule {args.preload_rule})")
 
 
 def log_episode(run, args, ep: EpisodeFrames, global_step: int, stage: int, relay_on: bool, frames: list) -> bool:
-    """One finished episode, with the mean of the rewards of the time. Returns whether the run stops here."""
-    r_P = ep.r_P[: ep.t].cpu().numpy()  # one host sync per episode
+    """One finished episode, its row of episodes.csv and the rewards of the time. Returns whether the run stops."""
+    rewards = {"r_P": ep.r_P[: ep.t].cpu().numpy()}  # one host sync per episode
     success = np.asarray(ep.success, dtype=bool)
-    episodic_return = shaped_reward(success.sum() - ep.t, r_P.sum(), args.rho)
-    return run.episode_end(global_step, success, episodic_return, frames, {"r_P": r_P},
-                           (ep.transitions, ep.emb[: ep.t + 1]), r_P_mean=round(float(r_P.mean()), 6), stage=stage,
-                           relay=int(relay_on))
+    episodic_return = shaped_reward(success.sum() - ep.t, rewards["r_P"].sum(), args.rho)
+    row = {f"{name}_mean": round(float(r.mean()), 6) for name, r in rewards.items()}
+    return run.episode_end(global_step, success, episodic_return, frames, rewards, (ep.transitions, ep.emb[: ep.t + 1]),
+                           **row, stage=stage, relay=int(relay_on))
 
 
 def main(args: Args) -> dict:
@@ -703,15 +704,16 @@ def main(args: Args) -> dict:
     torch.manual_seed(args.seed)
     torch.backends.cudnn.deterministic = args.torch_deterministic
 
-    # ALGO LOGIC: Algorithm 1's Init: the heads, the agents, s_g = phi_I(o_g), g = phi_L(l_g)
+    # ALGO LOGIC: Algorithm 1's Init: the heads, the agents, the goal's embeddings
     obs_dim, act_dim = env.observation_space.shape[0], env.action_space.shape[0]
     pos_heads = RewardHeads(vlm.dim, vlm.dim).to(device)  # f^P_I, f^P_L
-    head_optimizer = torch.optim.Adam([*pos_heads.parameters()], lr=args.head_lr, fused=True)
+    heads = {"pos_heads": pos_heads}  # the reward heads: one optimizer, saved with the agent
+    head_optimizer = torch.optim.Adam([p for h in heads.values() for p in h.parameters()], lr=args.head_lr, fused=True)
     agent = SAC(obs_dim, act_dim, args, device)  # the VLM agent: evaluated and logged
     relay_agent = SAC(obs_dim, act_dim, args, device) if args.relay else None  # learns from r_task only
     render = FrameRenderer(env, args.render_quality)  # after the optimizers: see FrameRenderer
-    s_g = vlm.encode_images(goal_frame(render)[None])  # (1, d): the env is where run_expert left it
-    g = vlm.encode_texts([args.goal_text])  # (1, d)
+    s_g = vlm.encode_images(goal_frame(render)[None])  # s_g = phi_I(o_g), (1, d): o_g as run_expert left it
+    g = vlm.encode_texts([args.goal_text])  # g = phi_L(l_g), (1, d)
     rb = EmbeddingReplayBuffer(args.buffer_size, obs_dim, act_dim, vlm.dim, device)
     positives, negatives = ranking_buffers(args, vlm.dim, device)
     ep = EpisodeFrames(vlm.dim, device)
@@ -724,10 +726,9 @@ def main(args: Args) -> dict:
 
     # TRY NOT TO MODIFY: the positives file, checkpoints and resume of these objects
     run.save_positives(vlm, image_pipeline(args), texts)  # --save-positives
-    loop = run.track(env, nets={"agent": agent, "relay_agent": relay_agent, "pos_heads": pos_heads,
-                                "head_optimizer": head_optimizer, "rb": rb, "positives": positives,
-                                "negatives": negatives, "ep": ep},
-                     agent={"actor": agent.actor, "qf": agent.qf, "pos_heads": pos_heads},
+    loop = run.track(env, nets={"agent": agent, "relay_agent": relay_agent, **heads, "head_optimizer": head_optimizer,
+                                "rb": rb, "positives": positives, "negatives": negatives, "ep": ep},
+                     agent={"actor": agent.actor, "qf": agent.qf, **heads},
                      dims=(obs_dim, act_dim, vlm.dim), fields=EPISODE_FIELDS, close=(render,),
                      loop_state=lambda: {"stage": stage, "relay_on": relay_on, "obs": obs, "relay_freq": relay_freq,
                                          "episode": episode})
@@ -774,11 +775,11 @@ def main(args: Args) -> dict:
         # ALGO LOGIC: training: one head update and one SAC update per env step
         if global_step >= args.learning_starts:
             batch = rb.sample(args.batch_size)
+            head_optimizer.zero_grad()
             with torch.no_grad():  # the SAC reward from the stored embeddings, with the heads before this step's update
                 r_P = pos_heads(batch["s"], g)
                 rewards = shaped_reward(batch["r_task"], r_P, args.rho)
             loss_P = head_losses(stage, pos_heads, batch, positives, negatives, g, args)
-            head_optimizer.zero_grad()
             loss_P.backward()
             head_optimizer.step()
             losses = agent.update(batch["obs"], batch["actions"], rewards, batch["next_obs"], batch["dones"])

@@ -336,10 +336,9 @@ class DirectionalHeads(RewardHeads):
 
     def forward(self, s, delta_s, d):
         """Eq. 2: r_D(x_t) = cos(f^D_I(x_t), f^D_L(d)), x_t = directional_input(s_t, Delta s_t), for the change delta_s:
-        `super().forward(directional_input(s, delta_s), d)`. A tuple of changes at the same states s (both sides of Eqs.
-        4 and 7) gives a tuple of r_D, with f^D_I's first layer W x_t + b split at x_t's last d columns, the change's:
-        the part of s_t and b is taken once for all of them (the plain form's values to float32 rounding, tested; what
-        it saves: docs/throughput.md)."""
+        `super().forward(directional_input(s, delta_s), d)`. A tuple of changes at the same states s (Eqs. 4 and 7)
+        gives a tuple of r_D, f^D_I's first layer taking the part of s_t once for all (the plain form's values to
+        float32 rounding, tested; what it saves: docs/throughput.md)."""
         if not isinstance(delta_s, tuple):
             return super().forward(directional_input(s, delta_s), d)
         first, rest, n_s = self.f_I.net[0], self.f_I.net[1:], self.f_I.net[0].in_features - s.shape[-1]
@@ -387,8 +386,8 @@ def directional_loss_positive(r_D, s, s_k, d):
 
 
 def head_losses(stage: int, pos_heads, dir_heads, batch: dict, positives, negatives, s_g, g, d, args):
-    """The ranking losses of the current stage, one per stream (L = L^P + L^D, Algorithm 1): Stage 1 ranks the
-    replay batch itself, Stage 2 the positive and negative rings."""
+    """The current stage's ranking losses (Algorithm 1): Stage 1 ranks the replay batch itself, Stage 2 the positive
+    and negative rings."""
     if stage == 1:
         r_P = pos_heads(batch["s"], g)
         loss_P = positional_loss_stage1(r_P, batch["dist_to_goal"], args.l2_margin, args.rank_margin)  # Eq. 3
@@ -542,24 +541,39 @@ class ReplayBuffer:
 
 
 class EmbeddingReplayBuffer(ReplayBuffer):
-    """The replay buffer plus, per transition, s = e(o_{t+1}) in float16, ||s - s_g|| taken at collection, and
-    where s_{t-k} sits: a row of `emb`, or (-1 - j) for row j of the reset frames o_0 (an index, not a copy)."""
+    """The replay buffer plus, per transition, s = e(o_{t+1}) in float16 and ||s - s_g|| taken at collection."""
 
-    def __init__(self, size: int, obs_dim: int, act_dim: int, emb_dim: int, device, k: int):
+    def __init__(self, size: int, obs_dim: int, act_dim: int, emb_dim: int, device):
         super().__init__(size, obs_dim, act_dim, device)
         self.emb = torch.zeros(size, emb_dim, dtype=torch.float16, device=device)
         self.dist_to_goal = torch.zeros(size, device=device)
+
+    def add_frame(self, i: int, s, dist_to_goal) -> None:
+        self.emb[i], self.dist_to_goal[i] = s, dist_to_goal
+
+    def sample(self, batch_size: int) -> dict:
+        batch = super().sample(batch_size)
+        idx = batch["idx"]
+        return {**batch, "s": self.emb[idx].float(), "dist_to_goal": self.dist_to_goal[idx]}
+
+
+class DirectionalReplayBuffer(EmbeddingReplayBuffer):
+    """Plus where s_{t-k} of each transition sits (an index, not a copy): k rows back (an episode fills consecutive
+    rows), or for t < k the episode's o_0, row j of the reset frames as (-1 - j). Kept inside the episode."""
+
+    def __init__(self, size: int, obs_dim: int, act_dim: int, emb_dim: int, device, k: int):
+        super().__init__(size, obs_dim, act_dim, emb_dim, device)
         self.k, self.emb_k_row = k, torch.zeros(size, dtype=torch.int32, device=device)
         self.reset_emb = torch.zeros(size // MAX_EPISODE_STEPS + 2, emb_dim, dtype=torch.float16, device=device)
-        self.reset_ptr = 0
+        self.reset_ptr, self.reset_row = 0, 0
 
-    def add_frame(self, i: int, s, dist_to_goal, k_row: int) -> None:
-        self.emb[i], self.dist_to_goal[i], self.emb_k_row[i] = s, dist_to_goal, k_row
-
-    def add_reset(self, s_0) -> int:
+    def add_reset(self, s_0) -> None:  # the reset frame o_0 of the episode that begins
         j, self.reset_ptr = self.reset_ptr, (self.reset_ptr + 1) % len(self.reset_emb)
-        self.reset_emb[j] = s_0
-        return -1 - j
+        self.reset_emb[j], self.reset_row = s_0, -1 - j
+
+    def add_frame(self, i: int, s, dist_to_goal, t: int) -> None:  # row i: the episode's transition t
+        super().add_frame(i, s, dist_to_goal)
+        self.emb_k_row[i] = (i - self.k) % self.size if t >= self.k else self.reset_row
 
     def emb_k(self, idx):
         """s_{t-k} of the sampled transitions, from the replay rows or the reset frames."""
@@ -575,9 +589,7 @@ class EmbeddingReplayBuffer(ReplayBuffer):
 
     def sample(self, batch_size: int) -> dict:
         batch = super().sample(batch_size)
-        idx = batch["idx"]
-        return {**batch, "s": self.emb[idx].float(), "s_k": self.emb_k(idx).float(),
-                "dist_to_goal": self.dist_to_goal[idx]}
+        return {**batch, "s_k": self.emb_k(batch["idx"]).float()}
 
 
 class RankingBuffer:
@@ -618,9 +630,10 @@ class RankingBuffer:
 
 def ranking_buffers(args, emb_dim: int, device):
     f16, d = torch.float16, (emb_dim,)
-    fields = {"s": (d, f16), "lag": (d, f16), "s_k": (d, f16), "valid": ((), torch.bool)}
-    positives = RankingBuffer(args.ranking_buffer_size, fields, device)
-    negatives = RankingBuffer(args.ranking_buffer_size, {"s": (d, f16), "s_k": (d, f16)}, device)
+    pos_fields = {"s": (d, f16), "lag": (d, f16), "s_k": (d, f16), "valid": ((), torch.bool)}
+    neg_fields = {"s": (d, f16), "s_k": (d, f16)}
+    positives = RankingBuffer(args.ranking_buffer_size, pos_fields, device)
+    negatives = RankingBuffer(args.ranking_buffer_size, neg_fields, device)
     return positives, negatives
 
 
@@ -634,8 +647,8 @@ class EpisodeFrames:
         self.r_D = torch.zeros(MAX_EPISODE_STEPS, device=device)
         self.reset(None)
 
-    def reset(self, s_0, reset_row: Optional[int] = None) -> None:
-        self.t, self.rows, self.success, self.transitions, self.reset_row = 0, [], [], [], reset_row
+    def reset(self, s_0) -> None:
+        self.t, self.rows, self.success, self.transitions = 0, [], [], []
         if s_0 is not None:
             self.emb[0] = s_0
 
@@ -647,17 +660,12 @@ class EpisodeFrames:
             self.transitions.append(transition)
         self.t += 1
 
-    def frame_row(self, j: int) -> int:
-        """Where frame j of this episode (0 = o_0) sits in the replay buffer."""
-        return self.reset_row if j == 0 else self.rows[j - 1]
 
-
-def store_frame(rb: EmbeddingReplayBuffer, ep: EpisodeFrames, i: int, s, s_g, k: int):
-    """Transition i's frame s = e(o_{t+1}): its embedding, ||s - s_g|| for Eq. 3, and the row of s_{t-k}, kept inside
-    the episode (o_0 for the first k steps). Returns s_{t-k}."""
-    j_k = max(0, ep.t + 1 - k)
-    rb.add_frame(i, s, torch.linalg.vector_norm(s - s_g), ep.frame_row(j_k))
-    return ep.emb[j_k]
+def store_frame(rb: DirectionalReplayBuffer, ep: EpisodeFrames, i: int, s, s_g):
+    """Transition i's frame s = e(o_{t+1}): its embedding, ||s - s_g|| for Eq. 3, and where s_{t-k} sits. Returns
+    s_{t-k}, kept inside the episode (o_0 for the first k steps)."""
+    rb.add_frame(i, s, torch.linalg.vector_norm(s - s_g), ep.t)
+    return ep.emb[max(0, ep.t + 1 - rb.k)]
 
 
 def episode_positive_end(success: np.ndarray) -> Optional[int]:
@@ -728,8 +736,8 @@ def check_args(args: Args) -> None:
     args.task = checks.resolve_task(args.task)  # last: it imports MetaWorld for its list of tasks
     goal_text, baseline_text = TASK_TEXTS.get(args.task, (None, None))
     args.goal_text = checks.task_text(args.goal_text, goal_text, args.task, "--goal-text")
-    args.baseline_text = checks.task_text(args.baseline_text, baseline_text, args.task, "--baseline-text")
     checks.check_text_length(args.goal_text, "--goal-text")
+    args.baseline_text = checks.task_text(args.baseline_text, baseline_text, args.task, "--baseline-text")
     checks.check_text_length(args.baseline_text, "--baseline-text")
 
 
@@ -743,39 +751,38 @@ EPISODE_FIELDS = [
 def reset_episode(env, render: FrameRenderer, vlm: VLM, rb: EmbeddingReplayBuffer, ep: EpisodeFrames):
     obs, _ = env.reset()
     render.after_reset()
-    s_0 = vlm.encode_images(render()[None])[0]  # e(o_0), so that s_{t-k} exists for t < k
-    ep.reset(s_0, rb.add_reset(s_0))
+    ep.reset(vlm.encode_images(render()[None])[0])  # e(o_0)
+    rb.add_reset(ep.emb[0])  # s_{t-k} of the first k steps
     return obs
 
 
 def preload_episodes(preload: dict, rb, ep, positives, negatives, s_g, args) -> None:
     """The Stage-2 protocol: the positives file's episodes into the replay buffer and the positive ring."""
+    whole = args.preload_rule == "whole-episode"
     for e in preload["episodes"]:
         emb = torch.as_tensor(e["emb"], device=rb.device).float()
-        s_0 = torch.as_tensor(e["reset_emb"], device=rb.device).float()
-        ep.reset(s_0, rb.add_reset(s_0))
+        ep.reset(torch.as_tensor(e["reset_emb"], device=rb.device).float())
+        rb.add_reset(ep.emb[0])
         for t in range(MAX_EPISODE_STEPS):
             i = rb.add(e["obs"][t], e["actions"][t], float(e["success"][t]) - 1.0, e["next_obs"][t], False)
-            store_frame(rb, ep, i, emb[t], s_g[0], args.k)
+            store_frame(rb, ep, i, emb[t], s_g[0])
             ep.add(i, emb[t], bool(e["success"][t]), 0.0, 0.0)
-        whole = args.preload_rule == "whole-episode"
         add_episode_to_ranking_buffers(ep, positives, negatives, args.lag_gap, args.k, whole)
     print(f"preloaded {len(preload['episodes'])} successful episodes of {preload['path']} ({len(rb)} transitions, "
           f"{len(positives)} positive frames, {positives.num_valid()} valid anchors; rule {args.preload_rule})")
 
 
 def log_episode(run, args, ep: EpisodeFrames, global_step: int, stage: int, relay_on: bool, frames: list) -> bool:
-    """One finished episode, with the means of the rewards of the time and the directional diagnostic (Sec. V-F).
-    Returns whether the run stops here."""
-    r_P = ep.r_P[: ep.t].cpu().numpy()  # one host sync per episode
-    r_D = ep.r_D[: ep.t].cpu().numpy()
+    """One finished episode, its row of episodes.csv and the rewards of the time. Returns whether the run stops."""
+    rewards = {"r_P": ep.r_P[: ep.t].cpu().numpy(), "r_D": ep.r_D[: ep.t].cpu().numpy()}  # one host sync per episode
     success = np.asarray(ep.success, dtype=bool)
-    r_D_high = int((r_D > args.rd_high_threshold).sum())  # steps with high r_D
-    episodic_return = shaped_reward(success.sum() - ep.t, r_P.sum(), r_D.sum(), args.rho, args.lam)
-    return run.episode_end(global_step, success, episodic_return, frames, {"r_P": r_P, "r_D": r_D},
-                           (ep.transitions, ep.emb[: ep.t + 1]), r_P_mean=round(float(r_P.mean()), 6),
-                           r_D_mean=round(float(r_D.mean()), 6), r_D_high_count=r_D_high,
-                           r_D_high_frac=round(r_D_high / len(r_D), 4), stage=stage, relay=int(relay_on))
+    episodic_return = shaped_reward(success.sum() - ep.t, rewards["r_P"].sum(), rewards["r_D"].sum(), args.rho,
+                                    args.lam)
+    row = {f"{name}_mean": round(float(r.mean()), 6) for name, r in rewards.items()}
+    r_D_high = int((rewards["r_D"] > args.rd_high_threshold).sum())  # the directional diagnostic (Sec. V-F)
+    row.update(r_D_high_count=r_D_high, r_D_high_frac=round(r_D_high / ep.t, 4))
+    return run.episode_end(global_step, success, episodic_return, frames, rewards, (ep.transitions, ep.emb[: ep.t + 1]),
+                           **row, stage=stage, relay=int(relay_on))
 
 
 def main(args: Args) -> dict:
@@ -798,18 +805,19 @@ def main(args: Args) -> dict:
     torch.manual_seed(args.seed)
     torch.backends.cudnn.deterministic = args.torch_deterministic
 
-    # ALGO LOGIC: Algorithm 1's Init: the heads, the agents, s_g = phi_I(o_g), g = phi_L(l_g), d = g - b
+    # ALGO LOGIC: Algorithm 1's Init: the heads, the agents, the goal's embeddings
     obs_dim, act_dim = env.observation_space.shape[0], env.action_space.shape[0]
     pos_heads = RewardHeads(vlm.dim, vlm.dim).to(device)  # f^P_I, f^P_L
     dir_heads = DirectionalHeads(vlm.dim, vlm.dim).to(device)  # f^D_I on x_t, f^D_L on d
-    head_optimizer = torch.optim.Adam([*pos_heads.parameters(), *dir_heads.parameters()], lr=args.head_lr, fused=True)
+    heads = {"pos_heads": pos_heads, "dir_heads": dir_heads}  # the reward heads: one optimizer, saved with the agent
+    head_optimizer = torch.optim.Adam([p for h in heads.values() for p in h.parameters()], lr=args.head_lr, fused=True)
     agent = SAC(obs_dim, act_dim, args, device)  # the VLM agent: evaluated and logged
     relay_agent = SAC(obs_dim, act_dim, args, device) if args.relay else None  # learns from r_task only
     render = FrameRenderer(env, args.render_quality)  # after the optimizers: see FrameRenderer
-    s_g = vlm.encode_images(goal_frame(render)[None])  # (1, d): the env is where run_expert left it
-    g = vlm.encode_texts([args.goal_text])  # (1, d)
+    s_g = vlm.encode_images(goal_frame(render)[None])  # s_g = phi_I(o_g), (1, d): o_g as run_expert left it
+    g = vlm.encode_texts([args.goal_text])  # g = phi_L(l_g), (1, d)
     d = g - vlm.encode_texts([args.baseline_text])  # Eq. 1: d = g - b, the desired change on the text side
-    rb = EmbeddingReplayBuffer(args.buffer_size, obs_dim, act_dim, vlm.dim, device, args.k)
+    rb = DirectionalReplayBuffer(args.buffer_size, obs_dim, act_dim, vlm.dim, device, args.k)
     positives, negatives = ranking_buffers(args, vlm.dim, device)
     ep = EpisodeFrames(vlm.dim, device)
     if preload is not None:
@@ -821,10 +829,9 @@ def main(args: Args) -> dict:
 
     # TRY NOT TO MODIFY: the positives file, checkpoints and resume of these objects
     run.save_positives(vlm, image_pipeline(args), texts)  # --save-positives
-    loop = run.track(env, nets={"agent": agent, "relay_agent": relay_agent, "pos_heads": pos_heads,
-                                "dir_heads": dir_heads, "head_optimizer": head_optimizer, "rb": rb,
-                                "positives": positives, "negatives": negatives, "ep": ep},
-                     agent={"actor": agent.actor, "qf": agent.qf, "pos_heads": pos_heads, "dir_heads": dir_heads},
+    loop = run.track(env, nets={"agent": agent, "relay_agent": relay_agent, **heads, "head_optimizer": head_optimizer,
+                                "rb": rb, "positives": positives, "negatives": negatives, "ep": ep},
+                     agent={"actor": agent.actor, "qf": agent.qf, **heads},
                      dims=(obs_dim, act_dim, vlm.dim), fields=EPISODE_FIELDS, close=(render,),
                      loop_state=lambda: {"stage": stage, "relay_on": relay_on, "obs": obs, "relay_freq": relay_freq,
                                          "episode": episode})
@@ -850,7 +857,7 @@ def main(args: Args) -> dict:
         i = rb.add(obs, action, r_task, next_obs, terminated)  # done = terminated only: truncation bootstraps
         frame = render()
         s = vlm.encode_images(frame[None])[0]  # transition t carries s_{t+1} = e(o_{t+1})
-        s_k = store_frame(rb, ep, i, s, s_g[0], args.k)
+        s_k = store_frame(rb, ep, i, s, s_g[0])
         with torch.no_grad():  # the rewards of the time, for the log only: SAC recomputes its rewards
             r_P_now, r_D_now = pos_heads(s[None], g)[0], dir_heads(s[None], (s - s_k)[None], d)[0]
         ep.add(i, s, bool(success), r_P_now, r_D_now, (obs, action, next_obs, success) if args.save_positives else None)
@@ -871,11 +878,11 @@ def main(args: Args) -> dict:
         # ALGO LOGIC: training: one head update and one SAC update per env step
         if global_step >= args.learning_starts:
             batch = rb.sample(args.batch_size)
+            head_optimizer.zero_grad()
             with torch.no_grad():  # the SAC reward from the stored embeddings, with the heads before this step's update
                 r_P, r_D = pos_heads(batch["s"], g), dir_heads(batch["s"], batch["s"] - batch["s_k"], d)
                 rewards = shaped_reward(batch["r_task"], r_P, r_D, args.rho, args.lam)
             loss_P, loss_D = head_losses(stage, pos_heads, dir_heads, batch, positives, negatives, s_g, g, d, args)
-            head_optimizer.zero_grad()
             (loss_P + loss_D).backward()  # L = L^P + L^D
             head_optimizer.step()
             losses = agent.update(batch["obs"], batch["actions"], rewards, batch["next_obs"], batch["dones"])

@@ -27,7 +27,7 @@ from fudrl_utils import resume  # noqa: E402
 def build(n: int, emb_dim: int):
     args = fd.Args(buffer_size=max(n, 1000), vlm="random:tiny")
     cpu = torch.device("cpu")
-    rb = fd.EmbeddingReplayBuffer(args.buffer_size, 39, 4, emb_dim, cpu, args.k)
+    rb = fd.DirectionalReplayBuffer(args.buffer_size, 39, 4, emb_dim, cpu, args.k)
     rb.obs.uniform_(), rb.next_obs.uniform_(), rb.actions.uniform_(), rb.emb.normal_()
     rb.ptr, rb.full = n % rb.size, n >= rb.size
     positives, negatives = fd.ranking_buffers(args, emb_dim, cpu)

@@ -34,10 +34,10 @@ Columns, in milliseconds per step:
           sample to the start of the agent's SAC.update: the SAC reward recomputed through the heads, the head
           losses, backward and the head optimizer's step. The buffer calls inside that block
           (RankingBuffer.sample) are `buffer`
-  buffer  ReplayBuffer.add / sample, EmbeddingReplayBuffer.add_frame / add_reset / emb_k / sample (the replay
-          batch's gathers, s_{t-k} included), store_frame (the frame's embedding, its distance to s_g and the row
-          of s_{t-k}), RankingBuffer.add / sample, EpisodeFrames.add / reset / frame_row,
-          add_episode_to_ranking_buffers
+  buffer  ReplayBuffer.add / sample, EmbeddingReplayBuffer.add_frame / sample, DirectionalReplayBuffer.add_frame /
+          add_reset / emb_k / sample (the replay batch's gathers, s_{t-k} included), store_frame (the frame's
+          embedding, its distance to s_g and the row of s_{t-k}), RankingBuffer.add / sample, EpisodeFrames.add /
+          reset, add_episode_to_ranking_buffers
   other   total minus all of the above: logging (CSV rows, traces, TensorBoard, prints), the host-to-device copy
           of the observation, action noise, the episode's reset bookkeeping around the timed calls, the Python loop
   learn%  (SAC + heads + buffer) / total
@@ -95,15 +95,16 @@ HOOKS = [  # (qualified name in the script, column); names a script lacks are sk
     ("ReplayBuffer.add", "buffer"),
     ("ReplayBuffer.sample", "buffer"),
     ("EmbeddingReplayBuffer.add_frame", "buffer"),
-    ("EmbeddingReplayBuffer.add_reset", "buffer"),
-    ("EmbeddingReplayBuffer.emb_k", "buffer"),
     ("EmbeddingReplayBuffer.sample", "buffer"),
+    ("DirectionalReplayBuffer.add_frame", "buffer"),
+    ("DirectionalReplayBuffer.add_reset", "buffer"),
+    ("DirectionalReplayBuffer.emb_k", "buffer"),
+    ("DirectionalReplayBuffer.sample", "buffer"),
     ("store_frame", "buffer"),
     ("RankingBuffer.add", "buffer"),
     ("RankingBuffer.sample", "buffer"),
     ("EpisodeFrames.add", "buffer"),
     ("EpisodeFrames.reset", "buffer"),
-    ("EpisodeFrames.frame_row", "buffer"),
     ("add_episode_to_ranking_buffers", "buffer"),
     ("RewardHeads.forward", "heads"),
     ("directional_input", "heads"),
@@ -112,7 +113,7 @@ HOOKS = [  # (qualified name in the script, column); names a script lacks are sk
 ]
 # The replay batch's sample: when the outermost one returns, the training block's head work begins (a span of
 # `heads` that the agent's SAC.update closes)
-SPAN_OPENERS = ("ReplayBuffer.sample", "EmbeddingReplayBuffer.sample")
+SPAN_OPENERS = ("ReplayBuffer.sample", "EmbeddingReplayBuffer.sample", "DirectionalReplayBuffer.sample")
 TARGETS = {"ratio": 0.9, "learn_share": 0.40, "replay_gb": 1.2, "gpu_sps": 250.0, "vlm_alone": 1.2,
            "cpu_sps": {"fudrl-RN50-fast": 14.0, "fudrl-RN50-default": 6.0}}  # Stage 2 (--preload), on the CPU
 
@@ -138,7 +139,7 @@ def replay_bytes(module, size: int, emb_dim: int) -> int:
     meta = torch.device("meta")
     if not hasattr(module, "EmbeddingReplayBuffer"):
         return tensor_bytes(module.ReplayBuffer(size, 39, 4, meta))
-    cls = module.EmbeddingReplayBuffer
+    cls = getattr(module, "DirectionalReplayBuffer", module.EmbeddingReplayBuffer)
     extra = {"k": 5} if "k" in inspect.signature(cls.__init__).parameters else {}
     return tensor_bytes(cls(size, 39, 4, emb_dim, meta, **extra))
 

@@ -231,11 +231,12 @@ S_G = frame(0)  # s_g at the origin: ||s - s_g|| of frame v is sqrt(3) * v
 def collect(rb, ep, k: int, base: int, steps: int) -> list:
     """One episode into sac_fudrl's replay buffer as main collects it; frame j is `base + j`. Returns the replay rows
     and checks what store_frame returns: s_{t-k}, kept inside the episode."""
-    ep.reset(frame(base), rb.add_reset(frame(base)))
+    ep.reset(frame(base))
+    rb.add_reset(frame(base))
     rows = []
     for t in range(steps):
         i = rb.add(np.zeros(3), np.zeros(1), -1.0, np.zeros(3), False)
-        s_k = sd.store_frame(rb, ep, i, frame(base + t + 1), S_G, k)
+        s_k = sd.store_frame(rb, ep, i, frame(base + t + 1), S_G)
         assert values(s_k[None]) == [base + max(0, t + 1 - k)]
         ep.add(i, frame(base + t + 1), False, 0.0, 0.0)
         rows.append(i)
@@ -243,7 +244,7 @@ def collect(rb, ep, k: int, base: int, steps: int) -> list:
 
 
 def replay(size: int, k: int):
-    return sd.EmbeddingReplayBuffer(size, 3, 1, DIM, CPU, k), sd.EpisodeFrames(DIM, CPU)
+    return sd.DirectionalReplayBuffer(size, 3, 1, DIM, CPU, k), sd.EpisodeFrames(DIM, CPU)
 
 
 @pytest.mark.parametrize("k, expected", [(2, [100, 100, 101, 102, 200, 200, 201, 202]), (1, [100, 101, 102, 103, 200, 201, 202, 203])])
@@ -343,8 +344,8 @@ def indexed_positives(path, n_episodes: int, emb_dim: int = 8):
 def preload(module, path, ring: int, rule: str = "whole-episode", emb_dim: int = 8):
     data = positives_file.load(str(path), "door-open", 0, None, 500, "random:tiny")
     args = SimpleNamespace(k=K, lag_gap=LAG, preload_rule=rule, ranking_buffer_size=ring)
-    extra = (K,) if module is sd else ()
-    rb = module.EmbeddingReplayBuffer(5000, 39, 4, emb_dim, CPU, *extra)
+    rb = sd.DirectionalReplayBuffer(5000, 39, 4, emb_dim, CPU, K) if module is sd else \
+        sf.EmbeddingReplayBuffer(5000, 39, 4, emb_dim, CPU)
     ep = module.EpisodeFrames(emb_dim, CPU)
     positives, negatives = module.ranking_buffers(args, emb_dim, CPU)
     module.preload_episodes(data, rb, ep, positives, negatives, torch.zeros(1, emb_dim), args)

@@ -21,13 +21,14 @@ SHARED_BY_ALL = [
 # What sac_furl.py and sac_fudrl.py share: image pipeline, VLM encode, goal image, positional stream, rings, relay.
 SHARED_BY_VLM_SCRIPTS = SHARED_BY_ALL + [
     "image_pipeline", "goal_frame", "VLM", "load_vlm", "Head", "RewardHeads", "positional_loss_stage1",
-    "positional_loss_stage2", "RankingBuffer", "episode_positive_end", "RELAY_FREQS", "relay_acts",
+    "positional_loss_stage2", "EmbeddingReplayBuffer", "RankingBuffer", "episode_positive_end", "RELAY_FREQS",
+    "relay_acts",
 ]  # fmt: skip
 # Where sac_fudrl.py is allowed to differ from sac_furl.py: the directional stream and its bookkeeping.
 DIRECTIONAL = {
     "Args", "ARG_RANGES", "check_args", "DirectionalHeads", "directional_input", "directional_loss_negative",
     "directional_loss_positive",
-    "head_losses", "shaped_reward", "EmbeddingReplayBuffer", "ranking_buffers", "EpisodeFrames", "store_frame",
+    "head_losses", "shaped_reward", "DirectionalReplayBuffer", "ranking_buffers", "EpisodeFrames", "store_frame",
     "add_episode_to_ranking_buffers", "EPISODE_FIELDS", "reset_episode", "preload_episodes", "log_episode", "main",
 }  # fmt: skip
 # The one field whose default differs between the baseline and the VLM scripts: the authors' SAC baseline keeps a

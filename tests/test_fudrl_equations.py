@@ -402,7 +402,7 @@ VARIANTS = {  # module, the directional heads' input, r_P in the reward, the bas
 def run_recorded(module, x_of, with_r_P: bool, monkeypatch, tmp_path, rho=0.7, lam=2.0) -> tuple:
     without_rendering(module, monkeypatch)
     seen, calls, texts = {}, [], []
-    sample, head_losses, update, encode_texts = (module.EmbeddingReplayBuffer.sample, module.head_losses,
+    sample, head_losses, update, encode_texts = (module.DirectionalReplayBuffer.sample, module.head_losses,
                                                  module.SAC.update, module.VLM.encode_texts)  # fmt: skip
 
     def recording_encode_texts(vlm, batch_texts):
@@ -435,7 +435,7 @@ def run_recorded(module, x_of, with_r_P: bool, monkeypatch, tmp_path, rho=0.7, l
         return update(agent, obs, actions, rewards, next_obs, dones)
 
     monkeypatch.setattr(module.VLM, "encode_texts", recording_encode_texts)
-    monkeypatch.setattr(module.EmbeddingReplayBuffer, "sample", recording_sample)
+    monkeypatch.setattr(module.DirectionalReplayBuffer, "sample", recording_sample)
     monkeypatch.setattr(module, "head_losses", recording_head_losses)
     monkeypatch.setattr(module.SAC, "update", recording_update)
     args = module.Args(vlm="random:tiny", render_quality="fast", output_dir=str(tmp_path / "runs"), total_timesteps=14,

@@ -31,6 +31,13 @@ def test_sizes(script):
     assert main_lines(ROOT / script) <= MAIN_LINES[script]
 
 
+def test_the_directional_stream_is_a_short_diff():
+    """`diff sac_furl.py sac_fudrl.py`, hunk headers included: what FuD-RL adds to FuRL, read as one diff. FuRL and
+    FuD-RL share every definition that is not directional (test_drift.py), so this grows only with the stream."""
+    out = subprocess.run(["diff", "sac_furl.py", "sac_fudrl.py"], cwd=ROOT, capture_output=True, text=True).stdout
+    assert len(out.splitlines()) <= 255
+
+
 @pytest.mark.slow  # a process of its own
 @pytest.mark.parametrize("script", SCRIPTS)
 def test_help_is_unchanged(script):

@@ -275,10 +275,15 @@ def test_resume_below_the_checkpoints_step_is_refused(runs, tmp_path, capsys):
 
 def checkpointed_parts(script: str) -> tuple:
     """The keys of the `nets` and `agent` dicts main hands to run.track (its checkpoints), read off the script's
-    syntax."""
+    syntax; `**heads` stands for the keys of main's `heads = {...}`."""
     tree_ = ast.parse((ROOT / script).read_text())
     (call,) = [n for n in ast.walk(tree_) if isinstance(n, ast.Call) and ast.unparse(n.func) == "run.track"]
-    parts = {kw.arg: sorted(k.value for k in kw.value.keys) for kw in call.keywords if kw.arg in ("nets", "agent")}
+    (heads,) = [n.value for n in ast.walk(tree_) if isinstance(n, ast.Assign) and ast.unparse(n.targets[0]) == "heads"]
+
+    def keys(literal: ast.Dict) -> list:
+        return [name for k in literal.keys for name in (keys(heads) if k is None else [k.value])]
+
+    parts = {kw.arg: sorted(keys(kw.value)) for kw in call.keywords if kw.arg in ("nets", "agent")}
     return parts["nets"], parts["agent"]
 
 

@@ -33,7 +33,7 @@ def end_episode(module, positives, negatives, frames: torch.Tensor, success: lis
     """One finished episode through the script's EpisodeFrames and its episode-end rule (FuRL's)."""
     ep = module.EpisodeFrames(D, CPU)
     if directional(module):
-        ep.reset(s_0, -1)
+        ep.reset(s_0)
         for t, (s, ok) in enumerate(zip(frames, success)):
             ep.add(t, s, ok, 0.0, 0.0)
         module.add_episode_to_ranking_buffers(ep, positives, negatives, LAG_GAP, K)

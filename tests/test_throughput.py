@@ -60,8 +60,9 @@ def test_quick_run_prints_the_table(runs):
     assert calls["VLM.encode_images"] == steps and calls["FrameRenderer.__call__"] == steps
     # one replay batch, one frame stored and one head update a step; the batch's gathers (s_{t-k} through emb_k)
     # are inside sample
-    assert calls["EmbeddingReplayBuffer.sample"] == calls["store_frame"] == calls["head_losses"] == steps
-    assert calls["ReplayBuffer.sample"] == calls["EmbeddingReplayBuffer.emb_k"] == steps
+    assert calls["DirectionalReplayBuffer.sample"] == calls["store_frame"] == calls["head_losses"] == steps
+    assert calls["EmbeddingReplayBuffer.sample"] == calls["ReplayBuffer.sample"] == steps
+    assert calls["DirectionalReplayBuffer.emb_k"] == steps
     assert calls["shaped_reward"] >= steps and calls["RewardHeads.forward"] >= 2 * steps  # + the log's per-step r_P, r_D
     assert result["emb_dim"] == 64 and result["buffer_size"] == 500_000
     assert 1.1 < result["replay_gb_500k_liv"] < 1.3  # fp16 embeddings: about 2.4 kB a transition
@@ -152,7 +153,8 @@ def test_hooks_name_what_the_scripts_define():
 
     for name, _ in throughput.HOOKS:
         assert defined(sac_fudrl, name), name  # the full set: every hook names something of sac_fudrl.py
-    furl_lacks = ["EmbeddingReplayBuffer.add_reset", "EmbeddingReplayBuffer.emb_k", "EpisodeFrames.frame_row",
+    furl_lacks = ["DirectionalReplayBuffer.add_frame", "DirectionalReplayBuffer.add_reset",
+                  "DirectionalReplayBuffer.emb_k", "DirectionalReplayBuffer.sample",
                   "directional_input"]  # the directional stream's bookkeeping  # fmt: skip
     assert [n for n, _ in throughput.HOOKS if not defined(sac_furl, n)] == furl_lacks
     baseline_has = {"FrameRenderer.__call__", "FrameRenderer.after_reset", "SAC.act", "SAC.update", "ReplayBuffer.add",
