@@ -300,10 +300,12 @@ class Run:
         return read_scalars(self.run_dir, tag)
 
 
-def start_process(script: str, *args, fresh: bool = False, cwd: Path = ROOT):
+def start_process(script: str, *args, fresh: bool = False, cwd: Path = ROOT, stand_in_renderer: bool = False):
     """A script (or "-c", CODE) run in a process of its own, in `cwd`, its output going to files: forked from the
-    session's warm interpreter (tests/script_process.py), or `fresh`: `python SCRIPT ARGS` as a user starts it."""
-    return script_process.ScriptProcess(script if script == "-c" else ROOT / script, args, SUBPROCESS_ENV, fresh, cwd)
+    session's warm interpreter (tests/script_process.py), or `fresh`: `python SCRIPT ARGS` as a user starts it.
+    `stand_in_renderer` (forked only): frames drawn from the simulation's state (script_process.StandInRenderer)."""
+    env = {**SUBPROCESS_ENV, **({script_process.STAND_IN_RENDERER: "1"} if stand_in_renderer else {})}
+    return script_process.ScriptProcess(script if script == "-c" else ROOT / script, args, env, fresh, cwd)
 
 
 def completed(proc, expect: int = 0, timeout: float = 600) -> subprocess.CompletedProcess:
@@ -356,6 +358,12 @@ class SessionRuns:
     def get(self, name: str) -> Run:
         return self.future(name).result()
 
+    @staticmethod
+    def start(spec: RunSpec, *args):
+        """One process of a session run: forked with the stand-in renderer, or `python SCRIPT` (spec.fresh) with
+        MuJoCo's own."""
+        return start_process(spec.script, *args, fresh=spec.fresh, stand_in_renderer=not spec.fresh)
+
     def run(self, name: str):
         if name in JOBS:
             return JOBS[name](self.root)
@@ -368,7 +376,7 @@ class SessionRuns:
         if "--overwrite" in flags:  # an old file for --save-positives to replace
             write_positives(flags[flags.index("--save-positives") + 1])
         if spec.stop == "":
-            stdout, stderr = finish_process(start_process(spec.script, *flags, fresh=spec.fresh))
+            stdout, stderr = finish_process(self.start(spec, *flags))
             return Run(name, only_run_dir(out), [stdout], [stderr])
         if spec.stop in ("budget", "purge"):
             return self.stopped_by_budget(name, spec, flags, out)
@@ -378,18 +386,18 @@ class SessionRuns:
         """The budget ends the first process at `stop_at` (--keep-checkpoint); `--resume DIR --total-timesteps TOTAL`
         alone goes on. "purge": resumed once to step 700 (logging 600 to 700), then from the checkpoint of `stop_at`
         again, with a garbage row appended to episodes.csv, to the end."""
-        first = finish_process(start_process(spec.script, *flags, "--total-timesteps", spec.stop_at,
+        first = finish_process(self.start(spec, *flags, "--total-timesteps", spec.stop_at,
                                              "--keep-checkpoint"))
         run_dir = only_run_dir(out)
         outputs, saved = [first], self.checkpoint_at_stop(name)
         saved.write_bytes((run_dir / "checkpoint.pt").read_bytes())  # for the tests of what it holds
         if spec.stop == "purge":
-            outputs.append(finish_process(start_process(spec.script, "--resume", run_dir, "--total-timesteps", 700)))
+            outputs.append(finish_process(self.start(spec, "--resume", run_dir, "--total-timesteps", 700)))
             (run_dir / "checkpoint.pt").write_bytes(saved.read_bytes())  # back to step stop_at
             with open(run_dir / "episodes.csv", "a") as f:
                 f.write("600,2,1,12,-11.0,9.99\n")  # a row written after the checkpoint, as if the run went on
         rows = count_rows(run_dir / "episodes.csv")
-        outputs.append(finish_process(start_process(spec.script, "--resume", run_dir, "--total-timesteps",
+        outputs.append(finish_process(self.start(spec, "--resume", run_dir, "--total-timesteps",
                                                     spec.total)))
         return Run(name, run_dir, [o for o, _ in outputs], [e for _, e in outputs], rows)
 
@@ -402,7 +410,7 @@ class SessionRuns:
         exits 143); SIGKILL a second after the periodic checkpoint at the end of episode 1 (--checkpoint-every 1; no
         handler runs). Then `--resume DIR` alone."""
         periodic = ("--checkpoint-every", 1) if spec.stop == "SIGKILL" or "--checkpoint-every" in flags else ()
-        proc = start_process(spec.script, *flags, *periodic)
+        proc = self.start(spec, *flags, *periodic)
         if spec.stop == "SIGTERM":
             line = f"step {spec.stop_at}/"
             wait_for(proc, lambda: any(x.startswith(line) for x in proc.output().splitlines()), line)
@@ -418,7 +426,7 @@ class SessionRuns:
         run_dir = only_run_dir(out)
         rows = count_rows(run_dir / "episodes.csv")
         self.checkpoint_at_stop(name).write_bytes((run_dir / "checkpoint.pt").read_bytes())
-        second = finish_process(start_process(spec.script, "--resume", run_dir))
+        second = finish_process(self.start(spec, "--resume", run_dir))
         return Run(name, run_dir, [first[0], second[0]], [first[1], second[1]], rows)
 
 

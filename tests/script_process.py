@@ -35,6 +35,36 @@ _CONTEXT, _LOCK, _LOG_DIR = None, threading.Lock(), []
 # _cleanup), and two threads reading one child's status from the forkserver leave the second with EOF, which
 # multiprocessing reports as exit status 255 and may store over the real one. Every start and poll holds this lock.
 _STATUS_LOCK = threading.Lock()
+# In a forked run's environment: FrameRenderer's mujoco.Renderer is StandInRenderer (see there)
+STAND_IN_RENDERER = "FUDRL_TESTS_STAND_IN_RENDERER"
+
+
+class StandInRenderer:
+    """mujoco.Renderer as FrameRenderer uses it, drawing each frame from the simulation's state (qpos, qvel) in well
+    under a millisecond instead of rasterising the scene (about 20 ms a frame with Mesa on a CPU). For the session's
+    training runs, whose tests are about the loop (updates, stages, checkpoints, resume, files), not the picture:
+    the frame still changes with the state, so the embeddings change along an episode. The real renderer runs in
+    the fresh-interpreter runs, the Slurm scenario, the throughput and device checks and tests/test_env.py."""
+
+    def __init__(self, model, height: int, width: int):
+        import numpy as np
+
+        self.np, self.data = np, None
+        self.y, self.x = np.linspace(0, np.pi, height)[:, None], np.linspace(0, np.pi, width)[None, :]
+        self.weights = np.random.default_rng(0).normal(size=(2, 3, model.nq + model.nv))
+        self.scene = types.SimpleNamespace(flags=np.ones(64, np.uint8))  # FrameRenderer's fast-quality switches
+
+    def update_scene(self, data, camera=None) -> None:
+        self.data = data
+
+    def render(self):
+        np = self.np
+        a, b = self.weights @ np.concatenate([self.data.qpos, self.data.qvel])  # (3,) each: one pair per channel
+        img = np.sin(self.y * a)[:, None, :] * np.cos(self.x.T * b)[None, :, :]  # (height, width, 3) in [-1, 1]
+        return ((img + 1) * 127.5).astype(np.uint8)
+
+    def close(self) -> None:
+        pass
 
 
 def warm_up():
@@ -88,6 +118,10 @@ def _run_script(script: str, args: list, stdout: str, stderr: str, env: dict, cw
         os.close(target)
     os.environ.update(env)
     os.chdir(cwd)
+    if os.environ.get(STAND_IN_RENDERER):
+        import mujoco
+
+        mujoco.Renderer = StandInRenderer
     if script == "-c":  # as `python -c CODE`: the working directory first on sys.path
         source, args, sys.path[0] = args[0], args[1:], ""
         run = lambda: exec(compile(source, "<string>", "exec"), vars(new_main()))  # noqa: E731
@@ -121,6 +155,7 @@ class ScriptProcess:
     `python SCRIPT ARGS` in a fresh interpreter, with the same API. Both run in `cwd` (default: the repo root)."""
 
     def __init__(self, script, args: list, env: dict, fresh: bool = False, cwd=ROOT):
+        assert not (fresh and env.get(STAND_IN_RENDERER)), "the stand-in renderer is for forked runs only"
         stem = log_dir() / f"{Path(script).stem if script != '-c' else 'code'}.{time.monotonic_ns()}"
         self.stdout_path, self.stderr_path = Path(f"{stem}.stdout"), Path(f"{stem}.stderr")
         self.fresh, self.argv = fresh, [str(script), *map(str, args)]
