@@ -300,11 +300,14 @@ class Run:
         return read_scalars(self.run_dir, tag)
 
 
-def start_process(script: str, *args, fresh: bool = False, cwd: Path = ROOT, stand_in_renderer: bool = False):
+def start_process(script: str, *args, fresh: bool = False, cwd: Path = ROOT, stand_in_renderer: bool = False,
+                  env: dict = None):
     """A script (or "-c", CODE) run in a process of its own, in `cwd`, its output going to files: forked from the
     session's warm interpreter (tests/script_process.py), or `fresh`: `python SCRIPT ARGS` as a user starts it.
-    `stand_in_renderer` (forked only): frames drawn from the simulation's state (script_process.StandInRenderer)."""
-    env = {**SUBPROCESS_ENV, **({script_process.STAND_IN_RENDERER: "1"} if stand_in_renderer else {})}
+    `stand_in_renderer` (forked only): frames drawn from the simulation's state (script_process.StandInRenderer).
+    `env`: variables set before the script starts; forked, only those read after the imports take effect (COLUMNS,
+    say; not OMP_NUM_THREADS or LP_NUM_THREADS, which the warm interpreter's libraries read when they loaded)."""
+    env = {**SUBPROCESS_ENV, **(env or {}), **({script_process.STAND_IN_RENDERER: "1"} if stand_in_renderer else {})}
     return script_process.ScriptProcess(script if script == "-c" else ROOT / script, args, env, fresh, cwd)
 
 

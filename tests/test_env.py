@@ -1,5 +1,6 @@
 """The environment of every script: fixed hidden goal, 500-step truncation, success at any step, the image."""
 import json
+from concurrent.futures import ThreadPoolExecutor
 
 import numpy as np
 import pytest
@@ -13,6 +14,7 @@ TASKS = list(sb.TASK_TEXTS)[:6]  # the paper's six; the table goes on with FuRL'
 # Printed by a fresh process: the first observation, goal and object positions of every task for seeds 0 and 1.
 SNAPSHOT = """
 import json
+from concurrent.futures import ThreadPoolExecutor
 import sac_baseline as sb
 out = {}
 for task in list(sb.TASK_TEXTS)[:6]:
@@ -62,8 +64,9 @@ def test_goal_fixed_across_resets_and_hidden(task):
 
 @pytest.mark.slow
 def test_goal_same_across_processes_and_differs_across_seeds():
-    # fresh interpreters: processes forked from one server would share whatever state it holds
-    runs = [run_python("-c", SNAPSHOT, fresh=True, timeout=120) for _ in range(2)]
+    # fresh interpreters (forked from one server, they would share whatever state it holds), both at once
+    with ThreadPoolExecutor(max_workers=2) as pool:
+        runs = list(pool.map(lambda _: run_python("-c", SNAPSHOT, fresh=True, timeout=120), range(2)))
     for proc in runs:
         assert proc.returncode == 0, proc.stderr
     a, b = (json.loads(p.stdout.strip().splitlines()[-1]) for p in runs)
@@ -162,13 +165,15 @@ r.close()
 def test_fast_rendering_draws_in_the_calling_thread_with_the_same_pixels(tmp_path):
     """`fast` asks Mesa's software rasteriser for no worker threads (LP_NUM_THREADS=0) unless the user set it: the
     frame is the one two worker threads draw, pixel for pixel."""
-    frames = {}
-    for setting in ("default", "2"):
+    def render(setting: str):  # fresh: Mesa reads LP_NUM_THREADS when it loads
         env = {"LP_NUM_THREADS": setting} if setting != "default" else {}
-        out = tmp_path / f"{setting}.npz"
-        proc = run_python("-c", RENDER_THREADS, out, env=env, fresh=True, timeout=120)
-        assert proc.returncode == 0, proc.stderr
-        frames[setting] = np.load(out)
+        return run_python("-c", RENDER_THREADS, tmp_path / f"{setting}.npz", env=env, fresh=True, timeout=120)
+
+    frames = {}
+    with ThreadPoolExecutor(max_workers=2) as pool:  # both at once
+        for setting, proc in zip(("default", "2"), pool.map(render, ("default", "2"))):
+            assert proc.returncode == 0, proc.stderr
+            frames[setting] = np.load(tmp_path / f"{setting}.npz")
     assert str(frames["default"]["lp"]) == "0" and str(frames["2"]["lp"]) == "2"  # setdefault: the user's wins
     assert frames["default"]["img"].std() > 10
     assert np.array_equal(frames["default"]["img"], frames["2"]["img"])

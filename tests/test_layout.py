@@ -1,12 +1,11 @@
 """The scripts' layout: main stays short enough to read as Algorithm 1 and the files near CleanRL's size; --help never
 changes by accident (every flag's name, default and help text, against the files in tests/data/help/)."""
 import ast
-import os
 import subprocess
-import sys
 from pathlib import Path
 
 import pytest
+from conftest import start_process
 
 ROOT = Path(__file__).resolve().parents[1]
 VLM_SCRIPTS = ["sac_furl.py", "sac_fudrl.py", "ablations/sac_fudrl_dir_only.py",
@@ -42,9 +41,9 @@ def test_the_directional_stream_is_a_short_diff():
 @pytest.mark.parametrize("script", SCRIPTS)
 def test_help_is_unchanged(script):
     """`--help` at 120 columns, as tests/data/help/ holds it: a flag renamed, a default or a help text changed fails
-    here. After a deliberate change, rewrite the file with `COLUMNS=120 python SCRIPT --help > FILE`."""
-    env = {**os.environ, "COLUMNS": "120"}
-    out = subprocess.run([sys.executable, script, "--help"], cwd=ROOT, env=env, capture_output=True, text=True)
+    here. After a deliberate change, rewrite the file with `COLUMNS=120 python SCRIPT --help > FILE`. (Forked: tyro
+    reads COLUMNS when it prints.)"""
+    out = start_process(script, "--help", env={"COLUMNS": "120"}).completed(120)
     assert out.returncode == 0, out.stderr
-    assert out.stdout == (ROOT / "tests" / "data" / "help" / f"{Path(script).stem}.txt").read_text()
+    assert out.stdout.replace(f"usage: {ROOT}/", "usage: ", 1) == (ROOT / "tests" / "data" / "help" / f"{Path(script).stem}.txt").read_text()
 

@@ -20,3 +20,22 @@ def test_each_forked_process_reports_its_own_exit_status_while_other_threads_sta
         got = dict(pool.map(run, range(80)))
     wrong = {i: code for i, code in got.items() if code != 2 + i % 60}
     assert wrong == {}, f"{len(wrong)} of 80 children reported another status: {wrong}"
+
+
+@pytest.mark.slow  # processes of their own
+def test_the_stand_in_renderer_is_in_the_session_runs_only_and_follows_the_state():
+    code = """
+import mujoco, numpy as np
+import sac_fudrl as sd
+env = sd.make_env("door-open", 0)
+env.reset()
+render = sd.FrameRenderer(env, "fast")
+a = render()
+env.step(env.action_space.sample())
+b = render()
+print(mujoco.Renderer.__name__, a.shape, a.dtype, int(a.std() > 10), int(np.abs(a.astype(int) - b).mean() > 1))
+"""
+    stand_in = start_process("-c", code, stand_in_renderer=True).completed(120)
+    real = start_process("-c", code).completed(120)
+    assert stand_in.stdout.split() == ["StandInRenderer", "(192,", "192,", "3)", "uint8", "1", "1"], stand_in.stderr
+    assert real.stdout.split()[0] == "Renderer", real.stderr  # one step moves the arm: the real frames differ too
