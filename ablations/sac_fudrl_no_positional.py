@@ -748,7 +748,7 @@ EPISODE_FIELDS = [
 ]
 
 
-def reset_episode(env, render: FrameRenderer, vlm: VLM, rb: EmbeddingReplayBuffer, ep: EpisodeFrames):
+def reset_episode(env, render: FrameRenderer, vlm: VLM, rb: DirectionalReplayBuffer, ep: EpisodeFrames):
     obs, _ = env.reset()
     render.after_reset()
     ep.reset(vlm.encode_images(render()[None])[0])  # e(o_0)
