@@ -50,7 +50,7 @@ class StandInRenderer:
         import numpy as np
 
         self.np, self.data = np, None
-        self.y, self.x = np.linspace(0, np.pi, height)[:, None], np.linspace(0, np.pi, width)[None, :]
+        self.y, self.x = np.linspace(0, np.pi, height)[:, None], np.linspace(0, np.pi, width)[:, None]
         self.weights = np.random.default_rng(0).normal(size=(2, 3, model.nq + model.nv))
         self.scene = types.SimpleNamespace(flags=np.ones(64, np.uint8))  # FrameRenderer's fast-quality switches
 
@@ -60,7 +60,7 @@ class StandInRenderer:
     def render(self):
         np = self.np
         a, b = self.weights @ np.concatenate([self.data.qpos, self.data.qvel])  # (3,) each: one pair per channel
-        img = np.sin(self.y * a)[:, None, :] * np.cos(self.x.T * b)[None, :, :]  # (height, width, 3) in [-1, 1]
+        img = np.sin(self.y * a)[:, None, :] * np.cos(self.x * b)[None, :, :]  # (height, width, 3) in [-1, 1]
         return ((img + 1) * 127.5).astype(np.uint8)
 
     def close(self) -> None:
