@@ -34,10 +34,8 @@ TASK_TEXTS = {
     "window-close": ("push and close a window", "open window"),
     "push": ("push the puck to a goal", "puck on table not at goal"),
     "button-press-topdown": ("press a button from the top", "unpressed button"),
-    "drawer-close": ("push and close a drawer", None),
-    "reach": ("reach a goal position", None),
-    "pick-place": ("pick and place a puck to a goal", None),
-    "peg-insert-side": ("insert a peg sideways", None),
+    "drawer-close": ("push and close a drawer", None), "reach": ("reach a goal position", None),
+    "pick-place": ("pick and place a puck to a goal", None), "peg-insert-side": ("insert a peg sideways", None),
 }
 MAX_EPISODE_STEPS = 500  # MetaWorld's max_path_length: truncation, never termination
 

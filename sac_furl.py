@@ -1,7 +1,7 @@
 """FuRL: SAC + the positional VLM reward r_P with two-stage ranking heads and relay exploration.
 
-The "FuRL" rows of the FuD-RL paper ("Rewarding Change Beyond State: Directional VLM Rewards for
-Sample-Efficient Robot RL"), Tables I-III; the parent of sac_fudrl.py.
+Paper: "Rewarding Change Beyond State: Directional VLM Rewards for Sample-Efficient Robot RL" (FuD-RL).
+Its "FuRL" rows (Tables I-III); the parent of sac_fudrl.py.
 Run:   python sac_furl.py --task door-open --rho 1.0 --seed 0
 Docs:  README.md, docs/implementation.md (details, deviations). Plumbing (weights, files, records): fudrl_utils/.
 """
@@ -35,10 +35,8 @@ TASK_TEXTS = {
     "window-close": ("push and close a window", "open window"),
     "push": ("push the puck to a goal", "puck on table not at goal"),
     "button-press-topdown": ("press a button from the top", "unpressed button"),
-    "drawer-close": ("push and close a drawer", None),
-    "reach": ("reach a goal position", None),
-    "pick-place": ("pick and place a puck to a goal", None),
-    "peg-insert-side": ("insert a peg sideways", None),
+    "drawer-close": ("push and close a drawer", None), "reach": ("reach a goal position", None),
+    "pick-place": ("pick and place a puck to a goal", None), "peg-insert-side": ("insert a peg sideways", None),
 }
 MAX_EPISODE_STEPS = 500  # MetaWorld's max_path_length: truncation, never termination
 
@@ -550,11 +548,11 @@ def ranking_buffers(args, emb_dim: int, device):
 
 class EpisodeFrames:
     """The running episode: frame embeddings (row 0 = reset frame o_0, row t+1 = frame after step t), replay rows,
-    successes, the per-step rewards of the log, and the raw transitions (for --save-positives)."""
+    successes, the per-step rewards of the log (by name), and the raw transitions (for --save-positives)."""
 
-    def __init__(self, emb_dim: int, device):
+    def __init__(self, emb_dim: int, device, reward_names: tuple):
         self.emb = torch.zeros(MAX_EPISODE_STEPS + 1, emb_dim, device=device)
-        self.r_P = torch.zeros(MAX_EPISODE_STEPS, device=device)
+        self.rewards = {name: torch.zeros(MAX_EPISODE_STEPS, device=device) for name in reward_names}
         self.reset(None)
 
     def reset(self, s_0) -> None:
@@ -562,8 +560,10 @@ class EpisodeFrames:
         if s_0 is not None:
             self.emb[0] = s_0
 
-    def add(self, row: int, s, success: bool, r_P, transition=None) -> None:
-        self.emb[self.t + 1], self.r_P[self.t] = s, r_P
+    def add(self, row: int, s, success: bool, rewards: dict, transition=None) -> None:
+        self.emb[self.t + 1] = s
+        for name, r in rewards.items():
+            self.rewards[name][self.t] = r
         self.rows.append(row)
         self.success.append(success)
         if transition is not None:
@@ -588,10 +588,10 @@ def episode_positive_end(success: np.ndarray) -> Optional[int]:
     return end
 
 
-def add_episode_to_ranking_buffers(ep: EpisodeFrames, positives, negatives, lag_gap: int, whole: bool = False):
+def add_episode_to_ranking_buffers(ep: EpisodeFrames, positives, negatives, args, whole: bool = False):
     """Fill the ranking buffers at episode end: FuRL's rule, or every frame a positive (`whole`: preloaded episodes,
-    as the authors' code). A positive is a valid anchor from in-episode index `lag_gap` on; its lag frame is the
-    same episode's frame `lag_gap` steps earlier (episode bookkeeping, not a modulus over the buffer)."""
+    as the authors' code). A positive is a valid anchor from in-episode index `args.lag_gap` on; its lag frame is
+    the same episode's frame `lag_gap` steps earlier (episode bookkeeping, not a modulus over the buffer)."""
     T = ep.t
     end = T if whole else episode_positive_end(np.asarray(ep.success, dtype=bool))
     s = ep.emb[1 : T + 1]  # the frame of transition t sits in row t + 1
@@ -599,7 +599,7 @@ def add_episode_to_ranking_buffers(ep: EpisodeFrames, positives, negatives, lag_
         negatives.add(s=s)
         return
     t = torch.arange(end, device=s.device)
-    positives.add(s=s[:end], lag=s[(t - lag_gap).clamp(min=0)], valid=t >= lag_gap)
+    positives.add(s=s[:end], lag=s[(t - args.lag_gap).clamp(min=0)], valid=t >= args.lag_gap)
 
 
 RELAY_FREQS = (50, 100, 150, 200)  # FuRL: relay block length drawn per episode
@@ -624,7 +624,8 @@ def stage_of(positives: "RankingBuffer") -> int:
 
 # TRY NOT TO MODIFY: argument checks (the generic ones: fudrl_utils/checks.py)
 ARG_RANGES = {
-    **checks.RUN_RANGES, "rho": "[0, inf)", "head_lr": "(0, inf)", "l2_margin": "[0, inf)", "rank_margin": "[0, inf)",
+    **checks.RUN_RANGES, "rho": "[0, inf)",
+    "head_lr": "(0, inf)", "l2_margin": "[0, inf)", "rank_margin": "[0, inf)",
     "lag_gap": f"[1, {MAX_EPISODE_STEPS - 1}]", "ranking_buffer_size": "[1, inf)", "relay_off_positives": "[1, inf)",
     "relay_noise": "[0, inf)", "stop_after_successes": "[1, inf)",
 }
@@ -633,8 +634,8 @@ ARG_RANGES = {
 def check_args(args: Args) -> None:
     """Every bad input is one line here, before anything heavy runs or anything is written."""
     row_bytes = 4 * (2 * 39 + 4 + 3) + 4 + 2 * (64 if args.vlm == "random:tiny" else 1024)  # a LIV-sized embedding
-    holds = f"a batch ({args.batch_size}) and an episode"
-    checks.check_run_args(args, ARG_RANGES, max(args.batch_size, MAX_EPISODE_STEPS), holds, row_bytes)
+    rows, holds = max(args.batch_size, MAX_EPISODE_STEPS), f"a batch ({args.batch_size}) and an episode"
+    checks.check_run_args(args, ARG_RANGES, rows, holds, row_bytes)
     checks.check_file(args.vlm_checkpoint, "--vlm-checkpoint")
     weights.check_vlm_name(args.vlm, args.vlm_checkpoint)
     if args.resume is None:
@@ -647,12 +648,12 @@ def check_args(args: Args) -> None:
 
 # TRY NOT TO MODIFY: the loop's bookkeeping
 EPISODE_FIELDS = [
-    "global_step", "episode", "success", "first_success_step", "episodic_return",
-    "r_P_mean", "stage", "relay", "wall_time",
+    "global_step", "episode", "success", "first_success_step", "episodic_return", "r_P_mean",
+    "stage", "relay", "wall_time",
 ]
 
 
-def reset_episode(env, render: FrameRenderer, vlm: VLM, rb: EmbeddingReplayBuffer, ep: EpisodeFrames):
+def reset_episode(env, render: FrameRenderer, vlm: VLM, rb, ep: EpisodeFrames):
     obs, _ = env.reset()
     render.after_reset()
     ep.reset(vlm.encode_images(render()[None])[0])  # e(o_0)
@@ -668,18 +669,18 @@ def preload_episodes(preload: dict, rb, ep, positives, negatives, s_g, args) -> 
         for t in range(MAX_EPISODE_STEPS):
             i = rb.add(e["obs"][t], e["actions"][t], float(e["success"][t]) - 1.0, e["next_obs"][t], False)
             store_frame(rb, i, emb[t], s_g[0])
-            ep.add(i, emb[t], bool(e["success"][t]), 0.0)
-        add_episode_to_ranking_buffers(ep, positives, negatives, args.lag_gap, whole)
+            ep.add(i, emb[t], bool(e["success"][t]), {})  # no rewards of the time
+        add_episode_to_ranking_buffers(ep, positives, negatives, args, whole)
     print(f"preloaded {len(preload['episodes'])} successful episodes of {preload['path']} ({len(rb)} transitions, "
           f"{len(positives)} positive frames, {positives.num_valid()} valid anchors; rule {args.preload_rule})")
 
 
 def log_episode(run, args, ep: EpisodeFrames, global_step: int, stage: int, relay_on: bool, frames: list) -> bool:
     """One finished episode, its row of episodes.csv and the rewards of the time. Returns whether the run stops."""
-    rewards = {"r_P": ep.r_P[: ep.t].cpu().numpy()}  # one host sync per episode
+    rewards = {name: r[: ep.t].cpu().numpy() for name, r in ep.rewards.items()}  # host syncs per episode only
     success = np.asarray(ep.success, dtype=bool)
-    episodic_return = shaped_reward(success.sum() - ep.t, rewards["r_P"].sum(), args.rho)
     row = {f"{name}_mean": round(float(r.mean()), 6) for name, r in rewards.items()}
+    episodic_return = shaped_reward(success.sum() - ep.t, rewards["r_P"].sum(), args.rho)
     return run.episode_end(global_step, success, episodic_return, frames, rewards, (ep.transitions, ep.emb[: ep.t + 1]),
                            **row, stage=stage, relay=int(relay_on))
 
@@ -715,8 +716,8 @@ def main(args: Args) -> dict:
     s_g = vlm.encode_images(goal_frame(render)[None])  # s_g = phi_I(o_g), (1, d): o_g as run_expert left it
     g = vlm.encode_texts([args.goal_text])  # g = phi_L(l_g), (1, d)
     rb = EmbeddingReplayBuffer(args.buffer_size, obs_dim, act_dim, vlm.dim, device)
+    ep = EpisodeFrames(vlm.dim, device, ("r_P",))
     positives, negatives = ranking_buffers(args, vlm.dim, device)
-    ep = EpisodeFrames(vlm.dim, device)
     if preload is not None:
         preload_episodes(preload, rb, ep, positives, negatives, s_g, args)
     stage = stage_of(positives)  # for good, once it is 2
@@ -756,15 +757,15 @@ def main(args: Args) -> dict:
         s = vlm.encode_images(frame[None])[0]  # transition t carries s_{t+1} = e(o_{t+1})
         store_frame(rb, i, s, s_g[0])
         with torch.no_grad():  # the rewards of the time, for the log only: SAC recomputes its rewards
-            r_P_now = pos_heads(s[None], g)[0]
-        ep.add(i, s, bool(success), r_P_now, (obs, action, next_obs, success) if args.save_positives else None)
+            now = {"r_P": pos_heads(s[None], g)[0]}
+        ep.add(i, s, bool(success), now, (obs, action, next_obs, success) if args.save_positives else None)
         if args.capture_video and episode % args.video_interval == 0:
             frames.append(frame)
         obs = next_obs
 
         if terminated or truncated:
             # ALGO LOGIC: the episode's frames go to the positive or negative ring; Stage 2 and relay-off are for good
-            add_episode_to_ranking_buffers(ep, positives, negatives, args.lag_gap)
+            add_episode_to_ranking_buffers(ep, positives, negatives, args)
             stage = stage_of(positives)
             relay_on = relay_on and len(positives) < args.relay_off_positives
             episode += 1

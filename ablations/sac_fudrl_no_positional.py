@@ -1,7 +1,7 @@
 """FuD-RL: FuRL's positional VLM reward r_P plus the directional reward r_D that scores what just changed.
 
-"Rewarding Change Beyond State: Directional VLM Rewards for Sample-Efficient Robot RL", Table III; the
-parent of ablations/. `diff sac_furl.py sac_fudrl.py` is the directional stream (Algorithm 1's blue lines).
+Paper: "Rewarding Change Beyond State: Directional VLM Rewards for Sample-Efficient Robot RL" (FuD-RL).
+Table III; the parent of ablations/. `diff sac_furl.py sac_fudrl.py`: the directional stream (Algorithm 1, blue).
 Run:   python sac_fudrl.py --task door-open --lam 80 --seed 0
 Docs:  README.md, docs/implementation.md (details, deviations). Plumbing (weights, files, records): fudrl_utils/.
 """
@@ -38,10 +38,8 @@ TASK_TEXTS = {
     "window-close": ("push and close a window", "open window"),
     "push": ("push the puck to a goal", "puck on table not at goal"),
     "button-press-topdown": ("press a button from the top", "unpressed button"),
-    "drawer-close": ("push and close a drawer", None),
-    "reach": ("reach a goal position", None),
-    "pick-place": ("pick and place a puck to a goal", None),
-    "peg-insert-side": ("insert a peg sideways", None),
+    "drawer-close": ("push and close a drawer", None), "reach": ("reach a goal position", None),
+    "pick-place": ("pick and place a puck to a goal", None), "peg-insert-side": ("insert a peg sideways", None),
 }
 MAX_EPISODE_STEPS = 500  # MetaWorld's max_path_length: truncation, never termination
 
@@ -335,10 +333,9 @@ class DirectionalHeads(RewardHeads):
         super().__init__(2 * d_image, d_text)
 
     def forward(self, s, delta_s, d):
-        """Eq. 2: r_D(x_t) = cos(f^D_I(x_t), f^D_L(d)), x_t = directional_input(s_t, Delta s_t), for the change delta_s:
-        `super().forward(directional_input(s, delta_s), d)`. A tuple of changes at the same states s (Eqs. 4 and 7)
-        gives a tuple of r_D, f^D_I's first layer taking the part of s_t once for all (the plain form's values to
-        float32 rounding, tested; what it saves: docs/throughput.md)."""
+        """Eq. 2: r_D(x_t) = cos(f^D_I(x_t), f^D_L(d)), x_t = directional_input(s_t, Delta s_t): the plain form, first.
+        A tuple of changes at the same states s (Eqs. 4, 7) gives a tuple of r_D, f^D_I's first layer taking the part
+        of s_t once for all (the plain form's values to float32 rounding, tested; the saving: docs/throughput.md)."""
         if not isinstance(delta_s, tuple):
             return super().forward(directional_input(s, delta_s), d)
         first, rest, n_s = self.f_I.net[0], self.f_I.net[1:], self.f_I.net[0].in_features - s.shape[-1]
@@ -559,20 +556,21 @@ class EmbeddingReplayBuffer(ReplayBuffer):
 
 class DirectionalReplayBuffer(EmbeddingReplayBuffer):
     """Plus where s_{t-k} of each transition sits (an index, not a copy): k rows back (an episode fills consecutive
-    rows), or for t < k the episode's o_0, row j of the reset frames as (-1 - j). Kept inside the episode."""
+    rows from its first, `episode_row`), or for t < k the episode's o_0, row j of the reset frames as (-1 - j)."""
 
     def __init__(self, size: int, obs_dim: int, act_dim: int, emb_dim: int, device, k: int):
         super().__init__(size, obs_dim, act_dim, emb_dim, device)
         self.k, self.emb_k_row = k, torch.zeros(size, dtype=torch.int32, device=device)
         self.reset_emb = torch.zeros(size // MAX_EPISODE_STEPS + 2, emb_dim, dtype=torch.float16, device=device)
-        self.reset_ptr, self.reset_row = 0, 0
+        self.reset_ptr = self.reset_row = self.episode_row = 0
 
-    def add_reset(self, s_0) -> None:  # the reset frame o_0 of the episode that begins
+    def add_reset(self, s_0) -> None:  # the reset frame o_0 of the episode that begins: its transitions from row ptr
         j, self.reset_ptr = self.reset_ptr, (self.reset_ptr + 1) % len(self.reset_emb)
-        self.reset_emb[j], self.reset_row = s_0, -1 - j
+        self.reset_emb[j], self.reset_row, self.episode_row = s_0, -1 - j, self.ptr
 
-    def add_frame(self, i: int, s, dist_to_goal, t: int) -> None:  # row i: the episode's transition t
+    def add_frame(self, i: int, s, dist_to_goal) -> None:  # row i: the episode's transition t
         super().add_frame(i, s, dist_to_goal)
+        t = (i - self.episode_row) % self.size
         self.emb_k_row[i] = (i - self.k) % self.size if t >= self.k else self.reset_row
 
     def emb_k(self, idx):
@@ -630,8 +628,8 @@ class RankingBuffer:
 
 def ranking_buffers(args, emb_dim: int, device):
     f16, d = torch.float16, (emb_dim,)
-    pos_fields = {"s": (d, f16), "lag": (d, f16), "s_k": (d, f16), "valid": ((), torch.bool)}
-    neg_fields = {"s": (d, f16), "s_k": (d, f16)}
+    pos_fields, neg_fields = {"s": (d, f16), "lag": (d, f16), "valid": ((), torch.bool)}, {"s": (d, f16)}
+    pos_fields["s_k"] = neg_fields["s_k"] = (d, f16)  # s_{t-k} of each frame
     positives = RankingBuffer(args.ranking_buffer_size, pos_fields, device)
     negatives = RankingBuffer(args.ranking_buffer_size, neg_fields, device)
     return positives, negatives
@@ -639,12 +637,11 @@ def ranking_buffers(args, emb_dim: int, device):
 
 class EpisodeFrames:
     """The running episode: frame embeddings (row 0 = reset frame o_0, row t+1 = frame after step t), replay rows,
-    successes, the per-step rewards of the log, and the raw transitions (for --save-positives)."""
+    successes, the per-step rewards of the log (by name), and the raw transitions (for --save-positives)."""
 
-    def __init__(self, emb_dim: int, device):
+    def __init__(self, emb_dim: int, device, reward_names: tuple):
         self.emb = torch.zeros(MAX_EPISODE_STEPS + 1, emb_dim, device=device)
-        self.r_P = torch.zeros(MAX_EPISODE_STEPS, device=device)
-        self.r_D = torch.zeros(MAX_EPISODE_STEPS, device=device)
+        self.rewards = {name: torch.zeros(MAX_EPISODE_STEPS, device=device) for name in reward_names}
         self.reset(None)
 
     def reset(self, s_0) -> None:
@@ -652,8 +649,10 @@ class EpisodeFrames:
         if s_0 is not None:
             self.emb[0] = s_0
 
-    def add(self, row: int, s, success: bool, r_P, r_D, transition=None) -> None:
-        self.emb[self.t + 1], self.r_P[self.t], self.r_D[self.t] = s, r_P, r_D
+    def add(self, row: int, s, success: bool, rewards: dict, transition=None) -> None:
+        self.emb[self.t + 1] = s
+        for name, r in rewards.items():
+            self.rewards[name][self.t] = r
         self.rows.append(row)
         self.success.append(success)
         if transition is not None:
@@ -661,11 +660,9 @@ class EpisodeFrames:
         self.t += 1
 
 
-def store_frame(rb: DirectionalReplayBuffer, ep: EpisodeFrames, i: int, s, s_g):
-    """Transition i's frame s = e(o_{t+1}): its embedding, ||s - s_g|| for Eq. 3, and where s_{t-k} sits. Returns
-    s_{t-k}, kept inside the episode (o_0 for the first k steps)."""
-    rb.add_frame(i, s, torch.linalg.vector_norm(s - s_g), ep.t)
-    return ep.emb[max(0, ep.t + 1 - rb.k)]
+def store_frame(rb: EmbeddingReplayBuffer, i: int, s, s_g) -> None:
+    """Transition i's frame s = e(o_{t+1}): its embedding and ||s - s_g|| for Eq. 3."""
+    rb.add_frame(i, s, torch.linalg.vector_norm(s - s_g))
 
 
 def episode_positive_end(success: np.ndarray) -> Optional[int]:
@@ -680,19 +677,19 @@ def episode_positive_end(success: np.ndarray) -> Optional[int]:
     return end
 
 
-def add_episode_to_ranking_buffers(ep: EpisodeFrames, positives, negatives, lag_gap: int, k: int, whole: bool = False):
+def add_episode_to_ranking_buffers(ep: EpisodeFrames, positives, negatives, args, whole: bool = False):
     """Fill the ranking buffers at episode end: FuRL's rule, or every frame a positive (`whole`: preloaded episodes,
-    as the authors' code). A positive is a valid anchor from in-episode index `lag_gap` on; its lag frame is the
-    same episode's frame `lag_gap` steps earlier (episode bookkeeping, not a modulus over the buffer)."""
+    as the authors' code). A positive is a valid anchor from in-episode index `args.lag_gap` on; its lag frame is
+    the same episode's frame `lag_gap` steps earlier (episode bookkeeping, not a modulus over the buffer)."""
     T = ep.t
     end = T if whole else episode_positive_end(np.asarray(ep.success, dtype=bool))
     s = ep.emb[1 : T + 1]  # the frame of transition t sits in row t + 1
-    s_k = ep.emb[(torch.arange(T, device=s.device) + 1 - k).clamp(min=0)]  # s_{t-k}, inside the episode
+    s_k = ep.emb[(torch.arange(T, device=s.device) + 1 - args.k).clamp(min=0)]  # s_{t-k}, inside the episode
     if end is None:
         negatives.add(s=s, s_k=s_k)
         return
     t = torch.arange(end, device=s.device)
-    positives.add(s=s[:end], lag=s[(t - lag_gap).clamp(min=0)], s_k=s_k[:end], valid=t >= lag_gap)
+    positives.add(s=s[:end], lag=s[(t - args.lag_gap).clamp(min=0)], s_k=s_k[:end], valid=t >= args.lag_gap)
 
 
 RELAY_FREQS = (50, 100, 150, 200)  # FuRL: relay block length drawn per episode
@@ -717,8 +714,9 @@ def stage_of(positives: "RankingBuffer") -> int:
 
 # TRY NOT TO MODIFY: argument checks (the generic ones: fudrl_utils/checks.py)
 ARG_RANGES = {
-    **checks.RUN_RANGES, "rho": "[0, inf)", "lam": "[0, inf)", "k": f"[1, {MAX_EPISODE_STEPS - 1}]",
-    "rd_high_threshold": "[-1, 1]", "head_lr": "(0, inf)", "l2_margin": "[0, inf)", "rank_margin": "[0, inf)",
+    **checks.RUN_RANGES, "rho": "[0, inf)",
+    "lam": "[0, inf)", "k": f"[1, {MAX_EPISODE_STEPS - 1}]", "rd_high_threshold": "[-1, 1]",
+    "head_lr": "(0, inf)", "l2_margin": "[0, inf)", "rank_margin": "[0, inf)",
     "lag_gap": f"[1, {MAX_EPISODE_STEPS - 1}]", "ranking_buffer_size": "[1, inf)", "relay_off_positives": "[1, inf)",
     "relay_noise": "[0, inf)", "stop_after_successes": "[1, inf)",
 }
@@ -727,8 +725,8 @@ ARG_RANGES = {
 def check_args(args: Args) -> None:
     """Every bad input is one line here, before anything heavy runs or anything is written."""
     row_bytes = 4 * (2 * 39 + 4 + 3) + 4 + 2 * (64 if args.vlm == "random:tiny" else 1024)  # a LIV-sized embedding
-    holds = f"a batch ({args.batch_size}) and an episode plus k"
-    checks.check_run_args(args, ARG_RANGES, max(args.batch_size, MAX_EPISODE_STEPS + args.k), holds, row_bytes)
+    rows, holds = max(args.batch_size, MAX_EPISODE_STEPS + args.k), f"a batch ({args.batch_size}) and an episode plus k"
+    checks.check_run_args(args, ARG_RANGES, rows, holds, row_bytes)
     checks.check_file(args.vlm_checkpoint, "--vlm-checkpoint")
     weights.check_vlm_name(args.vlm, args.vlm_checkpoint)
     if args.resume is None:
@@ -743,12 +741,13 @@ def check_args(args: Args) -> None:
 
 # TRY NOT TO MODIFY: the loop's bookkeeping
 EPISODE_FIELDS = [
-    "global_step", "episode", "success", "first_success_step", "episodic_return",
-    "r_P_mean", "r_D_mean", "r_D_high_count", "r_D_high_frac", "stage", "relay", "wall_time",
+    "global_step", "episode", "success", "first_success_step", "episodic_return", "r_P_mean",
+    "r_D_mean", "r_D_high_count", "r_D_high_frac",  # r_D and the directional diagnostic (Sec. V-F)
+    "stage", "relay", "wall_time",
 ]
 
 
-def reset_episode(env, render: FrameRenderer, vlm: VLM, rb: DirectionalReplayBuffer, ep: EpisodeFrames):
+def reset_episode(env, render: FrameRenderer, vlm: VLM, rb, ep: EpisodeFrames):
     obs, _ = env.reset()
     render.after_reset()
     ep.reset(vlm.encode_images(render()[None])[0])  # e(o_0)
@@ -765,20 +764,20 @@ def preload_episodes(preload: dict, rb, ep, positives, negatives, s_g, args) -> 
         rb.add_reset(ep.emb[0])
         for t in range(MAX_EPISODE_STEPS):
             i = rb.add(e["obs"][t], e["actions"][t], float(e["success"][t]) - 1.0, e["next_obs"][t], False)
-            store_frame(rb, ep, i, emb[t], s_g[0])
-            ep.add(i, emb[t], bool(e["success"][t]), 0.0, 0.0)
-        add_episode_to_ranking_buffers(ep, positives, negatives, args.lag_gap, args.k, whole)
+            store_frame(rb, i, emb[t], s_g[0])
+            ep.add(i, emb[t], bool(e["success"][t]), {})  # no rewards of the time
+        add_episode_to_ranking_buffers(ep, positives, negatives, args, whole)
     print(f"preloaded {len(preload['episodes'])} successful episodes of {preload['path']} ({len(rb)} transitions, "
           f"{len(positives)} positive frames, {positives.num_valid()} valid anchors; rule {args.preload_rule})")
 
 
 def log_episode(run, args, ep: EpisodeFrames, global_step: int, stage: int, relay_on: bool, frames: list) -> bool:
     """One finished episode, its row of episodes.csv and the rewards of the time. Returns whether the run stops."""
-    rewards = {"r_P": ep.r_P[: ep.t].cpu().numpy(), "r_D": ep.r_D[: ep.t].cpu().numpy()}  # one host sync per episode
+    rewards = {name: r[: ep.t].cpu().numpy() for name, r in ep.rewards.items()}  # host syncs per episode only
     success = np.asarray(ep.success, dtype=bool)
+    row = {f"{name}_mean": round(float(r.mean()), 6) for name, r in rewards.items()}
     episodic_return = shaped_reward(success.sum() - ep.t, rewards["r_P"].sum(), rewards["r_D"].sum(), args.rho,
                                     args.lam)
-    row = {f"{name}_mean": round(float(r.mean()), 6) for name, r in rewards.items()}
     r_D_high = int((rewards["r_D"] > args.rd_high_threshold).sum())  # the directional diagnostic (Sec. V-F)
     row.update(r_D_high_count=r_D_high, r_D_high_frac=round(r_D_high / ep.t, 4))
     return run.episode_end(global_step, success, episodic_return, frames, rewards, (ep.transitions, ep.emb[: ep.t + 1]),
@@ -818,8 +817,8 @@ def main(args: Args) -> dict:
     g = vlm.encode_texts([args.goal_text])  # g = phi_L(l_g), (1, d)
     d = g - vlm.encode_texts([args.baseline_text])  # Eq. 1: d = g - b, the desired change on the text side
     rb = DirectionalReplayBuffer(args.buffer_size, obs_dim, act_dim, vlm.dim, device, args.k)
+    ep = EpisodeFrames(vlm.dim, device, ("r_P", "r_D"))
     positives, negatives = ranking_buffers(args, vlm.dim, device)
-    ep = EpisodeFrames(vlm.dim, device)
     if preload is not None:
         preload_episodes(preload, rb, ep, positives, negatives, s_g, args)
     stage = stage_of(positives)  # for good, once it is 2
@@ -857,17 +856,18 @@ def main(args: Args) -> dict:
         i = rb.add(obs, action, r_task, next_obs, terminated)  # done = terminated only: truncation bootstraps
         frame = render()
         s = vlm.encode_images(frame[None])[0]  # transition t carries s_{t+1} = e(o_{t+1})
-        s_k = store_frame(rb, ep, i, s, s_g[0])
+        store_frame(rb, i, s, s_g[0])
         with torch.no_grad():  # the rewards of the time, for the log only: SAC recomputes its rewards
-            r_P_now, r_D_now = pos_heads(s[None], g)[0], dir_heads(s[None], (s - s_k)[None], d)[0]
-        ep.add(i, s, bool(success), r_P_now, r_D_now, (obs, action, next_obs, success) if args.save_positives else None)
+            s_k = ep.emb[max(0, ep.t + 1 - args.k)]  # s_{t-k} of this frame, inside the episode (o_0 for t < k)
+            now = {"r_P": pos_heads(s[None], g)[0], "r_D": dir_heads(s[None], (s - s_k)[None], d)[0]}
+        ep.add(i, s, bool(success), now, (obs, action, next_obs, success) if args.save_positives else None)
         if args.capture_video and episode % args.video_interval == 0:
             frames.append(frame)
         obs = next_obs
 
         if terminated or truncated:
             # ALGO LOGIC: the episode's frames go to the positive or negative ring; Stage 2 and relay-off are for good
-            add_episode_to_ranking_buffers(ep, positives, negatives, args.lag_gap, args.k)
+            add_episode_to_ranking_buffers(ep, positives, negatives, args)
             stage = stage_of(positives)
             relay_on = relay_on and len(positives) < args.relay_off_positives
             episode += 1

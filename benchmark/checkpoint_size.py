@@ -44,7 +44,7 @@ def build(n: int, emb_dim: int):
         opt.zero_grad(), loss.backward(), opt.step()  # so that Adam's moments exist, as in a real checkpoint
     return {"agent": agents[0], "relay_agent": agents[1], "pos_heads": pos_heads, "dir_heads": dir_heads,
             "head_optimizer": head_opt, "rb": rb, "positives": positives, "negatives": negatives,
-            "ep": fd.EpisodeFrames(emb_dim, cpu)}  # fmt: skip
+            "ep": fd.EpisodeFrames(emb_dim, cpu, ("r_P", "r_D"))}  # fmt: skip
 
 
 def measure(n: int, emb_dim: int, folder: Path) -> tuple:

@@ -35,9 +35,9 @@ Columns, in milliseconds per step:
           losses, backward and the head optimizer's step. The buffer calls inside that block
           (RankingBuffer.sample) are `buffer`
   buffer  ReplayBuffer.add / sample, EmbeddingReplayBuffer.add_frame / sample, DirectionalReplayBuffer.add_frame /
-          add_reset / emb_k / sample (the replay batch's gathers, s_{t-k} included), store_frame (the frame's
-          embedding, its distance to s_g and the row of s_{t-k}), RankingBuffer.add / sample, EpisodeFrames.add /
-          reset, add_episode_to_ranking_buffers
+          add_reset / emb_k / sample (the replay batch's gathers and the row of s_{t-k}), store_frame (the frame's
+          embedding and its distance to s_g), RankingBuffer.add / sample, EpisodeFrames.add / reset,
+          add_episode_to_ranking_buffers
   other   total minus all of the above: logging (CSV rows, traces, TensorBoard, prints), the host-to-device copy
           of the observation, action noise, the episode's reset bookkeeping around the timed calls, the Python loop
   learn%  (SAC + heads + buffer) / total

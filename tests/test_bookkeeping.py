@@ -35,10 +35,8 @@ def values(emb: torch.Tensor) -> list:
 
 
 def add_episode(module, ep, positives, negatives, lag_gap=LAG, k=K, whole=False):
-    """The script's add_episode_to_ranking_buffers (FuRL's has no k)."""
-    if module is sd:
-        return sd.add_episode_to_ranking_buffers(ep, positives, negatives, lag_gap, k, whole)
-    return sf.add_episode_to_ranking_buffers(ep, positives, negatives, lag_gap, whole)
+    """The script's add_episode_to_ranking_buffers (FuRL's reads no k)."""
+    return module.add_episode_to_ranking_buffers(ep, positives, negatives, SimpleNamespace(lag_gap=lag_gap, k=k), whole)
 
 
 # ---------------------------------------------------------------------------------------------------------------
@@ -65,13 +63,10 @@ def test_episode_positive_end(success, end):
 
 def hand_episode(module, successes: list, base: int = 100):
     """An EpisodeFrames of len(successes) transitions whose frame j is `base + j`, replay rows 0, 1, ..."""
-    ep = module.EpisodeFrames(DIM, CPU)
+    ep = module.EpisodeFrames(DIM, CPU, ("r_P",))
     ep.reset(frame(base))
     for t, ok in enumerate(successes):
-        if module is sd:
-            ep.add(t, frame(base + t + 1), bool(ok), 0.0, 0.0)
-        else:
-            ep.add(t, frame(base + t + 1), bool(ok), 0.0)
+        ep.add(t, frame(base + t + 1), bool(ok), {"r_P": 0.0})
     return ep
 
 
@@ -158,8 +153,8 @@ def test_positives_are_sampled_only_among_valid_anchors(module):
 @pytest.mark.parametrize("k", [1, 5])
 def test_fudrl_s_k_is_the_frame_k_steps_back_or_the_reset_frame(k):
     positives, negatives = buffers(sd)
-    sd.add_episode_to_ranking_buffers(hand_episode(sd, SUCCESSES), positives, negatives, 10, k)
-    sd.add_episode_to_ranking_buffers(hand_episode(sd, [False] * 30, base=200), positives, negatives, 10, k)
+    add_episode(sd, hand_episode(sd, SUCCESSES), positives, negatives, lag_gap=10, k=k)
+    add_episode(sd, hand_episode(sd, [False] * 30, base=200), positives, negatives, lag_gap=10, k=k)
     # Transition t carries frame t + 1; its s_{t-k} is frame max(0, t + 1 - k), the reset frame o_0 while t + 1 <= k.
     # k = 5: transitions 0-4 -> 100 (o_0), transition 5 -> 101, ...; k = 1: transition t -> frame t.
     assert values(positives.data["s_k"][:25]) == [100 + max(0, t + 1 - k) for t in range(25)]
@@ -230,21 +225,21 @@ S_G = frame(0)  # s_g at the origin: ||s - s_g|| of frame v is sqrt(3) * v
 
 def collect(rb, ep, k: int, base: int, steps: int) -> list:
     """One episode into sac_fudrl's replay buffer as main collects it; frame j is `base + j`. Returns the replay rows
-    and checks what store_frame returns: s_{t-k}, kept inside the episode."""
+    and checks each row's s_{t-k} as it is stored: kept inside the episode, found from the episode's first row."""
     ep.reset(frame(base))
     rb.add_reset(frame(base))
     rows = []
     for t in range(steps):
         i = rb.add(np.zeros(3), np.zeros(1), -1.0, np.zeros(3), False)
-        s_k = sd.store_frame(rb, ep, i, frame(base + t + 1), S_G)
-        assert values(s_k[None]) == [base + max(0, t + 1 - k)]
-        ep.add(i, frame(base + t + 1), False, 0.0, 0.0)
+        sd.store_frame(rb, i, frame(base + t + 1), S_G)
+        assert values(rb.emb_k(torch.tensor([i]))) == [base + max(0, t + 1 - k)]
+        ep.add(i, frame(base + t + 1), False, {})
         rows.append(i)
     return rows
 
 
 def replay(size: int, k: int):
-    return sd.DirectionalReplayBuffer(size, 3, 1, DIM, CPU, k), sd.EpisodeFrames(DIM, CPU)
+    return sd.DirectionalReplayBuffer(size, 3, 1, DIM, CPU, k), sd.EpisodeFrames(DIM, CPU, ("r_P", "r_D"))
 
 
 @pytest.mark.parametrize("k, expected", [(2, [100, 100, 101, 102, 200, 200, 201, 202]), (1, [100, 101, 102, 103, 200, 201, 202, 203])])
@@ -346,7 +341,7 @@ def preload(module, path, ring: int, rule: str = "whole-episode", emb_dim: int =
     args = SimpleNamespace(k=K, lag_gap=LAG, preload_rule=rule, ranking_buffer_size=ring)
     rb = sd.DirectionalReplayBuffer(5000, 39, 4, emb_dim, CPU, K) if module is sd else \
         sf.EmbeddingReplayBuffer(5000, 39, 4, emb_dim, CPU)
-    ep = module.EpisodeFrames(emb_dim, CPU)
+    ep = module.EpisodeFrames(emb_dim, CPU, ("r_P",))
     positives, negatives = module.ranking_buffers(args, emb_dim, CPU)
     module.preload_episodes(data, rb, ep, positives, negatives, torch.zeros(1, emb_dim), args)
     return rb, positives, negatives

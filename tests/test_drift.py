@@ -22,14 +22,13 @@ SHARED_BY_ALL = [
 SHARED_BY_VLM_SCRIPTS = SHARED_BY_ALL + [
     "image_pipeline", "goal_frame", "VLM", "load_vlm", "Head", "RewardHeads", "positional_loss_stage1",
     "positional_loss_stage2", "EmbeddingReplayBuffer", "RankingBuffer", "episode_positive_end", "RELAY_FREQS",
-    "relay_acts",
+    "relay_acts", "EpisodeFrames", "store_frame",
 ]  # fmt: skip
 # Where sac_fudrl.py is allowed to differ from sac_furl.py: the directional stream and its bookkeeping.
 DIRECTIONAL = {
     "Args", "ARG_RANGES", "check_args", "DirectionalHeads", "directional_input", "directional_loss_negative",
     "directional_loss_positive",
-    "head_losses", "shaped_reward", "DirectionalReplayBuffer", "ranking_buffers", "EpisodeFrames", "store_frame",
-    "add_episode_to_ranking_buffers", "EPISODE_FIELDS", "reset_episode", "preload_episodes", "log_episode", "main",
+    "head_losses", "shaped_reward", "DirectionalReplayBuffer", "ranking_buffers", "add_episode_to_ranking_buffers", "EPISODE_FIELDS", "reset_episode", "preload_episodes", "log_episode", "main",
 }  # fmt: skip
 # The one field whose default differs between the baseline and the VLM scripts: the authors' SAC baseline keeps a
 # 1,000,000 replay buffer, FuRL's scripts 500,000.

@@ -34,7 +34,7 @@ def test_the_directional_stream_is_a_short_diff():
     """`diff sac_furl.py sac_fudrl.py`, hunk headers included: what FuD-RL adds to FuRL, read as one diff. FuRL and
     FuD-RL share every definition that is not directional (test_drift.py), so this grows only with the stream."""
     out = subprocess.run(["diff", "sac_furl.py", "sac_fudrl.py"], cwd=ROOT, capture_output=True, text=True).stdout
-    assert len(out.splitlines()) <= 260
+    assert len(out.splitlines()) <= 200
 
 
 @pytest.mark.slow  # a process of its own

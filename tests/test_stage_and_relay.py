@@ -6,7 +6,6 @@ the run stays in Stage 1, whose losses never sample the (empty) set of anchors. 
 N(0, relay_noise^2) noise clipped to the action box [-1, 1]; the VLM agent's carry none. Every expected count and
 value is worked out by hand in the comment next to it.
 """
-import inspect
 import math
 from types import SimpleNamespace
 
@@ -25,23 +24,13 @@ D, LAG_GAP, K, T = 2, 10, 5, 500  # embedding size, FuRL's lag gap, the change's
 MODULES = {"furl": sf, "fudrl": sd}
 
 
-def directional(module) -> bool:
-    return "k" in inspect.signature(module.add_episode_to_ranking_buffers).parameters
-
-
 def end_episode(module, positives, negatives, frames: torch.Tensor, success: list, s_0: torch.Tensor):
     """One finished episode through the script's EpisodeFrames and its episode-end rule (FuRL's)."""
-    ep = module.EpisodeFrames(D, CPU)
-    if directional(module):
-        ep.reset(s_0)
-        for t, (s, ok) in enumerate(zip(frames, success)):
-            ep.add(t, s, ok, 0.0, 0.0)
-        module.add_episode_to_ranking_buffers(ep, positives, negatives, LAG_GAP, K)
-    else:
-        ep.reset(s_0)
-        for t, (s, ok) in enumerate(zip(frames, success)):
-            ep.add(t, s, ok, 0.0)
-        module.add_episode_to_ranking_buffers(ep, positives, negatives, LAG_GAP)
+    ep = module.EpisodeFrames(D, CPU, ("r_P",))
+    ep.reset(s_0)
+    for t, (s, ok) in enumerate(zip(frames, success)):
+        ep.add(t, s, ok, {"r_P": 0.0})
+    module.add_episode_to_ranking_buffers(ep, positives, negatives, SimpleNamespace(lag_gap=LAG_GAP, k=K))
 
 
 def successes_at(steps) -> list:
@@ -63,7 +52,7 @@ def first_of_change(s, delta, d):
 
 def losses(module, stage, batch, positives, negatives, s_g, args):
     """head_losses of the script with the fake heads: (L^P, L^D), L^D None in FuRL."""
-    if directional(module):
+    if module is sd:
         return module.head_losses(stage, first_component, first_of_change, batch, positives, negatives, s_g, None,
                                   torch.zeros(1, D), args)  # fmt: skip
     return module.head_losses(stage, first_component, batch, positives, negatives, None, args), None

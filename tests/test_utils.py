@@ -359,11 +359,11 @@ def test_capture_restore_a_positive_ring_with_valid_anchors():
 
     cpu = torch.device("cpu")
     positives, negatives = sd.ranking_buffers(SimpleNamespace(ranking_buffer_size=100), 3, cpu)
-    ep = sd.EpisodeFrames(3, cpu)
+    ep = sd.EpisodeFrames(3, cpu, ("r_P", "r_D"))
     ep.reset(torch.zeros(3))
     for t in range(30):
-        ep.add(t, torch.full((3,), t + 1.0), True, 0.0, 0.0)
-    sd.add_episode_to_ranking_buffers(ep, positives, negatives, 10, 5)  # 30 positives, transitions 10-29 valid
+        ep.add(t, torch.full((3,), t + 1.0), True, {"r_P": 0.0, "r_D": 0.0})
+    sd.add_episode_to_ranking_buffers(ep, positives, negatives, SimpleNamespace(lag_gap=10, k=5))  # 30 positives, transitions 10-29 valid
     state = resume.capture({"positives": positives})
     fresh, _ = sd.ranking_buffers(SimpleNamespace(ranking_buffer_size=100), 3, cpu)
     resume.restore({"positives": fresh}, state)
