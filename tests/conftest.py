@@ -462,7 +462,8 @@ def device_check_dry_run(root: Path) -> tuple:
     out = root / "device_check"
     clean = {k: v for k, v in os.environ.items() if k not in ("OUT", "PYTHON", "DEVICE_WHEELS")}
     proc = subprocess.run(["bash", str(ROOT / "benchmark" / "device_check.sh"), "--device", "cpu", "--steps", "50",
-                           "--output-dir", str(out)], cwd="/", env={**clean, "OMP_NUM_THREADS": "1"},
+                           "--output-dir", str(out)], cwd="/",
+                          env=script_process.stand_in_env({**clean, "OMP_NUM_THREADS": "1"}),
                           capture_output=True, text=True, timeout=900)
     return proc, out
 

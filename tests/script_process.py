@@ -37,14 +37,16 @@ _CONTEXT, _LOCK, _LOG_DIR = None, threading.Lock(), []
 _STATUS_LOCK = threading.Lock()
 # In a forked run's environment: FrameRenderer's mujoco.Renderer is StandInRenderer (see there)
 STAND_IN_RENDERER = "FUDRL_TESTS_STAND_IN_RENDERER"
+STAND_IN_SITE = Path(__file__).resolve().parent / "stand_in"  # its sitecustomize.py: the same in a fresh interpreter
 
 
 class StandInRenderer:
     """mujoco.Renderer as FrameRenderer uses it, drawing each frame from the simulation's state (qpos, qvel) in well
     under a millisecond instead of rasterising the scene (about 20 ms a frame with Mesa on a CPU). For the session's
     training runs, whose tests are about the loop (updates, stages, checkpoints, resume, files), not the picture:
-    the frame still changes with the state, so the embeddings change along an episode. The real renderer runs in
-    the fresh-interpreter runs, the Slurm scenario, the throughput and device checks and tests/test_env.py."""
+    the frame still changes with the state, so the embeddings change along an episode. The Slurm scenario's jobs and
+    the device check's dry run get it too (`stand_in_env`). The real renderer runs in the session's fresh-interpreter
+    runs, the expert-file chain, tests/test_env.py and every test that renders in process."""
 
     def __init__(self, model, height: int, width: int):
         import numpy as np
@@ -65,6 +67,21 @@ class StandInRenderer:
 
     def close(self) -> None:
         pass
+
+
+def install_stand_in_renderer() -> None:
+    """FrameRenderer's mujoco.Renderer is StandInRenderer in this process from now on."""
+    os.environ.setdefault("MUJOCO_GL", "egl")  # as the scripts: before mujoco is imported
+    import mujoco
+
+    mujoco.Renderer = StandInRenderer
+
+
+def stand_in_env(env: dict) -> dict:
+    """`env` for a fresh interpreter (and every Python it starts) with the stand-in renderer: the variable, and
+    tests/stand_in/ on PYTHONPATH (its sitecustomize.py installs the stand-in at start-up)."""
+    path = [str(STAND_IN_SITE), *filter(None, [env.get("PYTHONPATH")])]
+    return {**env, STAND_IN_RENDERER: "1", "PYTHONPATH": os.pathsep.join(path)}
 
 
 def warm_up():
@@ -119,9 +136,7 @@ def _run_script(script: str, args: list, stdout: str, stderr: str, env: dict, cw
     os.environ.update(env)
     os.chdir(cwd)
     if os.environ.get(STAND_IN_RENDERER):
-        import mujoco
-
-        mujoco.Renderer = StandInRenderer
+        install_stand_in_renderer()
     if script == "-c":  # as `python -c CODE`: the working directory first on sys.path
         source, args, sys.path[0] = args[0], args[1:], ""
         run = lambda: exec(compile(source, "<string>", "exec"), vars(new_main()))  # noqa: E731

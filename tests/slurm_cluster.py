@@ -12,6 +12,8 @@ import sys
 import time
 from pathlib import Path
 
+import script_process
+
 ROOT = Path(__file__).resolve().parents[1]
 DAEMONS = ("munged", "slurmctld", "slurmd")
 CLIENTS = ("sbatch", "squeue", "scontrol", "scancel")
@@ -190,8 +192,8 @@ class Scenario:
     def launch(self, name: str, *args, output_dir: Path = None) -> subprocess.Popen:
         argv = [sys.executable, str(ROOT / "benchmark" / "launch.py"), name, "--slurm", *CHEAP, "--output-dir",
                 str(output_dir or self.runs), "--positives", str(self.pos), *map(str, args)]
-        return subprocess.Popen(argv, env={**self.cluster.env, "OMP_NUM_THREADS": "1"}, stdout=subprocess.PIPE,
-                                stderr=subprocess.PIPE, text=True)
+        env = script_process.stand_in_env({**self.cluster.env, "OMP_NUM_THREADS": "1"})  # the jobs' frames too
+        return subprocess.Popen(argv, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
 
     def finish(self, name: str, proc: subprocess.Popen) -> str:
         out, err = proc.communicate(timeout=600)

@@ -10,10 +10,9 @@ seconds; and nothing written: no run folder, no new or changed file anywhere und
 A representative case of each exit path that needs a process of its own (the argument checks, tyro's box, the task
 list, run folders, resume, open_clip's lists, VLM checkpoints, positives files after the VLM loaded, memory, optional
 packages) also runs as a process of its own (`PROCESS_CASES`, marked slow): exit status 2, one line, no "Traceback"
-or "Exception ignored" in stdout or stderr, nothing written. The cases that stop after loading a VLM, a checkpoint or
-a positives file run as `python SCRIPT ...` in a fresh interpreter, through its start-up and its teardown; the others
-(stopped by the argument checks, before anything is built) in a process forked from the session's warm interpreter
-(tests/script_process.py).
+or "Exception ignored" in stdout or stderr, nothing written. One case for each kind of file loaded before the stop (a
+checkpoint, VLM weights, a positives file) runs as `python SCRIPT ...` in a fresh interpreter, through its start-up
+and its teardown; the others in a process forked from the session's warm interpreter (tests/script_process.py).
 
 The cases, on each of sac_baseline.py, sac_furl.py and sac_fudrl.py where the flag exists (and on the ablations for
 a few): NaN, +inf and -inf for every float field of each script's Args; out-of-range numbers; an --exp-name that
@@ -265,10 +264,11 @@ PROCESS_CASES = [BY_ID[i] for i in (
     "sac_fudrl-positives=fingerprint", "sac_baseline-positives=other_seed", "sac_fudrl_dir_only-positives=fingerprint",
     "sac_fudrl-buffer_size=1e11", "sac_furl-track_without_wandb",
 )]
-FORKED_PROCESS_CASES = {  # stopped before any VLM, checkpoint or positives file is loaded
-    "sac_fudrl-gamma=nan", "sac_furl-render_quality=bogus", "sac_baseline-task=bogus", "sac_fudrl-output_dir=a_file",
-    "sac_furl-save_positives=exists", "sac_fudrl-buffer_size=1e11", "sac_furl-track_without_wandb",
-}
+# in a fresh interpreter, one case for each kind of file loaded before the stop (a checkpoint; VLM weights; a
+# positives file, checked against the VLM's weights); every other process case forked
+FRESH_PROCESS_CASES = {"sac_fudrl-resume=other_script", "sac_fudrl-vlm_checkpoint=wrong_shape_bn",
+                       "sac_fudrl-positives=fingerprint"}
+FORKED_PROCESS_CASES = {c.id for c in PROCESS_CASES} - FRESH_PROCESS_CASES
 
 
 @pytest.fixture(scope="module")
@@ -508,7 +508,7 @@ def test_bad_input_in_a_process_of_its_own(case: Case, inputs: Path, processes):
 @pytest.mark.parametrize("count", [len(CASES)], ids=[f"{len(CASES)}_cases_{len(PROCESS_CASES)}_in_processes"])
 def test_case_count(count):
     assert count == EXPECTED_CASES and len(PROCESS_CASES) == EXPECTED_PROCESS_CASES
-    assert FORKED_PROCESS_CASES < {c.id for c in PROCESS_CASES}
+    assert FRESH_PROCESS_CASES < {c.id for c in PROCESS_CASES} and FORKED_PROCESS_CASES
     assert len(BY_ID) == len(CASES), "two cases share an id"
     assert all(re.search(r"\S", c.cause) for c in CASES), "a case without its cause"
 

@@ -1,9 +1,12 @@
 """The forked processes' exit statuses, read from several threads at once (the session's runs, the bad-input probe's
 pool and the Slurm scenario all start and poll processes from threads of their own)."""
+import subprocess
+import sys
 from concurrent.futures import ThreadPoolExecutor
 
 import pytest
-from conftest import start_process
+import script_process
+from conftest import ROOT, SUBPROCESS_ENV, start_process
 
 
 @pytest.mark.slow  # processes of their own
@@ -23,7 +26,9 @@ def test_each_forked_process_reports_its_own_exit_status_while_other_threads_sta
 
 
 @pytest.mark.slow  # processes of their own
-def test_the_stand_in_renderer_is_in_the_session_runs_only_and_follows_the_state():
+def test_the_stand_in_renderer_is_where_the_tests_put_it_and_follows_the_state():
+    """In a forked process that asks for it, and in a fresh interpreter through stand_in_env (the Slurm scenario's
+    jobs, the device check's dry run: tests/stand_in/sitecustomize.py); the real renderer everywhere else."""
     code = """
 import mujoco, numpy as np
 import sac_fudrl as sd
@@ -37,5 +42,9 @@ print(mujoco.Renderer.__name__, a.shape, a.dtype, int(a.std() > 10), int(np.abs(
 """
     stand_in = start_process("-c", code, stand_in_renderer=True).completed(120)
     real = start_process("-c", code).completed(120)
-    assert stand_in.stdout.split() == ["StandInRenderer", "(192,", "192,", "3)", "uint8", "1", "1"], stand_in.stderr
-    assert real.stdout.split()[0] == "Renderer", real.stderr  # one step moves the arm: the real frames differ too
+    fresh = [subprocess.run([sys.executable, "-c", code], cwd=ROOT, env=env, capture_output=True, text=True,
+                            timeout=120) for env in (script_process.stand_in_env(SUBPROCESS_ENV), SUBPROCESS_ENV)]
+    for out in (stand_in, fresh[0]):
+        assert out.stdout.split() == ["StandInRenderer", "(192,", "192,", "3)", "uint8", "1", "1"], out.stderr
+    for out in (real, fresh[1]):
+        assert out.stdout.split()[0] == "Renderer", out.stderr  # one step moves the arm: the real frames differ too
