@@ -233,9 +233,28 @@ def capture(objects: dict) -> dict:
 
 
 def restore(objects: dict, state: dict) -> None:
+    """Put back what `capture` took. A part or an attribute that the checkpoint lacks (one written by another version
+    of the code) is one line, before anything is put back: resumed without it, the run would go on from a state
+    that never was."""
+    lacking = [name for name, obj in objects.items() if obj is not None and name not in state]
+    lacking += [f"{name}.{key}" for name, obj in objects.items() if obj is not None and name in state
+                and not isinstance(obj, (torch.nn.Module, torch.optim.Optimizer))
+                for key, _ in _kept(obj) if key not in state[name]]  # fmt: skip
+    if lacking:
+        fail(f"--resume: the checkpoint has no {', '.join(lacking)}: it was written by another version of the code, "
+             "which this one cannot resume")
     for name, obj in objects.items():
         if obj is not None:
             _load(obj, state[name])
+
+
+def _kept(obj):
+    """The attributes of a buffer-like object that a checkpoint keeps: (name, value)."""
+    for key, value in vars(obj).items():
+        plain = isinstance(value, (torch.nn.Module, torch.optim.Optimizer, torch.Tensor, bool, int, float, str, list,
+                                   tuple, type(None)))  # fmt: skip
+        if plain or (isinstance(value, dict) and all(isinstance(v, torch.Tensor) for v in value.values())):
+            yield key, value
 
 
 def _state(obj):
@@ -243,16 +262,16 @@ def _state(obj):
         return obj.state_dict()
     size, filled = getattr(obj, "size", None), len(obj) if hasattr(obj, "__len__") else None
     out = {}
-    for key, value in vars(obj).items():
+    for key, value in _kept(obj):
         if isinstance(value, (torch.nn.Module, torch.optim.Optimizer)):
             out[key] = value.state_dict()
         elif isinstance(value, torch.Tensor):
             ring = size is not None and value.dim() and len(value) == size
             out[key] = value[:filled].clone() if ring else value.clone()
-        elif isinstance(value, dict) and all(isinstance(v, torch.Tensor) for v in value.values()):
+        elif isinstance(value, dict):
             out[key] = {k: v[:filled].clone() if size is not None and len(v) == size else v.clone()
                         for k, v in value.items()}
-        elif isinstance(value, (bool, int, float, str, list, tuple, type(None))):
+        else:
             out[key] = copy.deepcopy(value)
     return out
 

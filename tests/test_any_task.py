@@ -9,14 +9,13 @@ import json
 import re
 import shlex
 import subprocess
-import sys
 from dataclasses import fields
 
 import pytest
 import torch
 
 import sac_furl as sf
-from conftest import ROOT, load_script, only_run_dir, read_episodes, read_scalars, run_python, run_script
+from conftest import ROOT, load_script, read_episodes, read_scalars, run_python, run_script
 from fudrl_utils import checks, positives_file, resume
 
 TINY = ("--vlm", "random:tiny", "--render-quality", "fast", "--no-cuda", "--batch-size", 32)
@@ -250,8 +249,8 @@ def test_expert_positives_and_stage2_on_a_task_outside_the_paper(runs, capsys):
 
 
 def launch(*args) -> subprocess.CompletedProcess:
-    return subprocess.run([sys.executable, str(ROOT / "benchmark" / "launch.py"), *map(str, args)], capture_output=True,
-                          text=True, timeout=120, cwd=ROOT)
+    """`python benchmark/launch.py ARGS` (forked: tests/script_process.py)."""
+    return run_python(ROOT / "benchmark" / "launch.py", *args, timeout=120)
 
 
 @pytest.mark.slow  # a process of its own

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 import sac_fudrl
-from conftest import load_script, only_run_dir, read_episodes, run_script
+from conftest import load_script, read_episodes
 from fudrl_utils import positives_file, weights
 
 

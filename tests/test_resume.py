@@ -19,7 +19,6 @@ ranking rings (FuRL, FuD-RL, the three ablations): the rings a resumed run holds
 frame, and so is every other object its checkpoint holds.
 """
 import ast
-import json
 import re
 import shutil
 from pathlib import Path
@@ -28,7 +27,7 @@ import pytest
 import torch
 import tyro
 
-from conftest import ABLATION_SCRIPTS, LOG_EVERY, REFERENCE, ROOT, RUN_SPECS, read_episodes, run_python
+from conftest import ABLATION_SCRIPTS, LOG_EVERY, REFERENCE, ROOT, read_episodes, run_python
 
 CHAINS = list(REFERENCE)
 LOSSES = {  # the logged losses of each script: all of them depend on the restored networks, buffers and RNGs

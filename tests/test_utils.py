@@ -331,6 +331,23 @@ def test_capture_restore_a_buffer_object():
     assert torch.equal(fresh.x, ring.x) and fresh.rows == ring.rows and fresh.total.item() == ring.total.item()
 
 
+def test_a_checkpoint_without_a_part_or_an_attribute_is_one_line_and_restores_nothing(capsys):
+    ring = Ring(5)
+    ring.add(1.0)
+    state = resume.capture({"ring": ring})
+    del state["ring"]["total"]  # as a checkpoint of code whose Ring had no `total`
+    fresh, other = Ring(5), Ring(5)
+    with pytest.raises(SystemExit) as e:
+        resume.restore({"other": other, "ring": fresh}, {**state, "other": state["ring"]})
+    assert e.value.code == 2
+    err = capsys.readouterr().err.splitlines()
+    assert len(err) == 1 and err[0].startswith("error: --resume: the checkpoint has no other.total, ring.total: ")
+    assert other.ptr == 0 and fresh.ptr == 0  # nothing put back
+    with pytest.raises(SystemExit):
+        resume.restore({"ring": fresh, "agent": torch.nn.Linear(1, 1)}, resume.capture({"ring": ring}))
+    assert "the checkpoint has no agent:" in capsys.readouterr().err
+
+
 def test_capture_restore_a_module_and_its_optimizer(tmp_path):
     torch.manual_seed(0)
     x, y = torch.randn(8, 3), torch.randn(8, 2)
