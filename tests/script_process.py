@@ -42,12 +42,11 @@ STAND_IN_SITE = Path(__file__).resolve().parent / "stand_in"  # its sitecustomiz
 
 class StandInRenderer:
     """mujoco.Renderer as FrameRenderer uses it, drawing each frame from the simulation's state (qpos, qvel) in well
-    under a millisecond instead of rasterising the scene (about 13 ms a frame with Mesa on a CPU, fast quality). For
-    the session's training runs, whose tests are about the loop (updates, stages, checkpoints, resume, files), not the
-    picture:
-    the frame still changes with the state, so the embeddings change along an episode. The Slurm scenario's jobs and
-    the device check's dry run get it too (`stand_in_env`). The real renderer runs in the session's fresh-interpreter
-    runs, the expert-file chain, tests/test_env.py and every test that renders in process."""
+    under a millisecond instead of rasterising the scene (about 13 ms a frame with Mesa on a CPU, fast quality). For the
+    session's training runs, whose tests are about the loop (updates, stages, checkpoints, resume, files), not the
+    picture: the frame still changes with the state, so the embeddings change along an episode. The Slurm scenario's
+    jobs and the device check's dry run get it too (`stand_in_env`). The real renderer runs in the session's
+    fresh-interpreter runs, the expert-file chain, tests/test_env.py and every test that renders in process."""
 
     def __init__(self, model, height: int, width: int):
         import numpy as np
