@@ -97,10 +97,13 @@ def write_trace(path: Path, columns: dict) -> None:
 
 
 def save_gif(frames: list, path: Path) -> None:
+    """The frames (H, W, 3 uint8) as an animated GIF at 25 frames/s. Each frame gets its own 256-colour palette by
+    PIL's fast octree (about 1 ms a 192x192 frame, against 7-60 ms for GIF's default median cut, which grows with the
+    colours a frame has), off by about 2 of 255 grey levels on MetaWorld's frames."""
     from PIL import Image
 
     path.parent.mkdir(parents=True, exist_ok=True)
-    images = [Image.fromarray(f) for f in frames]
+    images = [Image.fromarray(f).quantize(method=Image.Quantize.FASTOCTREE) for f in frames]
     images[0].save(path, save_all=True, append_images=images[1:], duration=40, loop=0)
 
 

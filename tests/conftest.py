@@ -469,7 +469,8 @@ def device_check_dry_run(root: Path) -> tuple:
 
 
 def _expert_then_runs(root: Path, name: str, task: str, tool_flags: tuple, runs: dict) -> dict:
-    """tools/expert_positives.py (one episode, random:tiny, fast rendering), then scripts preloading its file."""
+    """tools/expert_positives.py (one episode, random:tiny, fast rendering, MuJoCo's own renderer), then scripts
+    preloading its file (with the stand-in renderer: those runs test the file's loading and Stage 2, not frames)."""
     path = root / name / "expert.npz"
     path.parent.mkdir(parents=True)
     out = {"path": path, "tool": completed(start_process(
@@ -478,7 +479,7 @@ def _expert_then_runs(root: Path, name: str, task: str, tool_flags: tuple, runs:
     for key, (script, *flags) in runs.items():
         out[key] = completed(start_process(
             script, "--task", task, "--preload-positives", path, "--total-timesteps", 600, "--learning-starts", 500,
-            "--batch-size", 32, "--no-cuda", *flags, "--output-dir", root / name / key))
+            "--batch-size", 32, "--no-cuda", *flags, "--output-dir", root / name / key, stand_in_renderer=True))
         out[f"{key}_dir"] = only_run_dir(root / name / key)
     return out
 

@@ -8,7 +8,6 @@ import shutil
 import signal
 import socket
 import subprocess
-import sys
 import time
 from pathlib import Path
 
@@ -189,13 +188,14 @@ class Scenario:
         self.runs, self.ref, self.pos = root / "runs", root / "reference", root / "positives"
         self.jobs = {}
 
-    def launch(self, name: str, *args, output_dir: Path = None) -> subprocess.Popen:
-        argv = [sys.executable, str(ROOT / "benchmark" / "launch.py"), name, "--slurm", *CHEAP, "--output-dir",
-                str(output_dir or self.runs), "--positives", str(self.pos), *map(str, args)]
+    def launch(self, name: str, *args, output_dir: Path = None) -> script_process.ScriptProcess:
+        """`python benchmark/launch.py NAME --slurm ...`, forked from the warm interpreter (it submits and ends); the
+        jobs it submits start fresh interpreters on the cluster, with the stand-in renderer (stand_in_env)."""
+        args = [name, "--slurm", *CHEAP, "--output-dir", output_dir or self.runs, "--positives", self.pos, *args]
         env = script_process.stand_in_env({**self.cluster.env, "OMP_NUM_THREADS": "1"})  # the jobs' frames too
-        return subprocess.Popen(argv, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+        return script_process.ScriptProcess(ROOT / "benchmark" / "launch.py", args, env)
 
-    def finish(self, name: str, proc: subprocess.Popen) -> str:
+    def finish(self, name: str, proc: script_process.ScriptProcess) -> str:
         out, err = proc.communicate(timeout=600)
         assert proc.returncode == 0, f"{name}: {out}\n{err}"
         first = out.splitlines()[0]

@@ -27,8 +27,9 @@ def test_each_forked_process_reports_its_own_exit_status_while_other_threads_sta
 
 @pytest.mark.slow  # processes of their own
 def test_the_stand_in_renderer_is_where_the_tests_put_it_and_follows_the_state():
-    """In a forked process that asks for it, and in a fresh interpreter through stand_in_env (the Slurm scenario's
-    jobs, the device check's dry run: tests/stand_in/sitecustomize.py); the real renderer everywhere else."""
+    """In a forked process that asks for it, drawing from the state; in a fresh interpreter through stand_in_env (the
+    Slurm scenario's jobs, the device check's dry run: tests/stand_in/sitecustomize.py, which installs it at start-up,
+    before the script imports mujoco); the real renderer everywhere else."""
     code = """
 import mujoco, numpy as np
 import sac_fudrl as sd
@@ -42,9 +43,12 @@ print(mujoco.Renderer.__name__, a.shape, a.dtype, int(a.std() > 10), int(np.abs(
 """
     stand_in = start_process("-c", code, stand_in_renderer=True).completed(120)
     real = start_process("-c", code).completed(120)
-    fresh = [subprocess.run([sys.executable, "-c", code], cwd=ROOT, env=env, capture_output=True, text=True,
+    for out in (stand_in, real):
+        assert out.returncode == 0, out.stderr
+    assert stand_in.stdout.split() == ["StandInRenderer", "(192,", "192,", "3)", "uint8", "1", "1"]
+    assert real.stdout.split()[:6] == ["Renderer", "(192,", "192,", "3)", "uint8", "1"]
+    renderer = "import mujoco; print(mujoco.Renderer.__module__, mujoco.Renderer.__name__)"
+    fresh = [subprocess.run([sys.executable, "-c", renderer], cwd=ROOT, env=env, capture_output=True, text=True,
                             timeout=120) for env in (script_process.stand_in_env(SUBPROCESS_ENV), SUBPROCESS_ENV)]
-    for out in (stand_in, fresh[0]):
-        assert out.stdout.split() == ["StandInRenderer", "(192,", "192,", "3)", "uint8", "1", "1"], out.stderr
-    for out in (real, fresh[1]):
-        assert out.stdout.split()[0] == "Renderer", out.stderr  # one step moves the arm: the real frames differ too
+    assert fresh[0].stdout.split() == ["script_process", "StandInRenderer"], fresh[0].stderr
+    assert fresh[1].stdout.split() == ["mujoco.renderer", "Renderer"], fresh[1].stderr

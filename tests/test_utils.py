@@ -213,6 +213,30 @@ def test_write_trace(tmp_path):
     assert path.read_text().splitlines() == ["step,r_P,success", "1,0.123457,0.0", "2,-0.5,1.0"]  # 6 decimals
 
 
+def test_save_gif_keeps_every_frame_close_to_its_pixels(tmp_path):
+    from PIL import Image
+
+    # 30 frames of 48x64: a smooth two-channel ramp (the walls and table of a scene) with a 10x10 square of a colour
+    # of its own (the gripper) moving 1 pixel a frame, each frame different from the one before
+    y, x = np.mgrid[:48, :64]
+    frames = []
+    for t in range(30):
+        f = np.stack([x * 4, y * 5, np.full_like(x, 90)], -1).astype(np.uint8)
+        f[10:20, t:t + 10] = (250, 30, 200)
+        frames.append(f)
+    records.save_gif(frames, tmp_path / "videos" / "a.gif")  # the folder is made
+    with Image.open(tmp_path / "videos" / "a.gif") as gif:
+        assert gif.size == (64, 48) and gif.n_frames == 30
+        for t in (0, 17, 29):
+            gif.seek(t)
+            got = np.asarray(gif.convert("RGB"), dtype=float)
+            assert np.abs(got - frames[t]).mean() < 4  # of 255 levels: a 256-colour palette per frame
+            square = np.array([250, 30, 200])
+            assert np.abs(got[12:18, t + 2:t + 8] - square).max() <= 8  # the square, where it was
+            assert np.abs(got[12:18, t + 11:t + 14] - square).max() > 60  # and not after it
+            assert gif.info["duration"] == 40  # ms: 25 frames/s
+
+
 def test_write_summary(tmp_path):
     @dataclass
     class Args:

@@ -147,17 +147,6 @@ def build_actor(module, ckpt: dict, device):
     return actor.to(device).eval()
 
 
-def save_frames(module, frames: list, path: Path) -> None:
-    if hasattr(module, "save_gif"):
-        module.save_gif(frames, path)
-        return
-    from PIL import Image
-
-    path.parent.mkdir(parents=True, exist_ok=True)
-    images = [Image.fromarray(f) for f in frames]
-    images[0].save(path, save_all=True, append_images=images[1:], duration=40, loop=0)
-
-
 def rollout(env, actor, device, render=None) -> tuple:
     """One episode with the deterministic policy: (result dict, frames)."""
     import torch
@@ -250,7 +239,8 @@ def evaluate(argv=None) -> dict:
             step = result["first_success_step"]
             print(f"episode={ep + 1}, success={result['success']}, first_success_step={step if step else 'none'}")
             if ep == 0 and a.gif:
-                save_frames(module, frames, Path(a.gif))
+                from fudrl_utils.records import save_gif  # the repo root is on sys.path: import_script
+                save_gif(frames, Path(a.gif))
                 print(f"wrote {a.gif} ({len(frames)} frames of {frames[0].shape[1]}x{frames[0].shape[0]}, {quality})")
     finally:
         if render is not None and hasattr(render, "renderer"):
