@@ -7,7 +7,7 @@
 #   environment           versions, the device, the git commit (benchmark/device_check.py info)
 #   smoke-SCRIPT          sac_baseline.py, sac_furl.py, sac_fudrl.py on door-open, crossing learning_starts:
 #                         cuda: --total-timesteps 1200 --learning-starts 1000, --vlm random:RN50
-#                         cpu:  --total-timesteps 550 --learning-starts 450 --no-cuda, --vlm random:tiny
+#                         cpu:  --total-timesteps 550 --learning-starts 450 --batch-size 32 --no-cuda, --vlm random:tiny
 #   updates-SCRIPT        its run folder has summary.json, episodes.csv and losses/ logged after learning_starts
 #   throughput            benchmark/throughput.py on the device (cuda: baseline and furl/fudrl-RN50-fast/default)
 #   embeddings            the VLM's embeddings in the device's low precision (float16 on cuda, bfloat16 on cpu)
@@ -162,11 +162,11 @@ fi
 
 # ---------------------------------------------------------------- the checks
 if [[ "$DEVICE" == cuda ]]; then
-    VLM=random:RN50 TOTAL=1200 LEARNING_STARTS=1000 LOG_EVERY=100 CUDA_FLAG=--cuda
+    VLM=random:RN50 TOTAL=1200 LEARNING_STARTS=1000 LOG_EVERY=100 CUDA_FLAG=--cuda SMOKE_EXTRA=()
     CONFIGS=(baseline furl-RN50-fast fudrl-RN50-fast furl-RN50-default fudrl-RN50-default)
     THROUGHPUT_EXTRA=()
 else
-    VLM=random:tiny TOTAL=550 LEARNING_STARTS=450 LOG_EVERY=50 CUDA_FLAG=--no-cuda
+    VLM=random:tiny TOTAL=550 LEARNING_STARTS=450 LOG_EVERY=50 CUDA_FLAG=--no-cuda SMOKE_EXTRA=(--batch-size 32)
     CONFIGS=(baseline fudrl-tiny-fast)
     THROUGHPUT_EXTRA=(--warmup 10 --learning-starts 100)
 fi
@@ -176,7 +176,8 @@ step environment "versions, the device, the git commit" "$PYTHON" benchmark/devi
 for script in sac_baseline.py sac_furl.py sac_fudrl.py; do
     name="${script%.py}"
     flags=(--task door-open --seed 0 --exp-name "device_check_$name" --total-timesteps "$TOTAL"
-        --learning-starts "$LEARNING_STARTS" --log-every "$LOG_EVERY" --output-dir "$WORK_DIR/runs" "$CUDA_FLAG")
+        --learning-starts "$LEARNING_STARTS" --log-every "$LOG_EVERY" --output-dir "$WORK_DIR/runs" "$CUDA_FLAG"
+        "${SMOKE_EXTRA[@]}")
     [[ "$script" == sac_baseline.py ]] || flags+=(--vlm "$VLM" --render-quality fast)
     step "smoke-$name" "$script, $TOTAL steps, updates from step $LEARNING_STARTS" "$PYTHON" "$script" "${flags[@]}"
     step "updates-$name" "its run folder: summary.json, episodes.csv, losses/ after step $LEARNING_STARTS" \

@@ -62,7 +62,9 @@ class ImageTower:
                 warnings.simplefilter("ignore")  # the tracer's notes on the Python values it fixes (shapes)
                 # a copy in float32, so that the eager tower stays as built
                 layout = self.batch if self.half else copy.deepcopy(visual).to(memory_format=torch.channels_last)
-                frame = torch.jit.freeze(torch.jit.trace(layout, one))
+                # no second run to check the trace (the tower has no data-dependent branch; the tests compare the
+                # traced tower with the eager one on frames and batches)
+                frame = torch.jit.freeze(torch.jit.trace(layout, one, check_trace=False))
                 for _ in range(2):  # the executor profiles the first call and fuses at the second: paid here
                     frame(one)
         finally:

@@ -183,6 +183,11 @@ def without_rendering(module, monkeypatch) -> None:
 # the restored heads, the r_P / r_D means) and the losses after the stop depend on the restored state.
 
 LOG_EVERY = 50
+# The session's runs and the pool's jobs run this much nicer than the tests (`nice -n`): the in-process tests are one
+# thread, with processes of their own one at a time, against the runs' two processes and the jobs' many, and would
+# otherwise get the least of the CPU and end last, alone, with the other core idle. The Slurm scenario is not made
+# nicer: its preempted run must reach its step 450 before the time limit's SIGTERM comes.
+RUN_NICE = 5
 TINY = ("--vlm", "random:tiny", "--render-quality", "fast")
 STAGE1_ASKED = 2  # --stop-after-successes of the FuRL scratch run: a random policy saves none in 600 steps
 # The session's positives file: 6 successful episodes of 500 steps, successful from step 60 to the end, so that
@@ -301,14 +306,15 @@ class Run:
 
 
 def start_process(script: str, *args, fresh: bool = False, cwd: Path = ROOT, stand_in_renderer: bool = False,
-                  env: dict = None):
+                  env: dict = None, nice: int = 0):
     """A script (or "-c", CODE) run in a process of its own, in `cwd`, its output going to files: forked from the
     session's warm interpreter (tests/script_process.py), or `fresh`: `python SCRIPT ARGS` as a user starts it.
     `stand_in_renderer` (forked only): frames drawn from the simulation's state (script_process.StandInRenderer).
     `env`: variables set before the script starts; forked, only those read after the imports take effect (COLUMNS,
-    say; not OMP_NUM_THREADS or LP_NUM_THREADS, which the warm interpreter's libraries read when they loaded)."""
+    say; not OMP_NUM_THREADS or LP_NUM_THREADS, which the warm interpreter's libraries read when they loaded).
+    `nice`: its niceness, above the tests' own (RUN_NICE for the session's runs)."""
     env = {**SUBPROCESS_ENV, **(env or {}), **({script_process.STAND_IN_RENDERER: "1"} if stand_in_renderer else {})}
-    return script_process.ScriptProcess(script if script == "-c" else ROOT / script, args, env, fresh, cwd)
+    return script_process.ScriptProcess(script if script == "-c" else ROOT / script, args, env, fresh, cwd, nice)
 
 
 def completed(proc, expect: int = 0, timeout: float = 600) -> subprocess.CompletedProcess:
@@ -365,7 +371,7 @@ class SessionRuns:
     def start(spec: RunSpec, *args):
         """One process of a session run: forked with the stand-in renderer, or `python SCRIPT` (spec.fresh) with
         MuJoCo's own."""
-        return start_process(spec.script, *args, fresh=spec.fresh, stand_in_renderer=not spec.fresh)
+        return start_process(spec.script, *args, fresh=spec.fresh, stand_in_renderer=not spec.fresh, nice=RUN_NICE)
 
     def run(self, name: str):
         if name in JOBS:
@@ -461,8 +467,8 @@ def device_check_dry_run(root: Path) -> tuple:
     """benchmark/device_check.sh's CPU dry run: (process, output folder)."""
     out = root / "device_check"
     clean = {k: v for k, v in os.environ.items() if k not in ("OUT", "PYTHON", "DEVICE_WHEELS")}
-    proc = subprocess.run(["bash", str(ROOT / "benchmark" / "device_check.sh"), "--device", "cpu", "--steps", "50",
-                           "--output-dir", str(out)], cwd="/",
+    proc = subprocess.run(["nice", "-n", str(RUN_NICE), "bash", str(ROOT / "benchmark" / "device_check.sh"),
+                           "--device", "cpu", "--steps", "50", "--output-dir", str(out)], cwd="/",
                           env=script_process.stand_in_env({**clean, "OMP_NUM_THREADS": "1"}),
                           capture_output=True, text=True, timeout=900)
     return proc, out
@@ -475,11 +481,12 @@ def _expert_then_runs(root: Path, name: str, task: str, tool_flags: tuple, runs:
     path.parent.mkdir(parents=True)
     out = {"path": path, "tool": completed(start_process(
         "tools/expert_positives.py", "--task", task, "--seed", 0, "--vlm", "random:tiny", "--render-quality", "fast",
-        "--episodes", 1, *tool_flags, "--out", path))}
+        "--episodes", 1, *tool_flags, "--out", path, nice=RUN_NICE))}
     for key, (script, *flags) in runs.items():
         out[key] = completed(start_process(
             script, "--task", task, "--preload-positives", path, "--total-timesteps", 600, "--learning-starts", 500,
-            "--batch-size", 32, "--no-cuda", *flags, "--output-dir", root / name / key, stand_in_renderer=True))
+            "--batch-size", 32, "--no-cuda", *flags, "--output-dir", root / name / key, stand_in_renderer=True,
+            nice=RUN_NICE))
         out[f"{key}_dir"] = only_run_dir(root / name / key)
     return out
 
@@ -496,11 +503,18 @@ def expert_drawer_close(root: Path) -> dict:
 
 
 def _cost(name: str) -> int:
-    """Start order: the longest first, so that the pool's two processes end together."""
+    """Start order: the longest first, the baseline's short runs (no VLM, no frames) last, so that the pool's two
+    processes end together."""
     if name in JOBS:
         return 0
     spec = RUN_SPECS[name]
-    return 1 if spec.stop else 2 if spec.total > 600 else 3
+    return 1 if spec.stop else 2 if spec.total > 600 else 3 if spec.vlm else 4
+
+
+def start_order(names) -> list:
+    """The order the session's runs start in: the longest first (_cost), then as RUN_SPECS and JOBS list them."""
+    known = [*RUN_SPECS, *JOBS]
+    return sorted(names, key=lambda name: (_cost(name), known.index(name)))
 
 
 def _runs_of(item) -> list:
@@ -520,12 +534,21 @@ def pytest_configure(config):
 
 def pytest_collection_modifyitems(config, items):
     """Tests that read the session's runs are marked slow and go last, the other slow tests before them: the
-    in-process tests run while the runs' two processes work, and nothing waits for a run that early."""
+    in-process tests run while the runs' two processes work, and nothing waits for a run that early. The tests that
+    read runs go in the order their runs start (the last one they read), so that each runs once its runs are done
+    and few are left when the last run ends."""
     reads_runs = {item.nodeid for item in items if "runs" in getattr(item, "fixturenames", ()) or _runs_of(item)}
+    order = start_order({name for item in items for name in _runs_of(item)})
     for item in items:
         if item.nodeid in reads_runs:
             item.add_marker(pytest.mark.slow)
-    items.sort(key=lambda item: 2 if item.nodeid in reads_runs else 1 if item.get_closest_marker("slow") else 0)
+
+    def key(item) -> tuple:
+        if item.nodeid in reads_runs:
+            return 2, max((order.index(name) for name in _runs_of(item)), default=len(order))
+        return (1 if item.get_closest_marker("slow") else 0), 0
+
+    items.sort(key=key)
 
 
 @pytest.fixture(scope="session", autouse=True)
@@ -541,7 +564,7 @@ def runs(request, tmp_path_factory, script_output):
     names = []
     for item in request.session.items:
         names += [n for n in _runs_of(item) if n not in names]
-    session_runs = SessionRuns(tmp_path_factory.mktemp("runs"), sorted(names, key=_cost))
+    session_runs = SessionRuns(tmp_path_factory.mktemp("runs"), start_order(names))
     yield session_runs
     session_runs.pool.shutdown(wait=True, cancel_futures=True)
     session_runs.background.shutdown(wait=True, cancel_futures=True)

@@ -126,9 +126,11 @@ def new_main() -> types.ModuleType:
     return module
 
 
-def _run_script(script: str, args: list, stdout: str, stderr: str, env: dict, cwd: str) -> None:
-    """The child: stdout and stderr to their files, then the script (or `-c CODE`) as __main__; SystemExit as
-    Python's own."""
+def _run_script(script: str, args: list, stdout: str, stderr: str, env: dict, cwd: str, nice: int = 0) -> None:
+    """The child: its niceness raised by `nice`, stdout and stderr to their files, then the script (or `-c CODE`) as
+    __main__; SystemExit as Python's own."""
+    if nice:
+        os.nice(nice)
     for fd, path in ((1, stdout), (2, stderr)):
         target = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o644)
         os.dup2(target, fd)
@@ -167,21 +169,24 @@ def _run_script(script: str, args: list, stdout: str, stderr: str, env: dict, cw
 class ScriptProcess:
     """A forked script run with `subprocess.Popen`'s API (pid, poll, wait, send_signal, kill, communicate), and
     `output()`: its stdout so far. `script` is a path or "-c" (then the first of `args` is the code). `fresh`:
-    `python SCRIPT ARGS` in a fresh interpreter, with the same API. Both run in `cwd` (default: the repo root)."""
+    `python SCRIPT ARGS` in a fresh interpreter, with the same API. Both run in `cwd` (default: the repo root), `nice`
+    steps below the tests' own priority (`nice -n`) where it is given."""
 
-    def __init__(self, script, args: list, env: dict, fresh: bool = False, cwd=ROOT):
+    def __init__(self, script, args: list, env: dict, fresh: bool = False, cwd=ROOT, nice: int = 0):
         assert not (fresh and env.get(STAND_IN_RENDERER)), "the stand-in renderer is for forked runs only"
         stem = log_dir() / f"{Path(script).stem if script != '-c' else 'code'}.{time.monotonic_ns()}"
         self.stdout_path, self.stderr_path = Path(f"{stem}.stdout"), Path(f"{stem}.stderr")
         self.fresh, self.argv = fresh, [str(script), *map(str, args)]
         if fresh:
             with open(self.stdout_path, "w") as out, open(self.stderr_path, "w") as err:
-                self.process = subprocess.Popen([sys.executable, *self.argv], cwd=cwd, env=env, stdout=out,
+                command = [*(("nice", "-n", str(nice)) if nice else ()), sys.executable, *self.argv]
+                self.process = subprocess.Popen(command, cwd=cwd, env=env, stdout=out,
                                                 stderr=err, stdin=subprocess.DEVNULL)
         else:
             self.process = warm_up().Process(target=_run_script, args=(self.argv[0], self.argv[1:],
                                                                           str(self.stdout_path),
-                                                                          str(self.stderr_path), env, str(cwd)))
+                                                                          str(self.stderr_path), env, str(cwd),
+                                                                          nice))
             with _STATUS_LOCK:
                 self.process.start()
         self.pid, self.returncode = self.process.pid, None

@@ -14,7 +14,6 @@ TASKS = list(sb.TASK_TEXTS)[:6]  # the paper's six; the table goes on with FuRL'
 # Printed by a fresh process: the first observation, goal and object positions of every task for seeds 0 and 1.
 SNAPSHOT = """
 import json
-from concurrent.futures import ThreadPoolExecutor
 import sac_baseline as sb
 out = {}
 for task in list(sb.TASK_TEXTS)[:6]:
@@ -64,17 +63,15 @@ def test_goal_fixed_across_resets_and_hidden(task):
 
 @pytest.mark.slow
 def test_goal_same_across_processes_and_differs_across_seeds():
-    # fresh interpreters (forked from one server, they would share whatever state it holds), both at once
-    with ThreadPoolExecutor(max_workers=2) as pool:
-        runs = list(pool.map(lambda _: run_python("-c", SNAPSHOT, fresh=True, timeout=120), range(2)))
-    for proc in runs:
-        assert proc.returncode == 0, proc.stderr
-    a, b = (json.loads(p.stdout.strip().splitlines()[-1]) for p in runs)
-    assert a == b  # exact floats: same configuration in two processes
+    # a fresh interpreter (a process forked from the warm one would share whatever state it holds) against this
+    # one, which has run other tests and drawn from every global generator meanwhile
+    proc = run_python("-c", SNAPSHOT, fresh=True, timeout=120)
+    assert proc.returncode == 0, proc.stderr
+    there = json.loads(proc.stdout.strip().splitlines()[-1])
     for task in TASKS:
-        here = snapshot(sb.make_env(task, 0))
-        assert a[f"{task}/0"] == here  # and the same as in this process
-        s0, s1 = a[f"{task}/0"], a[f"{task}/1"]
+        for seed in (0, 1):
+            assert there[f"{task}/{seed}"] == snapshot(sb.make_env(task, seed))  # exact floats: the same configuration
+        s0, s1 = there[f"{task}/0"], there[f"{task}/1"]
         assert s0[1] != s1[1] and s0[2] != s1[2], f"{task}: seeds 0 and 1 give the same goal or objects"
 
 

@@ -1,5 +1,6 @@
 """The forked processes' exit statuses, read from several threads at once (the session's runs, the bad-input probe's
 pool and the Slurm scenario all start and poll processes from threads of their own)."""
+import os
 import subprocess
 import sys
 from concurrent.futures import ThreadPoolExecutor
@@ -52,3 +53,14 @@ print(mujoco.Renderer.__name__, a.shape, a.dtype, int(a.std() > 10), int(np.abs(
                             timeout=120) for env in (script_process.stand_in_env(SUBPROCESS_ENV), SUBPROCESS_ENV)]
     assert fresh[0].stdout.split() == ["script_process", "StandInRenderer"], fresh[0].stderr
     assert fresh[1].stdout.split() == ["mujoco.renderer", "Renderer"], fresh[1].stderr
+
+
+@pytest.mark.slow  # processes of their own
+def test_a_process_started_nicer_runs_that_much_nicer_forked_and_fresh():
+    # the session's runs (conftest.RUN_NICE): niceness adds to the tests' own, up to the kernel's 19
+    code = "import os; print(os.nice(0))"
+    own = os.nice(0)
+    for fresh in (False, True):
+        nicer = start_process("-c", code, fresh=fresh, nice=5).completed(60)
+        plain = start_process("-c", code, fresh=fresh).completed(60)
+        assert (int(nicer.stdout), int(plain.stdout)) == (min(own + 5, 19), own), (fresh, nicer.stderr)
