@@ -369,8 +369,8 @@ class SessionRuns:
 
     @staticmethod
     def start(spec: RunSpec, *args):
-        """One process of a session run: forked with the stand-in renderer, or `python SCRIPT` (spec.fresh) with
-        MuJoCo's own."""
+        """A process of one of the session's runs: forked with the stand-in renderer, or `python SCRIPT` (spec.fresh)
+        with MuJoCo's own."""
         return start_process(spec.script, *args, fresh=spec.fresh, stand_in_renderer=not spec.fresh, nice=RUN_NICE)
 
     def run(self, name: str):
@@ -466,7 +466,7 @@ BACKGROUND.add("slurm_cluster")
 def device_check_dry_run(root: Path) -> tuple:
     """benchmark/device_check.sh's CPU dry run: (process, output folder)."""
     out = root / "device_check"
-    clean = {k: v for k, v in os.environ.items() if k not in ("OUT", "PYTHON", "DEVICE_WHEELS")}
+    clean = {k: v for k, v in os.environ.items() if k not in ("PYTHON", "DEVICE_WHEELS")}
     proc = subprocess.run(["nice", "-n", str(RUN_NICE), "bash", str(ROOT / "benchmark" / "device_check.sh"),
                            "--device", "cpu", "--steps", "50", "--output-dir", str(out)], cwd="/",
                           env=script_process.stand_in_env({**clean, "OMP_NUM_THREADS": "1"}),

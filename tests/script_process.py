@@ -1,6 +1,6 @@
 """The repo's scripts in processes forked from one warm interpreter (multiprocessing's forkserver), for the session's
 runs: every `python script.py` pays about 5 s of imports (torch, open_clip with torchvision, MetaWorld) and 1-2 s of
-interpreter teardown, which the 30-odd runs of a session would pay again and again.
+interpreter teardown, which the 30-odd runs of a pytest session would pay again and again.
 
 A forked run is a process of its own, with its own pid, GL context, signal handlers and exit status: it runs the
 script as `python SCRIPT ARGS` would (`runpy` with `__name__ == "__main__"`, the script's folder first on sys.path,

@@ -29,7 +29,7 @@ SPEC_TEXTS = {  # SPEC section 4 (FuRL code, authors' code)
     "push": ("push the puck to a goal", "puck on table not at goal"),
     "button-press-topdown": ("press a button from the top", "unpressed button"),
 }
-FURL_GOALS = {  # FuRL's goal texts of tasks outside the paper (issue 17)
+FURL_GOALS = {  # FuRL's goal texts of tasks outside the paper
     "drawer-close": "push and close a drawer", "reach": "reach a goal position",
     "pick-place": "pick and place a puck to a goal", "peg-insert-side": "insert a peg sideways",
 }

@@ -15,7 +15,7 @@ STEPS = ["environment", *(f"{kind}-{s}" for s in SCRIPTS for kind in ("smoke", "
 
 
 def device_check(*args, env: dict = None, timeout: float = 600) -> subprocess.CompletedProcess:
-    clean = {k: v for k, v in os.environ.items() if k not in ("OUT", "PYTHON", "DEVICE_WHEELS")}
+    clean = {k: v for k, v in os.environ.items() if k not in ("PYTHON", "DEVICE_WHEELS")}
     return subprocess.run(["bash", str(ROOT / "benchmark" / "device_check.sh"), *map(str, args)], cwd="/",
                           env={**clean, "OMP_NUM_THREADS": "1", **(env or {})}, capture_output=True, text=True,
                           timeout=timeout)  # fmt: skip
@@ -23,7 +23,7 @@ def device_check(*args, env: dict = None, timeout: float = 600) -> subprocess.Co
 
 @pytest.fixture
 def dry_run(runs):
-    """conftest's job: `bash benchmark/device_check.sh --device cpu --steps 50 --output-dir DIR`, once a session."""
+    """conftest's job: `bash benchmark/device_check.sh --device cpu --steps 50 --output-dir DIR`, once per pytest session."""
     return runs.get("device_check_dry_run")
 
 
