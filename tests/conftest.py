@@ -8,7 +8,6 @@ import signal
 import subprocess
 import sys
 import threading
-import time
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -244,7 +243,7 @@ RUN_SPECS = {
     "fudrl_scratch_stop": RunSpec("sac_fudrl.py", ("--no-cuda",), **EARLY, stop="budget", stop_at=450),
     # Stage 2 from the session's positives file, every script
     "furl_preload": RunSpec("sac_furl.py", ("--no-cuda", *PRELOAD), **LONG),
-    "furl_preload_sigkill": RunSpec("sac_furl.py", ("--no-cuda", *PRELOAD), **LONG, stop="SIGKILL"),
+    "furl_preload_sigkill": RunSpec("sac_furl.py", ("--no-cuda", *PRELOAD), **LONG, stop="SIGKILL", stop_at=550),
     "fudrl_preload": RunSpec("sac_fudrl.py", ("--no-cuda", *PRELOAD), **EARLY),
     "fudrl_preload_sigterm": RunSpec("sac_fudrl.py", ("--no-cuda", *PRELOAD), **EARLY, stop="SIGTERM", stop_at=450),
     "dir_only_preload": RunSpec(ABLATION_SCRIPTS["dir_only"], ("--no-cuda", *PRELOAD)),
@@ -338,15 +337,6 @@ def count_rows(path: Path) -> int:
         return max(len(list(csv.reader(f))) - 1, 0)
 
 
-def wait_for(proc: subprocess.Popen, ready, what: str, timeout: float = 300) -> None:
-    deadline = time.time() + timeout
-    while time.time() < deadline and proc.poll() is None and not ready():
-        time.sleep(0.05)
-    if proc.poll() is not None or not ready():
-        proc.kill()
-        raise AssertionError(f"the run ended or stalled before {what} (exit {proc.wait()})")
-
-
 class SessionRuns:
     """Starts runs two processes at a time, each once; `get(name)` waits for one."""
 
@@ -368,10 +358,12 @@ class SessionRuns:
         return self.future(name).result()
 
     @staticmethod
-    def start(spec: RunSpec, *args):
+    def start(spec: RunSpec, *args, pause_at: str = None):
         """A process of one of the session's runs: forked with the stand-in renderer, or `python SCRIPT` (spec.fresh)
-        with MuJoCo's own."""
-        return start_process(spec.script, *args, fresh=spec.fresh, stand_in_renderer=not spec.fresh, nice=RUN_NICE)
+        with MuJoCo's own. `pause_at` (forked): it stops itself once it has written a line starting with that."""
+        env = {script_process.PAUSE_AT_LINE: pause_at} if pause_at else None
+        return start_process(spec.script, *args, fresh=spec.fresh, stand_in_renderer=not spec.fresh, nice=RUN_NICE,
+                             env=env)
 
     def run(self, name: str):
         if name in JOBS:
@@ -415,20 +407,17 @@ class SessionRuns:
         return self.root / f"{name}_checkpoint_at_stop.pt"
 
     def stopped_by_signal(self, name: str, spec: RunSpec, flags: list, out: Path) -> Run:
-        """SIGTERM once the progress line of step `stop_at` is out (the run checkpoints at the next step boundary and
-        exits 143); SIGKILL a second after the periodic checkpoint at the end of episode 1 (--checkpoint-every 1; no
-        handler runs). Then `--resume DIR` alone."""
+        """The run stops itself (SIGSTOP) once its progress line of step `stop_at` is written, however fast the
+        machine; then SIGTERM and SIGCONT (it handles the signal before that step boundary's checks: a checkpoint at
+        step `stop_at` and exit 143), or SIGKILL (no handler runs; with --checkpoint-every 1 the checkpoint of the
+        last episode end is there). Then `--resume DIR` alone."""
         periodic = ("--checkpoint-every", 1) if spec.stop == "SIGKILL" or "--checkpoint-every" in flags else ()
-        proc = self.start(spec, *flags, *periodic)
+        proc = self.start(spec, *flags, *periodic, pause_at=f"step {spec.stop_at:,}/")
+        proc.wait_paused()
         if spec.stop == "SIGTERM":
-            line = f"step {spec.stop_at}/"
-            wait_for(proc, lambda: any(x.startswith(line) for x in proc.output().splitlines()), line)
-            proc.send_signal(signal.SIGTERM)
+            proc.signal_paused(signal.SIGTERM)
             expect = 143
         else:
-            wait_for(proc, lambda: any(out.glob("*/checkpoint.pt")), "its first checkpoint")
-            time.sleep(1.0)
-            assert proc.poll() is None, "the run ended before SIGKILL"
             proc.send_signal(signal.SIGKILL)
             expect = -signal.SIGKILL
         first = finish_process(proc, expect, timeout=120)

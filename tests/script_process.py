@@ -38,6 +38,8 @@ _STATUS_LOCK = threading.Lock()
 # In a forked run's environment: FrameRenderer's mujoco.Renderer is StandInRenderer (see there)
 STAND_IN_RENDERER = "FUDRL_TESTS_STAND_IN_RENDERER"
 STAND_IN_SITE = Path(__file__).resolve().parent / "stand_in"  # its sitecustomize.py: the same in a fresh interpreter
+# In a forked run's environment: the run stops itself (SIGSTOP) once it has written a line that starts with this text
+PAUSE_AT_LINE = "FUDRL_TESTS_PAUSE_AT_LINE"
 
 
 class StandInRenderer:
@@ -75,6 +77,27 @@ def install_stand_in_renderer() -> None:
     import mujoco
 
     mujoco.Renderer = StandInRenderer
+
+
+class PausingStdout:
+    """sys.stdout for a run that must be stopped at a known point whatever the machine's speed: once a line starting
+    with `prefix` is written and flushed, the process stops itself (SIGSTOP) and waits there, holding no CPU, until
+    the test has sent what it sends (ScriptProcess.wait_paused, signal_paused). A signal sent while it waits is handled
+    as soon as it goes on: inside this write, before the line's next statement."""
+
+    def __init__(self, stream, prefix: str):
+        self.stream, self.prefix, self.paused = stream, prefix, False
+
+    def write(self, text: str) -> int:
+        n = self.stream.write(text)
+        if not self.paused and text.startswith(self.prefix):
+            self.paused = True  # once: a resumed run writes the line again
+            self.stream.flush()
+            os.kill(os.getpid(), signal.SIGSTOP)
+        return n
+
+    def __getattr__(self, name):
+        return getattr(self.stream, name)
 
 
 def stand_in_env(env: dict) -> dict:
@@ -139,6 +162,8 @@ def _run_script(script: str, args: list, stdout: str, stderr: str, env: dict, cw
     os.chdir(cwd)
     if os.environ.get(STAND_IN_RENDERER):
         install_stand_in_renderer()
+    if os.environ.get(PAUSE_AT_LINE):
+        sys.stdout = PausingStdout(sys.stdout, os.environ[PAUSE_AT_LINE])
     if script == "-c":  # as `python -c CODE`: the working directory first on sys.path
         source, args, sys.path[0] = args[0], args[1:], ""
         run = lambda: exec(compile(source, "<string>", "exec"), vars(new_main()))  # noqa: E731
@@ -163,6 +188,9 @@ def _run_script(script: str, args: list, stdout: str, stderr: str, env: dict, cw
     finally:
         sys.stdout.flush()
         sys.stderr.flush()
+        times = os.times()  # the CPU it used, for ScriptProcess.cpu_seconds
+        Path(stdout).with_suffix(".cpu").write_text(repr(times.user + times.system + times.children_user +
+                                                         times.children_system))
         os._exit(code)
 
 
@@ -170,10 +198,13 @@ class ScriptProcess:
     """A forked script run with `subprocess.Popen`'s API (pid, poll, wait, send_signal, kill, communicate), and
     `output()`: its stdout so far. `script` is a path or "-c" (then the first of `args` is the code). `fresh`:
     `python SCRIPT ARGS` in a fresh interpreter, with the same API. Both run in `cwd` (default: the repo root), `nice`
-    steps below the tests' own priority (`nice -n`) where it is given."""
+    steps below the tests' own priority (`nice -n`) where it is given. Once it has ended by itself, `cpu_seconds` is
+    the CPU time it used (user and system, its children's included): what a test of "fast" reads, since it does not
+    grow with the machine's load as the wall-clock time does."""
 
     def __init__(self, script, args: list, env: dict, fresh: bool = False, cwd=ROOT, nice: int = 0):
         assert not (fresh and env.get(STAND_IN_RENDERER)), "the stand-in renderer is for forked runs only"
+        assert not (fresh and env.get(PAUSE_AT_LINE)), "the pause at a line is for forked runs only"
         stem = log_dir() / f"{Path(script).stem if script != '-c' else 'code'}.{time.monotonic_ns()}"
         self.stdout_path, self.stderr_path = Path(f"{stem}.stdout"), Path(f"{stem}.stderr")
         self.fresh, self.argv = fresh, [str(script), *map(str, args)]
@@ -189,24 +220,28 @@ class ScriptProcess:
                                                                           nice))
             with _STATUS_LOCK:
                 self.process.start()
-        self.pid, self.returncode = self.process.pid, None
+        self.pid, self.returncode, self.cpu_seconds = self.process.pid, None, None
 
     def poll(self):
         if self.returncode is None:
-            if self.fresh:
-                self.returncode = self.process.poll()
+            if self.fresh:  # reaped here, with its resource usage (Popen's own wait would drop it)
+                pid, status, usage = os.wait4(self.pid, os.WNOHANG)
+                if pid == self.pid:
+                    self.process.returncode = self.returncode = os.waitstatus_to_exitcode(status)
+                    self.cpu_seconds = usage.ru_utime + usage.ru_stime
             else:
                 with _STATUS_LOCK:
                     if not self.process.is_alive():
                         self.returncode = self.process.exitcode
+                        cpu = self.stdout_path.with_suffix(".cpu")
+                        self.cpu_seconds = float(cpu.read_text()) if cpu.exists() else None  # None: killed
         return self.returncode
 
     def wait(self, timeout: float = None) -> int:
         if self.fresh:
-            try:
-                self.process.wait(timeout)
-            except subprocess.TimeoutExpired:
-                pass
+            deadline = None if timeout is None else time.monotonic() + timeout
+            while self.poll() is None and (deadline is None or time.monotonic() < deadline):
+                time.sleep(0.02)
         else:  # the child's sentinel is readable once it has ended; its status is then read under the lock
             multiprocessing.connection.wait([self.process.sentinel], timeout)
         if self.poll() is None:
@@ -219,6 +254,27 @@ class ScriptProcess:
 
     def kill(self) -> None:
         self.send_signal(signal.SIGKILL)
+
+    def paused(self) -> bool:
+        """Stopped by SIGSTOP (its PAUSE_AT_LINE line written): state T in /proc/PID/stat."""
+        try:
+            return Path(f"/proc/{self.pid}/stat").read_text().rpartition(")")[2].split()[0] in ("T", "t")
+        except (FileNotFoundError, ProcessLookupError, IndexError):
+            return False
+
+    def wait_paused(self, timeout: float = 300) -> None:
+        """Until the run has stopped itself at its PAUSE_AT_LINE line; an error if it ends or outlives `timeout`."""
+        deadline = time.monotonic() + timeout
+        while not self.paused():
+            if self.poll() is not None or time.monotonic() > deadline:
+                self.kill()
+                raise AssertionError(f"the run ended or stalled before its pause line (exit {self.wait()})")
+            time.sleep(0.05)
+
+    def signal_paused(self, sig: int) -> None:
+        """`sig` to the paused run, then SIGCONT: it handles `sig` where it stopped."""
+        os.kill(self.pid, sig)
+        os.kill(self.pid, signal.SIGCONT)
 
     def output(self) -> str:
         return self.stdout_path.read_text() if self.stdout_path.exists() else ""  # "": the child has not started yet

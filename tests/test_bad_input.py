@@ -421,13 +421,13 @@ def probe_in_process(case: Case, inputs: Path, folder: Path, monkeypatch) -> Pro
     monkeypatch.setattr(records, "open_run", guard)
     before = tree(folder, inputs)
     stdout, stderr, code = io.StringIO(), io.StringIO(), None
-    t0 = time.time()
+    t0 = time.thread_time()  # CPU time of this thread: the work done, which the machine's load does not change
     with contextlib.redirect_stdout(stdout), contextlib.redirect_stderr(stderr):
         try:
             module.main(tyro.cli(module.Args, args=case_args(case, inputs, out)))
         except SystemExit as e:  # checks.UsageError is one, and so is tyro's exit
             code = e.code
-    seconds = time.time() - t0
+    seconds = time.thread_time() - t0
     after = tree(folder, inputs)
     wrote = sorted(k for k in before.keys() | after.keys() if before.get(k) != after.get(k))
     return Probe(code, stdout.getvalue(), stderr.getvalue(), seconds, out, wrote)
@@ -438,10 +438,10 @@ def probe_in_a_process(case: Case, inputs: Path, folder: Path) -> Probe:
     cwd = folder / "cwd"
     cwd.mkdir(parents=True)
     before = tree(folder, inputs)
-    t0 = time.time()
-    proc = start_process(case.script, *case_args(case, inputs, out), fresh=case.id not in FORKED_PROCESS_CASES,
-                         cwd=cwd).completed(timeout=120)
-    seconds = time.time() - t0
+    process = start_process(case.script, *case_args(case, inputs, out), fresh=case.id not in FORKED_PROCESS_CASES,
+                            cwd=cwd)
+    proc = process.completed(timeout=120)
+    seconds = process.cpu_seconds  # its CPU time: the imports and the checks, whatever the machine's load
     after = tree(folder, inputs)
     wrote = sorted(k for k in before.keys() | after.keys() if before.get(k) != after.get(k))
     return Probe(proc.returncode, proc.stdout, proc.stderr, seconds, out, wrote)
@@ -461,7 +461,7 @@ def assert_fails_for_its_cause(case: Case, p: Probe, inputs: Path, limit: float)
         assert cause in lines[0], f"stopped by another check than the case's:\n  want: {cause}\n  got:  {lines[0]}"
     assert not p.out.exists(), f"the failed start made {p.out}"
     assert p.wrote == [], f"the failed start wrote or changed {p.wrote}"
-    assert p.seconds < limit, f"took {p.seconds:.0f} s"
+    assert p.seconds < limit, f"took {p.seconds:.0f} CPU-s"
 
 
 def skip_read_only(case: Case, inputs: Path) -> None:

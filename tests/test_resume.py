@@ -4,12 +4,13 @@ Every way a run can stop, against the session's uninterrupted run of the same co
   - sac_fudrl.py from scratch (Stage 1, relay on) stopped by its budget at step 450, inside episode 1, after updates
     began (--keep-checkpoint), then `--resume DIR --total-timesteps 600`;
   - the generic-baseline ablation preloading positives (Stage 2), stopped the same way;
-  - sac_fudrl.py preloading positives, stopped by SIGTERM once its progress line of step 450 is out (it
-    checkpoints at the next step boundary and exits 143), then `--resume DIR` alone;
-  - sac_furl.py preloading positives, killed by SIGKILL a second after its periodic checkpoint at step 500
+  - sac_fudrl.py preloading positives, stopped by SIGTERM at its progress line of step 450 (the run pauses itself
+    there, so the signal finds it at that step however fast the machine: it checkpoints at that step boundary and
+    exits 143), then `--resume DIR` alone;
+  - sac_furl.py preloading positives, killed by SIGKILL at its step 550, after its periodic checkpoint at step 500
     (--checkpoint-every 1): no handler runs, and the run goes on from that checkpoint, whose rings hold the
     preloaded positives and episode 1's negatives;
-  - sac_baseline.py stopped by SIGTERM (--checkpoint-every 1) inside episode 2;
+  - sac_baseline.py stopped by SIGTERM (--checkpoint-every 1) at step 550, inside episode 2;
   - sac_baseline.py resumed from an older checkpoint than the run reached, with a garbage row appended to
     episodes.csv: the row goes, and TensorBoard shows each step once.
 An episode ends after every resume, so its row of episodes.csv (the return of the shaped reward from the restored
@@ -135,6 +136,7 @@ def test_sigkill_resumes_from_the_last_periodic_checkpoint(runs):
     resumed = runs.get("furl_preload_sigkill")
     first = resumed.stdout[0]
     assert "checkpoint at step 500 " in first and "stopped by" not in first and "SIGTERM" not in first
+    assert "step 550/1,000 " in first  # killed at its step 550 (conftest), after it had logged steps past 500
     assert resumed_at(resumed) == 500 and "resumed at step 500 (episode 1)" in resumed.stdout[1]
     assert resumed.rows_at_stop == 1
     assert len(list(resumed.run_dir.glob("events.out.tfevents.*"))) == 2  # the killed process's and the resumed one's
@@ -172,8 +174,8 @@ def test_sigterm_writes_a_checkpoint_and_exits_143(runs, chain):
     assert "SIGTERM: writing a checkpoint at the next step boundary" in first
     assert f"stopped by SIGTERM: checkpoint written; continue with --resume {resumed.run_dir}" in first
     stop = resumed_at(resumed)
-    signalled = resumed.spec.stop_at  # the progress line after which the signal was sent
-    assert signalled < stop < resumed.spec.total and f"checkpoint at step {stop:,} " in first  # the next boundary
+    signalled = resumed.spec.stop_at  # the progress line the run was paused at when the signal was sent
+    assert stop == signalled and f"checkpoint at step {stop:,} " in first  # that step's boundary, the next one
     if chain == "base_sigterm":
         assert "checkpoint at step 500 " in first and resumed.rows_at_stop == 1  # --checkpoint-every 1
     else:

@@ -2,7 +2,6 @@
 import importlib.util
 import json
 import sys
-import time
 from pathlib import Path
 
 import pytest
@@ -91,40 +90,58 @@ def test_targets_of_the_stage_2_cpu_runs():
     assert not any(target.startswith("VLM column") for target, _, _ in stage_1)  # a Stage-2 target
 
 
-def test_profiler_windows_and_exclusive_times():
+class SleepClock:
+    """time for throughput's Profiler: `sleep(s)` moves `perf_counter()` on by exactly s, so the windows' times are
+    the sleeps' sums whatever the machine's speed or load."""
+
+    def __init__(self):
+        self.now = 1000.0
+
+    def perf_counter(self) -> float:
+        return self.now
+
+    def sleep(self, seconds: float) -> None:
+        self.now += seconds
+
+
+def test_profiler_windows_and_exclusive_times(monkeypatch):
+    clock = SleepClock()
+    monkeypatch.setattr(throughput, "time", clock)
+    sleep = clock.sleep
     syncs = []
     prof = throughput.Profiler(start=2, steps=3, plain_window=True, sync=lambda: syncs.append(1))
     prof.has_heads = True
 
     class Env:
         def step(self, action):
-            time.sleep(0.002)
+            sleep(0.002)
 
         def reset(self):
             pass
 
     env = prof.timed_env(Env())
-    ranking_sample = prof.timed("RankingBuffer.sample", "buffer", lambda: time.sleep(0.02))
+    ranking_sample = prof.timed("RankingBuffer.sample", "buffer", lambda: sleep(0.02))
     head_losses = prof.timed("head_losses", "heads", lambda: ranking_sample())  # a timed call inside a timed call
-    sample = prof.timed("ReplayBuffer.sample", "buffer", lambda: time.sleep(0.001), opens_span=True)
-    update = prof.timed("SAC.update", "sac", lambda: time.sleep(0.003))
+    sample = prof.timed("ReplayBuffer.sample", "buffer", lambda: sleep(0.001), opens_span=True)
+    update = prof.timed("SAC.update", "sac", lambda: sleep(0.003))
     for _ in range(2 + 2 * 3 + 1):  # before the window, the timed window, the untimed one, the closing step
         env.step(None)
         sample()
-        time.sleep(0.002)  # head work written inline (backward, optimizer step): in the span
+        sleep(0.002)  # head work written inline (backward, optimizer step): in the span
         head_losses()
         update()
         update()
-        time.sleep(0.001)  # logging: other
+        sleep(0.001)  # logging: other
 
     assert len(prof.marks) == 3 and syncs
     calls = prof.calls
     assert (calls["env.step"], calls["SAC.update"], calls["ReplayBuffer.sample"], calls["head_losses"]) == (3, 6, 3, 3)
-    t = prof.totals
-    assert t["env"] >= 3 * 0.002 and t["sac"] >= 6 * 0.003 and t["buffer"] >= 3 * (0.001 + 0.02)
-    assert 3 * 0.002 <= t["heads"] < 3 * 0.02  # the span and head_losses, without the RankingBuffer.sample inside
-    assert sum(t.values()) + 3 * 0.001 <= prof.marks[1] - prof.marks[0]
-    assert prof.marks[2] - prof.marks[1] > 3 * (0.002 + 0.001 + 0.002 + 0.02 + 0.006)
+    t, approx = prof.totals, pytest.approx
+    assert (t["env"], t["sac"], t["buffer"]) == (approx(3 * 0.002), approx(6 * 0.003), approx(3 * (0.001 + 0.02)))
+    assert t["heads"] == approx(3 * 0.002)  # the span's inline work, without the RankingBuffer.sample inside
+    step = 0.002 + 0.001 + 0.002 + 0.02 + 2 * 0.003 + 0.001  # one loop step, end to end
+    assert sum(t.values()) == approx(3 * (step - 0.001))  # all but the logging, which no column times
+    assert prof.marks[1] - prof.marks[0] == approx(3 * step) and prof.marks[2] - prof.marks[1] == approx(3 * step)
 
 
 def test_synthetic_positives_load_in_the_script(tmp_path):

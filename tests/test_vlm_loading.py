@@ -9,14 +9,15 @@ same way and check that the script's loader gives the same embeddings as the mod
 """
 import importlib.machinery
 import importlib.util
-import time
+import socket
+import threading
 
 import numpy as np
 import pytest
 import torch
 
 import sac_furl as sf
-from conftest import ROOT, run_python, run_script
+from conftest import ROOT, run_python, run_script, start_process
 from fudrl_utils import records, weights
 
 CPU = torch.device("cpu")
@@ -251,16 +252,32 @@ def offline_env(tmp_path, **extra):
 
 @pytest.mark.slow
 def test_liv_without_checkpoint_offline_is_one_clear_line(tmp_path):
-    start = time.time()
-    proc = run_python(ROOT / "sac_furl.py", "--task", "door-open", "--output-dir", tmp_path / "runs",
-                      env=offline_env(tmp_path), timeout=60)  # fmt: skip
-    elapsed = time.time() - start
+    """Offline: one line, no attempt to reach the hub (the hub's address is a socket of the test's that counts the
+    connections made to it), and seconds of CPU, mostly imports."""
+    hub, reached = socket.create_server(("127.0.0.1", 0)), []
+
+    def answer():  # each connection counted and closed at once, so that a client that calls fails fast
+        while True:
+            try:
+                connection, _ = hub.accept()
+            except OSError:  # closed below
+                return
+            reached.append(1)
+            connection.close()
+
+    threading.Thread(target=answer, daemon=True).start()
+    env = offline_env(tmp_path, HF_ENDPOINT=f"http://127.0.0.1:{hub.getsockname()[1]}")
+    process = start_process("sac_furl.py", "--task", "door-open", "--output-dir", tmp_path / "runs", fresh=True,
+                            env=env)
+    proc = process.completed(timeout=60)
+    hub.close()
     assert proc.returncode != 0
     lines = proc.stderr.strip().splitlines()
     assert len(lines) == 1, proc.stderr
     assert lines[0].startswith("error: ") and "--vlm-checkpoint" in lines[0] and "random:tiny" in lines[0]
     assert "Traceback" not in proc.stdout + proc.stderr
-    assert elapsed < 30  # seconds (mostly imports), not a hub client's retries
+    assert not reached, f"an offline start tried the hub {len(reached)} times"
+    assert process.cpu_seconds < 30  # CPU-s, whatever the machine's load: imports, not a download or a model build
     assert not (tmp_path / "runs").exists()  # nothing written for a run that cannot start
 
 
