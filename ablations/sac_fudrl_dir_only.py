@@ -73,7 +73,7 @@ class Args:
     keep_checkpoint: bool = False
     """keep `checkpoint.pt` after the run ends (to extend it later with --resume and a larger budget)"""
     resume: Optional[str] = None
-    """continue the run in this run folder from its checkpoint.pt (the budget may change, nothing else)"""
+    """resume the run in this folder from its checkpoint.pt; a flag given must equal the run's, but budget, outputs"""
 
     # Algorithm specific arguments
     task: str = "door-open"

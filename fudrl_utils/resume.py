@@ -40,12 +40,29 @@ RESUMABLE_CHANGES = ("total_timesteps", "resume", "checkpoint_every", "keep_chec
 
 
 # Arguments
-def resume_args(args, defaults, script: str):
-    """The arguments of the run in `args.resume`: those given now must equal the run's, except the budget.
+def typed_flags(argv: list, args) -> set:
+    """The fields of `args` that the command line `argv` names (`--lam 80`, `--lam=80`, `--no-relay`)."""
+    names = {f.name.replace("_", "-"): f.name for f in fields(args)}
+    names.update({f"no-{flag}": name for flag, name in list(names.items())})  # tyro's negated booleans
+    typed = set()
+    for token in argv:
+        if token.startswith("--"):
+            flag = token[2:].split("=", 1)[0].replace("_", "-")
+            if flag in names:
+                typed.add(names[flag])
+    return typed
 
-    A flag left at its default takes the run's value, so `--resume RUN_DIR` alone continues a run as it was.
+
+def resume_args(args, defaults, script: str, argv: Optional[list] = None):
+    """The arguments of the run in `args.resume`: a flag given now must equal the run's value, except the budget and
+    what is written (RESUMABLE_CHANGES), which take the value given, even where it is the default.
+
+    A flag is given when the command line names it (`argv`, default sys.argv[1:]) or when its value is not the
+    default; a flag not given takes the run's value, so `--resume RUN_DIR` alone continues a run as it was.
     Returns (merged args, the checkpoint).
     """
+    given = typed_flags(sys.argv[1:] if argv is None else argv, args)
+    given |= {f.name for f in fields(args) if getattr(args, f.name) != getattr(defaults, f.name)}
     run_dir = Path(args.resume)
     path = run_dir / CHECKPOINT
     if not path.is_file():
@@ -71,10 +88,10 @@ def resume_args(args, defaults, script: str):
         before = saved.get(f.name, default)
         if f.name == "task" and isinstance(now, str):
             now = now.removesuffix("-v3")  # the full v3 name of the same task
-        if f.name in RESUMABLE_CHANGES:
-            merged[f.name] = now if now != default else before
-        elif now == default or now == before:
+        if f.name not in given or now == before:
             merged[f.name] = before
+        elif f.name in RESUMABLE_CHANGES:
+            merged[f.name] = now
         else:
             changeable = ", ".join("--" + n.replace("_", "-") for n in RESUMABLE_CHANGES
                                    if n not in ("total_timesteps", "resume"))

@@ -27,6 +27,7 @@ import io
 import json
 import os
 import re
+import sys
 import threading
 import time
 import typing
@@ -424,7 +425,9 @@ def probe_in_process(case: Case, inputs: Path, folder: Path, monkeypatch) -> Pro
     t0 = time.thread_time()  # CPU time of this thread: the work done, which the machine's load does not change
     with contextlib.redirect_stdout(stdout), contextlib.redirect_stderr(stderr):
         try:
-            module.main(tyro.cli(module.Args, args=case_args(case, inputs, out)))
+            argv = case_args(case, inputs, out)
+            monkeypatch.setattr(sys, "argv", [case.script, *argv])  # as `python SCRIPT ARGV` (resume reads it)
+            module.main(tyro.cli(module.Args, args=argv))
         except SystemExit as e:  # checks.UsageError is one, and so is tyro's exit
             code = e.code
     seconds = time.thread_time() - t0
