@@ -27,6 +27,7 @@ import io
 import json
 import os
 import re
+import subprocess
 import sys
 import threading
 import time
@@ -167,13 +168,13 @@ def build_cases() -> list:
     add(SCRIPTS, "output_dir=under_a_file", "--output-dir '{inputs}/a_file/runs' is not writable",
         "--output-dir", "{inputs}/a_file/runs")
     add(SCRIPTS, "output_dir=read_only", "--output-dir '{inputs}/read_only/runs' is not writable",
-        "--output-dir", "{inputs}/read_only/runs")  # skipped as root
+        "--output-dir", "{inputs}/read_only/runs")
     add(VLM_SCRIPTS, "save_positives=a_folder", "--save-positives '{inputs}/a_folder' is a folder, not a file",
         "--save-positives", "{inputs}/a_folder")
     add(VLM_SCRIPTS, "save_positives=under_a_file", "--save-positives's folder '{inputs}/a_file' is a file",
         "--save-positives", "{inputs}/a_file/positives.npz")
     add(VLM_SCRIPTS, "save_positives=read_only", "--save-positives's folder '{inputs}/read_only' is not writable",
-        "--save-positives", "{inputs}/read_only/positives.npz")  # skipped as root
+        "--save-positives", "{inputs}/read_only/positives.npz")
     add(VLM_SCRIPTS, "save_positives=exists", "--save-positives '{inputs}/existing.npz' exists; pass --overwrite",
         "--save-positives", "{inputs}/existing.npz")
     add(SCRIPTS, "resume=missing", "--resume '{inputs}/no_such_run': no checkpoint.pt there",
@@ -285,7 +286,7 @@ def inputs(tmp_path_factory) -> Path:
     (d / "text.txt").write_text("not a torch file, not an npz\n")
     read_only = d / "read_only"
     read_only.mkdir()
-    read_only.chmod(0o500)
+    writable_again = make_read_only(read_only)
     write_positives(d / "existing.npz")
 
     # --resume: a folder whose checkpoint.pt is not one, and a checkpoint of another script
@@ -338,7 +339,7 @@ def inputs(tmp_path_factory) -> Path:
     pos("emb_dim", emb_dim=8, meta_update={"image": FAST_IMAGE})  # random:tiny embeds in 64-d
     pos("fingerprint", emb_dim=64, meta_update={"vlm_fingerprint": "0" * 16, "image": FAST_IMAGE})
     yield d
-    read_only.chmod(0o700)
+    writable_again()
 
 
 def tree(*roots) -> dict:
@@ -351,8 +352,27 @@ def tree(*roots) -> dict:
     return out
 
 
+def make_read_only(folder: Path):
+    """`folder` read-only for this process, root included (CI runs as root, whom chmod 0o500 does not stop): the
+    immutable attribute (chattr +i), else a read-only bind mount of it on itself. Returns what makes it writable."""
+    folder.chmod(0o500)
+    undo = [lambda: folder.chmod(0o700)]
+    if os.access(folder, os.W_OK):
+        for on, off in ((["chattr", "+i"], ["chattr", "-i"]),
+                        (["sh", "-c", 'mount --bind "$0" "$0" && mount -o remount,ro,bind "$0"'], ["umount"])):
+            if subprocess.run([*on, str(folder)], capture_output=True).returncode == 0:
+                undo.insert(0, lambda off=off: subprocess.run([*off, str(folder)], capture_output=True))
+                break
+
+    def writable_again():
+        for step in undo:
+            step()
+
+    return writable_again
+
+
 def writable_as_read_only(inputs: Path) -> bool:
-    return os.access(inputs / "read_only", os.W_OK)  # root: chmod 0o500 does not stop it
+    return os.access(inputs / "read_only", os.W_OK)  # neither chattr nor a mount worked for root
 
 
 @dataclass
@@ -469,7 +489,7 @@ def assert_fails_for_its_cause(case: Case, p: Probe, inputs: Path, limit: float)
 
 def skip_read_only(case: Case, inputs: Path) -> None:
     if "read_only" in case.name and writable_as_read_only(inputs):
-        pytest.skip("a chmod 0o500 folder is writable here (root): the file-as-a-folder cases cover this")
+        pytest.skip("as root, with neither chattr +i nor a read-only bind mount: the file-as-a-folder cases cover it")
 
 
 def param(case: Case):
