@@ -210,6 +210,7 @@ class RunSpec:
     stop: str = ""  # "": one process; "budget": --total-timesteps stop_at, then --resume; "SIGTERM", "SIGKILL"; "purge"
     stop_at: int = 0  # the budget of the first process; for SIGTERM the step whose progress line triggers the signal
     fresh: bool = False  # `python SCRIPT ...` in a fresh interpreter, not forked from the warm one
+    real_frames: bool = False  # forked, but with MuJoCo's renderer rather than the stand-in (fresh runs have it)
 
     @property
     def vlm(self) -> bool:
@@ -239,8 +240,11 @@ RUN_SPECS = {
     # file (--overwrite) with --stop-after-successes that the budget cannot reach, so Stage 1 comes short.
     "furl_scratch": RunSpec("sac_furl.py", ("--save-positives", "{root}/stage1.npz", "--overwrite",
                                             "--stop-after-successes", STAGE1_ASKED), fresh=True),
-    "fudrl_scratch": RunSpec("sac_fudrl.py", ("--no-cuda",), **EARLY),
-    "fudrl_scratch_stop": RunSpec("sac_fudrl.py", ("--no-cuda",), **EARLY, stop="budget", stop_at=450),
+    # ... with MuJoCo's renderer: the one stopped-and-resumed chain whose frames are rendered (its GL context and
+    # MuJoCo's state after a resume give the same frames)
+    "fudrl_scratch": RunSpec("sac_fudrl.py", ("--no-cuda",), **EARLY, real_frames=True),
+    "fudrl_scratch_stop": RunSpec("sac_fudrl.py", ("--no-cuda",), **EARLY, stop="budget", stop_at=450,
+                                  real_frames=True),
     # Stage 2 from the session's positives file, every script
     "furl_preload": RunSpec("sac_furl.py", ("--no-cuda", *PRELOAD), **LONG),
     "furl_preload_sigkill": RunSpec("sac_furl.py", ("--no-cuda", *PRELOAD), **LONG, stop="SIGKILL", stop_at=550),
@@ -359,11 +363,11 @@ class SessionRuns:
 
     @staticmethod
     def start(spec: RunSpec, *args, pause_at: str = None):
-        """A process of one of the session's runs: forked with the stand-in renderer, or `python SCRIPT` (spec.fresh)
-        with MuJoCo's own. `pause_at` (forked): it stops itself once it has written a line starting with that."""
+        """A process of one of the session's runs: forked with the stand-in renderer, or with MuJoCo's own where
+        `python SCRIPT` (spec.fresh) or spec.real_frames. `pause_at` (forked): it stops itself once it has written a line starting with that."""
         env = {script_process.PAUSE_AT_LINE: pause_at} if pause_at else None
-        return start_process(spec.script, *args, fresh=spec.fresh, stand_in_renderer=not spec.fresh, nice=RUN_NICE,
-                             env=env)
+        stand_in = not (spec.fresh or spec.real_frames)
+        return start_process(spec.script, *args, fresh=spec.fresh, stand_in_renderer=stand_in, nice=RUN_NICE, env=env)
 
     def run(self, name: str):
         if name in JOBS:

@@ -1,8 +1,9 @@
 """Checkpoints and resume: a stopped run, resumed, is the run that never stopped (on the CPU, bit for bit).
 
 Every way a run can stop, against the session's uninterrupted run of the same configuration (conftest's RUN_SPECS):
-  - sac_fudrl.py from scratch (Stage 1, relay on) stopped by its budget at step 450, inside episode 1, after updates
-    began (--keep-checkpoint), then `--resume DIR --total-timesteps 600`;
+  - sac_fudrl.py from scratch (Stage 1, relay on), its frames from MuJoCo's renderer (the other chains use the
+    stand-in), stopped by its budget at step 450, inside episode 1, after updates began (--keep-checkpoint), then
+    `--resume DIR --total-timesteps 600`;
   - the generic-baseline ablation preloading positives (Stage 2), stopped the same way;
   - sac_fudrl.py preloading positives, stopped by SIGTERM at its progress line of step 450 (the run pauses itself
     there, so the signal finds it at that step however fast the machine: it checkpoints at that step boundary and
