@@ -1,4 +1,4 @@
-# make setup | test | test-fast | test-no-bf16 | run | demo    (extra script arguments: make run ARGS="--seed 1")
+# make setup | test-deps | test | test-fast | test-no-bf16 | run | demo    (script arguments: make run ARGS="--seed 1")
 
 PYTHON ?= python3
 VENV := .venv
@@ -14,7 +14,7 @@ DEMO_CMD := $(PY) sac_fudrl.py --task door-open --vlm random:tiny --render-quali
 	--total-timesteps 3000 --learning-starts 1000
 DEMO_NOTE := Its VLM has random weights (--vlm random:tiny): the VLM reward is meaningless.
 
-.PHONY: setup gl-libs test test-fast test-no-bf16 run demo
+.PHONY: setup gl-libs test-deps test test-fast test-no-bf16 run demo
 
 setup: gl-libs $(STAMP)
 
@@ -27,12 +27,29 @@ gl-libs:
 		$(SUDO) apt-get update && $(SUDO) env DEBIAN_FRONTEND=noninteractive apt-get install -y --no-install-recommends $$missing; \
 	fi
 
+# Python 3.11 to 3.13 (the range of the pinned packages: numpy 2.4 needs 3.11, metaworld 3.1 below 3.14), with venv
 $(PY):
+	@$(PYTHON) -c 'import sys; sys.exit(not (3, 11) <= sys.version_info[:2] <= (3, 13))' 2>/dev/null || { \
+		echo "error: $(PYTHON) is Python $$($(PYTHON) -c 'import platform; print(platform.python_version())' 2>/dev/null \
+		|| echo '(not found)'): the project needs 3.11 to 3.13 (make setup PYTHON=python3.11)"; exit 1; }
+	@$(PYTHON) -c 'import ensurepip, venv' 2>/dev/null || { \
+		echo "error: $(PYTHON) has no venv module: install python3-venv (Debian/Ubuntu: sudo apt-get install python3-venv)"; \
+		exit 1; }
 	$(PYTHON) -m venv $(VENV)
 
 $(STAMP): requirements.txt | $(PY)
 	$(PY) -m pip install -r requirements.txt
 	touch $@
+
+# The suite's one-node Slurm cluster (tests/test_slurm_cluster.py): slurm-wlm and munge, installed only when missing.
+# Its daemons run as root, so those tests run only in a suite run as root; elsewhere they skip and say why.
+test-deps:
+	@command -v dpkg >/dev/null || { echo "no dpkg: install slurm-wlm and munge yourself"; exit 0; }; \
+	missing=""; for p in slurm-wlm munge; do dpkg -s $$p >/dev/null 2>&1 || missing="$$missing $$p"; done; \
+	if [ -n "$$missing" ]; then \
+		echo "installing$$missing"; \
+		$(SUDO) apt-get update && $(SUDO) env DEBIAN_FRONTEND=noninteractive apt-get install -y --no-install-recommends $$missing; \
+	fi
 
 test: setup
 	$(TEST_CMD)
