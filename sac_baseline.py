@@ -63,7 +63,7 @@ class Args:
     output_dir: str = "runs"
     """folder that receives one sub-folder per run"""
     save_model: bool = True
-    """save the trained agent (policy, critics, reward heads) to `agent.pt` at the end and with each checkpoint"""
+    """save the trained agent (policy, critics) to `agent.pt` at the end and with each checkpoint"""
     checkpoint_every: int = 50
     """episodes between two checkpoints (`checkpoint.pt`, to resume a killed run); 0: none"""
     keep_checkpoint: bool = False

@@ -36,8 +36,8 @@ def fuses_on_cpu(visual, dtype: torch.dtype) -> bool:
 def emulated_bf16_warning(device: torch.device, dtype: torch.dtype) -> None:
     """bfloat16 asked for on a CPU without it: it works, emulated, many times slower than float32. Say so once."""
     if device.type == "cpu" and dtype == torch.bfloat16 and not records.cpu_has_bf16():
-        print("WARNING: --vlm-dtype bfloat16 on a CPU without native bfloat16 is emulated: the image tower runs about "
-              "8-11x slower than in float32 here (docs/throughput.md); --vlm-dtype auto picks float32 on such a CPU")
+        print("WARNING: --vlm-dtype bfloat16 on a CPU without native bfloat16 is emulated: the image tower runs many "
+              "times slower than in float32; --vlm-dtype auto picks float32 on such a CPU")
 
 
 class ImageTower:

@@ -1,7 +1,7 @@
 """Evaluate a trained agent: roll out its deterministic policy on the run's task and seed (CleanRL's evals).
 
     python tools/evaluate.py runs/door-open__sac_fudrl__0__1700000000            # reads RUN_DIR/agent.pt
-    python tools/evaluate.py runs/.../checkpoints/agent_100000.pt --episodes 20 --gif door.gif
+    python tools/evaluate.py saved/door-open_agent.pt --episodes 20 --gif door.gif   # a copy of an agent.pt
 
 The agent file is the dict every script writes at the end of a run and with each checkpoint (`torch.save`,
 format "fudrl-agent/1": script, args, obs_dim, act_dim, global_step, actor, qf, ...). The tool imports the script
