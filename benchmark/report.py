@@ -54,18 +54,15 @@ from typing import Optional
 import numpy as np
 
 HERE = Path(__file__).resolve().parent
+if str(HERE.parent) not in sys.path:
+    sys.path.insert(0, str(HERE.parent))  # the repository root, for fudrl_utils
+from fudrl_utils import metrics  # noqa: E402  (NumPy only: the report needs no torch)
 TASKS = ["drawer-open", "door-open", "window-open", "window-close", "push", "button-press-topdown"]
 DEFAULT_BUDGET = 500_000  # the paper's training budget, used for runs without summary.json
 PAPER_EPISODES = 1000  # "All runs use a horizon of 1,000 episodes" (Sec. V-C): Table I's "never" means in 1,000
 
 
-def load_paper_budgets(path: Path = HERE / "paper_tables.json") -> dict:
-    """RAS "at a fixed timestep budget, varying by task difficulty" (Sec. V-C): {task: steps} of paper_tables.json."""
-    budgets = json.loads(path.read_text())["ras_budgets"]
-    return {task: int(steps) for task, steps in budgets.items() if not task.startswith("_")}
-
-
-PAPER_BUDGETS = load_paper_budgets()
+PAPER_BUDGETS = metrics.PAPER_RAS_BUDGETS
 
 # Our exp names -> the paper's rows: table id -> (title, key in paper_tables.json, {exp_name: paper row}).
 TABLES = {
@@ -124,31 +121,9 @@ def setting_name(exp_name: str, args: dict) -> str:
     return "sac" if prefix == "sac" else f"{prefix}_rho{args['rho']}_lam{args['lam']:g}"
 
 
-# Metrics (Section V-C)
-def running_average_success(successes: list, w: int) -> np.ndarray:
-    """RAS(e; w) = (1/w) sum_{i=e-w+1}^{e} z_i for every episode e, the window clipped at i >= 1."""
-    z = np.asarray(successes, dtype=np.float64)
-    total = np.concatenate([[0.0], np.cumsum(z)])  # total[e] = z_1 + ... + z_e
-    e = np.arange(1, len(z) + 1)
-    first = np.maximum(e - w, 0)
-    return (total[e] - total[first]) / (e - first)
-
-
-def budget_episode(end_steps: list, budget: int) -> int:
-    """0-based index of the episode whose end step is closest to the budget (the earlier one on a tie)."""
-    return int(np.argmin(np.abs(np.asarray(end_steps) - budget)))
-
-
-def ras_at_budget(end_steps: list, successes: list, budget: int, w: int) -> Optional[float]:
-    """RAS at the episode whose end step is closest to the budget."""
-    if not successes:
-        return None
-    return float(running_average_success(successes, w)[budget_episode(end_steps, budget)])
-
-
-def time_to_first_success(successes: list) -> Optional[int]:
-    """TTFS = min{i | z_i = 1}, 1-based; None if the run never succeeded."""
-    return next((i + 1 for i, z in enumerate(successes) if z), None)
+# Metrics (Section V-C): fudrl_utils/metrics.py, the runs' own
+running_average_success, budget_episode = metrics.running_average_success, metrics.budget_episode
+ras_at_budget, time_to_first_success = metrics.ras_at_budget, metrics.time_to_first_success
 
 
 # Run folders

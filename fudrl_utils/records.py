@@ -11,39 +11,11 @@ from dataclasses import asdict
 from pathlib import Path
 from typing import Optional
 
-import numpy as np
 import torch
 
 from fudrl_utils import PROJECT_VERSION
+from fudrl_utils.metrics import PAPER_RAS_BUDGETS, ras_at_budget, running_average_success, time_to_first_success
 from fudrl_utils.checks import make_run_dir
-
-
-# Metrics (paper Section V-C)
-# "RAS at a fixed timestep budget, varying by task difficulty": the per-task steps of the authors' analysis code
-PAPER_RAS_BUDGETS = {"drawer-open": 150_000, "door-open": 200_000, "window-open": 100_000, "window-close": 100_000,
-                     "push": 497_500, "button-press-topdown": 200_000}
-
-
-def running_average_success(successes: list, w: int) -> list:
-    """RAS(e; w) for every episode e: mean of z_i over the last w episodes, clipped at the first episode."""
-    z = np.asarray(successes, dtype=np.float64)
-    c = np.concatenate([[0.0], np.cumsum(z)])
-    e = np.arange(1, len(z) + 1)
-    lo = np.maximum(e - w, 0)
-    return list((c[e] - c[lo]) / (e - lo))
-
-
-def ras_at_budget(end_steps: list, successes: list, budget: int, w: int) -> Optional[float]:
-    """RAS at the episode whose end step is closest to the budget (the earlier one on a tie)."""
-    if not successes:
-        return None
-    e = int(np.argmin(np.abs(np.asarray(end_steps) - budget)))
-    return running_average_success(successes, w)[e]
-
-
-def time_to_first_success(successes: list) -> Optional[int]:
-    """TTFS: 1-based index of the first successful episode, or None."""
-    return next((i + 1 for i, z in enumerate(successes) if z), None)
 
 
 class EpisodeLog:

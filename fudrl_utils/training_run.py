@@ -15,7 +15,7 @@ from typing import Callable, Optional
 
 import numpy as np
 
-from . import PROJECT_VERSION, positives_file, records, resume
+from . import PROJECT_VERSION, metrics, positives_file, records, resume
 
 
 class Run:
@@ -99,7 +99,7 @@ class Run:
         step = self.steps_done = global_step + 1
         if step % self.args.log_every == 0:
             sps = self.progress.mark(step)
-            ras = records.running_average_success(self.log.successes, self.args.ras_window)[-1] if self.log else 0.0
+            ras = metrics.running_average_success(self.log.successes, self.args.ras_window)[-1] if self.log else 0.0
             print(self.progress.line(step, sps, success=f"{ras:.3f}", **shown), flush=True)
             self.writer.add_scalar("charts/SPS", sps, step)
         every = self.args.checkpoint_every

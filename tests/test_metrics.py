@@ -1,7 +1,7 @@
 """RAS and TTFS (paper Section V-C) on hand-worked examples: fudrl_utils.records, which every script's summary uses."""
 import pytest
 
-from fudrl_utils.records import ras_at_budget, running_average_success, time_to_first_success
+from fudrl_utils.metrics import ras_at_budget, running_average_success, time_to_first_success
 
 
 @pytest.mark.parametrize(

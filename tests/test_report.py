@@ -9,7 +9,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-ROOT = Path(__file__).resolve().parents[1]
+from conftest import ROOT, run_python
 sys.path.insert(0, str(ROOT))
 _spec = importlib.util.spec_from_file_location("report", ROOT / "benchmark" / "report.py")
 report = importlib.util.module_from_spec(_spec)
@@ -75,17 +75,19 @@ def test_ras_and_ttfs_hand_worked():
     assert report.time_to_first_success([0, 0]) is None
 
 
-def test_metrics_agree_with_the_training_scripts():
-    try:  # the scripts' metrics: in fudrl_utils/records.py, or (older layout) in each script
-        from fudrl_utils import records as scripts
-    except ImportError:
-        scripts = pytest.importorskip("sac_baseline")
-    z = list(np.random.default_rng(0).integers(0, 2, 400))
-    steps = [(i + 1) * EP_LEN for i in range(len(z))]
-    for w, budget in [(150, 200_000), (7, 1234), (1, 500)]:
-        assert report.ras_at_budget(steps, z, budget, w) == pytest.approx(scripts.ras_at_budget(steps, z, budget, w))
-        assert np.allclose(report.running_average_success(z, w), scripts.running_average_success(z, w))
-    assert report.time_to_first_success(z) == scripts.time_to_first_success(z)
+def test_the_report_and_the_runs_share_one_definition_of_each_metric():
+    """RAS, RAS at a budget and TTFS are fudrl_utils/metrics.py's, for the runs' summary.json and for the report."""
+    from fudrl_utils import metrics, records
+
+    for name in ("running_average_success", "ras_at_budget", "time_to_first_success"):
+        assert getattr(report, name) is getattr(metrics, name) is getattr(records, name), name
+    assert report.PAPER_BUDGETS is metrics.PAPER_RAS_BUDGETS is records.PAPER_RAS_BUDGETS
+
+
+def test_the_metrics_module_needs_no_torch():
+    proc = run_python("-c", "import sys; sys.modules['torch'] = None; from fudrl_utils import metrics; "
+                      "print(metrics.ras_at_budget([500, 1000], [0, 1], 1000, 2))", fresh=True)
+    assert proc.returncode == 0 and proc.stdout.split() == ["0.5"], proc.stderr
 
 
 @pytest.fixture(scope="module")
@@ -250,9 +252,11 @@ def paper_budgets() -> dict:
 
 
 def test_summary_records_ras_at_the_papers_budget():
-    from fudrl_utils import records
+    from fudrl_utils import metrics
 
-    assert records.PAPER_RAS_BUDGETS == paper_budgets()
+    assert metrics.PAPER_RAS_BUDGETS == paper_budgets() == {  # the authors' analysis code's steps, by hand
+        "drawer-open": 150_000, "door-open": 200_000, "window-open": 100_000, "window-close": 100_000,
+        "push": 497_500, "button-press-topdown": 200_000}
 
 
 def test_paper_budgets_are_whole_episodes_within_the_training_budget():
