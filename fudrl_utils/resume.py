@@ -377,7 +377,8 @@ class Preemption:
               f"--resume {run_dir}", flush=True)
         sys.exit(self.EXIT[self.signum])
 
-    def restore(self) -> None:
+    def release(self) -> None:
+        """The signal handlers as they were before this object took them (at the run's end)."""
         for s, handler in self.previous.items():
             signal.signal(s, handler)
 

@@ -24,7 +24,7 @@ class Run:
         self.args, self.script, self.ckpt = args, script_file, ckpt
         lines = {"VLM": f"{args.vlm} ({vlm.dim}-d, image tower in {vlm.dtype_name})", **texts} if vlm else None
         self.dir, self.writer, self.start = records.open_run(args, device, ckpt, lines)
-        self.saver, self.to_close = None, []
+        self.positives_writer, self.to_close = None, []
 
     def save_positives(self, vlm, pipeline: dict, texts: dict) -> None:
         """--save-positives (if given): every successful episode goes to the positives file, rewritten after each
@@ -34,7 +34,7 @@ class Run:
         args = self.args
         meta = {"task": args.task, "seed": args.seed, "vlm": args.vlm, "vlm_fingerprint": vlm.fingerprint,
                 "emb_dim": vlm.dim, "image": pipeline, "project_version": PROJECT_VERSION, **texts}
-        self.saver = positives_file.Writer(args.save_positives, meta)
+        self.positives_writer = positives_file.Writer(args.save_positives, meta)
         if self.ckpt is None:  # --overwrite: an old file must not outlive a run that saves nothing
             Path(self.args.save_positives).unlink(missing_ok=True)
 
@@ -43,20 +43,21 @@ class Run:
         """Checkpoint `nets` (and `agent` into agent.pt) with the loop's counters that `loop_state()` returns; on
         resume put their state back and return the counters the checkpoint holds. `close`: what a signal's exit
         and the end of the run close (the renderer)."""
-        self.saves = resume.Checkpointer(self.dir, self.script, self.args, env, nets=nets, agent=agent, dims=dims)
-        loop = self.saves.restore(self.ckpt) if self.ckpt is not None else None
-        if loop is not None and self.saver is not None:
-            self.saver.episodes = loop["saved_episodes"]
+        self.checkpointer = resume.Checkpointer(self.dir, self.script, self.args, env, nets=nets, agent=agent,
+                                                dims=dims)
+        loop = self.checkpointer.restore(self.ckpt) if self.ckpt is not None else None
+        if loop is not None and self.positives_writer is not None:
+            self.positives_writer.episodes = loop["saved_episodes"]
         self.log = records.EpisodeLog(self.dir / "episodes.csv", fields, keep_rows=loop and loop["log_rows"])
         self.start_step = self.steps_done = loop["global_step"] if loop else 0
         self.progress = records.Progress(self.args.total_timesteps, self.start_step, loop["elapsed"] if loop else 0.0,
                                          learning_starts=self.args.learning_starts)
-        self.stop = resume.Preemption()
+        self.preemption = resume.Preemption()
         self.loop_state, self.to_close = loop_state, [c for c in close if c is not None]
         return loop
 
     def state(self) -> dict:
-        saved = self.saver and self.saver.episodes
+        saved = self.positives_writer and self.positives_writer.episodes
         return {**self.loop_state(), "elapsed": self.progress.elapsed(), "log_rows": len(self.log),
                 "saved_episodes": saved}
 
@@ -77,8 +78,8 @@ class Run:
                             trace and {**trace, "success": success}, frames,
                             charts=[k for k in fields if k in ("stage", "relay")],
                             rewards=[k for k in fields if k.startswith("r_")])
-        if row["success"] and self.saver is not None:
-            self.saver.add(*transitions)
+        if row["success"] and self.positives_writer is not None:
+            self.positives_writer.add(*transitions)
         wanted = getattr(self.args, "stop_after_successes", None)
         if wanted is not None and sum(self.log.successes) >= wanted:
             print(f"stopping: {sum(self.log.successes)} successful episodes (--stop-after-successes)")
@@ -103,21 +104,21 @@ class Run:
             print(self.progress.line(step, sps, success=f"{ras:.3f}", **shown), flush=True)
             self.writer.add_scalar("charts/SPS", sps, step)
         every = self.args.checkpoint_every
-        if every > 0 and episode_ended and len(self.log) % every == 0 or self.stop.requested:
-            self.saves.save(step, self.state())
-            if self.stop.requested:
-                self.stop.exit(self.dir, self.log, self.writer, *self.to_close)
+        if every > 0 and episode_ended and len(self.log) % every == 0 or self.preemption.requested:
+            self.checkpointer.save(step, self.state())
+            if self.preemption.requested:
+                self.preemption.exit(self.dir, self.log, self.writer, *self.to_close)
 
     def finish(self, extra: Optional[dict] = None) -> dict:
         """The end: the last checkpoint or agent.pt, summary.json, and the closing line."""
-        self.stop.restore()
-        self.saves.finish(self.steps_done, self.state())
+        self.preemption.release()
+        self.checkpointer.finish(self.steps_done, self.state())
         for thing in self.to_close:
             thing.close()
         wall_time, sps = self.progress.elapsed(), self.progress.rate(self.steps_done)
         extra = {**self.start, **(extra or {})}
-        if self.saver is not None:
-            saved, asked = len(self.saver.episodes), self.args.stop_after_successes
+        if self.positives_writer is not None:
+            saved, asked = len(self.positives_writer.episodes), self.args.stop_after_successes
             extra.update(positives_saved=saved, positives_asked=asked)
             if asked is not None and saved < asked:
                 where = f"are in {self.args.save_positives}" if saved else "were saved: no positives file was written"
