@@ -555,8 +555,8 @@ class EmbeddingReplayBuffer(ReplayBuffer):
 
 
 class DirectionalReplayBuffer(EmbeddingReplayBuffer):
-    """Plus where s_{t-k} of each transition sits (an index, not a copy): k rows back (an episode fills consecutive
-    rows from its first, `episode_row`), or for t < k the episode's o_0, row j of the reset frames as (-1 - j)."""
+    """s_{t-k} of each transition as an index (a copy would double the embeddings: 1 GB more with LIV): k rows back
+    (an episode fills rows from its first, `episode_row`), or for t < k its o_0, row j of the reset frames as -1 - j."""
 
     def __init__(self, size: int, obs_dim: int, act_dim: int, emb_dim: int, device, k: int):
         super().__init__(size, obs_dim, act_dim, emb_dim, device)
