@@ -32,7 +32,7 @@ DIRECTIONAL = {
 }  # fmt: skip
 # The one field whose default differs between the baseline and the VLM scripts: the authors' SAC baseline keeps a
 # 1,000,000 replay buffer, FuRL's scripts 500,000.
-BASELINE_ONLY = "buffer_size"
+BASELINE_ONLY = ["save_model", "buffer_size"]  # --save-model: help without reward heads; the buffer: its size
 
 
 def definitions(path: Path) -> dict:
@@ -81,7 +81,7 @@ def arg_fields(path: Path) -> list:
 
 def test_baseline_args_are_shared():
     """The baseline's fields (SAC and run settings) open the VLM scripts' Args, the same in type, default and help,
-    but for the replay buffer's size."""
+    but for the replay buffer's size and --save-model's help (the baseline's agent has no reward heads)."""
     import sac_baseline
     import sac_fudrl
     import sac_furl
@@ -91,7 +91,7 @@ def test_baseline_args_are_shared():
         other = arg_fields(ROOT / script)[: len(base)]
         differ = [name for (name, *rest), (_, *rest_vlm) in zip(base, other) if rest != rest_vlm]
         assert [f[0] for f in other] == [f[0] for f in base], f"{script}'s Args do not start with sac_baseline.py's"
-        assert differ == [BASELINE_ONLY], f"{script} differs from sac_baseline.py in {differ}"
+        assert differ == BASELINE_ONLY, f"{script} differs from sac_baseline.py in {differ}"
     assert sac_baseline.Args().buffer_size == 1_000_000
     assert sac_furl.Args().buffer_size == sac_fudrl.Args().buffer_size == 500_000
 
