@@ -4,6 +4,7 @@ import csv
 import importlib.util
 import json
 import os
+import shlex
 import signal
 import subprocess
 import sys
@@ -11,6 +12,7 @@ import threading
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
+from types import SimpleNamespace
 
 import numpy as np
 import pytest
@@ -107,7 +109,8 @@ def write_positives(path, task="door-open", seed=0, successes=(False, True), vlm
 
 
 def load_script(relative_path: str):
-    """Import a script that is not on sys.path (the ablations) from its file."""
+    """Import a script that is not on sys.path (the ablations, benchmark/, tools/) from its file, named by a path
+    relative to the repo root (or an absolute one)."""
     path = ROOT / relative_path
     spec = importlib.util.spec_from_file_location(path.stem, path)
     module = importlib.util.module_from_spec(spec)
@@ -165,6 +168,100 @@ def without_rendering(module, monkeypatch) -> None:
     the scripted expert's episode. Everything else (env, VLM, heads, SAC, buffers, records) is the script's own."""
     monkeypatch.setattr(module, "FrameRenderer", FakeRenderer)
     monkeypatch.setattr(module, "run_expert", lambda env, task: None)
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# Small helpers that several test files share
+
+
+class Clock:
+    """Stands in for the `time` module of fudrl_utils.records: `time()` is `now`, which the test sets."""
+
+    def __init__(self, now: float):
+        self.now = now
+
+    def time(self) -> float:
+        return self.now
+
+
+def tree(*roots) -> dict:
+    """Every file and folder under the roots, with its size and modification time."""
+    out = {}
+    for root in roots:
+        for p in [Path(root), *Path(root).rglob("*")] if Path(root).exists() else []:
+            st = p.lstat()
+            out[str(p)] = (p.is_dir(), st.st_size, st.st_mtime_ns)
+    return out
+
+
+class Payload:
+    """Unpickling it runs a shell command that creates `marker`."""
+
+    def __init__(self, marker: Path):
+        self.marker = marker
+
+    def __reduce__(self):
+        return os.system, (f"touch {shlex.quote(str(self.marker))}",)
+
+
+def one_error_line(err: str) -> str:
+    """The one line of `err`, which must start with `error: `."""
+    lines = err.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith("error: "), err
+    return lines[0]
+
+
+def first_component(x, text):
+    """A fake r_P(s, g): the first component of s."""
+    return x[:, 0]
+
+
+HEAD_ARGS = SimpleNamespace(batch_size=8, rank_margin=0.25, l2_margin=0.2)  # the head-loss fields of Args
+
+# A run folder as the scripts write it, for benchmark/report.py: 500-step episodes, the columns report.py reads
+EPISODE_COLUMNS = ["global_step", "episode", "success", "first_success_step", "episodic_return", "wall_time"]
+
+
+def episode_rows(successes: list) -> list:
+    """The rows of episodes.csv for 500-step episodes with these successes (a success at step 7)."""
+    return [[500 * (i + 1), i + 1, z, 7 if z else "", -493.0 if z else -500.0, i] for i, z in enumerate(successes)]
+
+
+def write_run_folder(root: Path, task: str, exp_name: str, seed: int, successes: list, finished: bool = True,
+                     unix_time: int = 1_700_000_000, budget: int = 2000, w: int = 2, traces: dict = None,
+                     args: dict = None, csv_text: str = None) -> Path:
+    """A run folder as the sac_*.py scripts write it: episodes.csv of 500-step episodes with the given successes
+    (`csv_text` in its place if given; "": no episodes.csv) and, if `finished`, summary.json with RAS at `budget`
+    over `w` episodes and TTFS (fudrl_utils.metrics, as the scripts record them); `args` go into its args beside
+    task, seed, exp_name and total_timesteps. `traces`: {name: r_D values} written as traces/NAME.csv."""
+    from fudrl_utils import metrics
+
+    run_dir = Path(root) / f"{task}__{exp_name}__{seed}__{unix_time}"
+    run_dir.mkdir(parents=True)
+    if csv_text is None:
+        with open(run_dir / "episodes.csv", "w", newline="") as f:
+            csv.writer(f).writerows([EPISODE_COLUMNS, *episode_rows(successes)])
+    elif csv_text:
+        (run_dir / "episodes.csv").write_text(csv_text)
+    if finished:
+        end_steps = [500 * (i + 1) for i in range(len(successes))]
+        summary = {
+            "args": {"task": task, "seed": seed, "exp_name": exp_name, "total_timesteps": budget, **(args or {})},
+            "episodes": len(successes),
+            "ras_at_budget": metrics.ras_at_budget(end_steps, successes, budget, w),
+            "ras_window": w,
+            "ttfs": metrics.time_to_first_success(successes),
+            "sps": 100.0,
+        }
+        (run_dir / "summary.json").write_text(json.dumps(summary))
+    for name, r_D in (traces or {}).items():
+        (run_dir / "traces").mkdir(exist_ok=True)
+        with open(run_dir / "traces" / f"{name}.csv", "w", newline="") as f:
+            writer = csv.writer(f)
+            writer.writerow(["step", "r_P", "r_D", "success"])
+            for t, d in enumerate(r_D):
+                writer.writerow([t + 1, t / len(r_D), d, int(name == "last_success" and t == len(r_D) - 1)])
+    return run_dir
 
 
 # ---------------------------------------------------------------------------------------------------------------

@@ -3,8 +3,6 @@
 The paper's six tasks keep their texts (SPEC section 4, written out here by hand); FuRL's goal texts of four more
 tasks are the defaults there; every other task needs --goal-text (and --baseline-text for the directional stream).
 """
-import csv
-import importlib.util
 import json
 import re
 import shlex
@@ -14,8 +12,10 @@ from dataclasses import fields
 import pytest
 import torch
 
+import sac_fudrl as sd
 import sac_furl as sf
-from conftest import ROOT, load_script, read_episodes, read_scalars, run_python, run_script
+from conftest import (ROOT, FakeRenderer, load_script, read_episodes, read_scalars, run_python, run_script,
+                      write_run_folder)
 from fudrl_utils import checks, positives_file, resume
 
 TINY = ("--vlm", "random:tiny", "--render-quality", "fast", "--no-cuda", "--batch-size", 32)
@@ -166,6 +166,35 @@ def test_a_task_whose_expert_fails_is_one_line(task, seed, tmp_path, capsys):
     assert not (tmp_path / "runs").exists()
 
 
+# The scripted expert in a run: one rollout per start, in the training env itself, and o_g where it succeeded
+
+
+@pytest.mark.parametrize("module", [sf, sd], ids=["furl", "fudrl"])
+def test_the_expert_runs_once_and_the_goal_frame_is_where_it_succeeded(module, tmp_path, monkeypatch):
+    rollouts, frames_at = [], []
+    real_policy = module.expert_policy
+
+    def counted_policy(task):
+        rollouts.append(task)
+        return real_policy(task)
+
+    class Renderer(FakeRenderer):  # records the env's step count at each frame
+        def __init__(self, env, quality="default"):
+            super().__init__(env, quality)
+            self.env = env
+
+        def __call__(self):
+            frames_at.append(self.env.unwrapped.curr_path_length)
+            return super().__call__()
+
+    monkeypatch.setattr(module, "expert_policy", counted_policy)
+    monkeypatch.setattr(module, "FrameRenderer", Renderer)
+    module.main(module.Args(task="door-open", vlm="random:tiny", total_timesteps=3, learning_starts=1, batch_size=2,
+                            output_dir=str(tmp_path), save_model=False, checkpoint_every=0))
+    assert rollouts == ["door-open"]
+    assert frames_at[0] == GOAL_STEPS["door-open"]  # o_g: the frame of the expert's first successful step
+
+
 # Runs on tasks outside the paper (end to end in subprocesses: marked slow)
 
 
@@ -283,36 +312,13 @@ def test_the_launcher_refuses_an_unknown_task_and_an_unmatched_quote():
     assert proc.stderr.startswith("error: --extra") and "No closing quotation" in proc.stderr
 
 
-def load_report():
-    spec = importlib.util.spec_from_file_location("report_any_task", ROOT / "benchmark" / "report.py")
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
-
-
-def write_run(root, task: str, exp_name: str, successes: list, budget: int = 2000, w: int = 2) -> None:
-    """A finished run folder of 500-step episodes, as the scripts write it (the fields report.py reads)."""
-    run_dir = root / f"{task}__{exp_name}__0__1700000000"
-    run_dir.mkdir(parents=True)
-    with open(run_dir / "episodes.csv", "w", newline="") as f:
-        writer = csv.writer(f)
-        writer.writerow(["global_step", "episode", "success", "first_success_step", "episodic_return", "wall_time"])
-        for i, z in enumerate(successes):
-            writer.writerow([(i + 1) * 500, i + 1, z, 7 if z else "", -493.0 if z else -500.0, i])
-    ras = sum(successes[-w:]) / w  # the last episode ends at the budget
-    ttfs = next((i + 1 for i, z in enumerate(successes) if z), None)
-    summary = {"args": {"task": task, "seed": 0, "exp_name": exp_name, "total_timesteps": budget},
-               "episodes": len(successes), "ras_at_budget": ras, "ras_window": w, "ttfs": ttfs, "sps": 100.0}
-    (run_dir / "summary.json").write_text(json.dumps(summary))
-
-
 def test_report_has_a_column_per_task_and_paper_numbers_only_where_the_paper_has_them(tmp_path):
     runs = tmp_path / "runs"
-    write_run(runs, "door-open", "sac", [0, 1, 1, 0])  # RAS (w=2) at 2000: (1 + 0) / 2 = 50%
-    write_run(runs, "reach", "sac", [1, 1, 0, 0])  # (0 + 0) / 2 = 0%
-    write_run(runs, "door-open", "furl_scratch_rho0.05", [0, 1, 0, 0])  # TTFS 2
-    write_run(runs, "reach", "furl_scratch_rho0.05", [0, 0, 1, 0])  # TTFS 3
-    report = load_report()
+    write_run_folder(runs, "door-open", "sac", 0, [0, 1, 1, 0])  # RAS (w=2) at 2000: (1 + 0) / 2 = 50%
+    write_run_folder(runs, "reach", "sac", 0, [1, 1, 0, 0])  # (0 + 0) / 2 = 0%
+    write_run_folder(runs, "door-open", "furl_scratch_rho0.05", 0, [0, 1, 0, 0])  # TTFS 2
+    write_run_folder(runs, "reach", "furl_scratch_rho0.05", 0, [0, 0, 1, 0])  # TTFS 3
+    report = load_script("benchmark/report.py")
     text = report.main(["--runs", str(runs), "--out", str(tmp_path / "out"), "--window", "2", "--budget", "2000",
                         "--compare", "--no-figures"])
     table3 = text.split("### Table III")[1].split("###")[0]

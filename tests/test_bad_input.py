@@ -39,7 +39,7 @@ import numpy as np
 import pytest
 import tyro
 
-from conftest import FAST_IMAGE, load_script, rewrite_npz, start_process, write_positives
+from conftest import FAST_IMAGE, load_script, rewrite_npz, start_process, tree, write_positives
 
 EXPECTED_CASES = 344  # in process
 EXPECTED_PROCESS_CASES = 15
@@ -340,16 +340,6 @@ def inputs(tmp_path_factory) -> Path:
     pos("fingerprint", emb_dim=64, meta_update={"vlm_fingerprint": "0" * 16, "image": FAST_IMAGE})
     yield d
     writable_again()
-
-
-def tree(*roots) -> dict:
-    """Every file and folder under the roots, with its size and modification time."""
-    out = {}
-    for root in roots:
-        for p in [Path(root), *Path(root).rglob("*")] if Path(root).exists() else []:
-            st = p.lstat()
-            out[str(p)] = (p.is_dir(), st.st_size, st.st_mtime_ns)
-    return out
 
 
 def make_read_only(folder: Path):

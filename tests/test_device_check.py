@@ -4,11 +4,11 @@ import csv
 import json
 import os
 import subprocess
-from pathlib import Path
 
 import pytest
 
-ROOT = Path(__file__).resolve().parents[1]
+from conftest import ROOT
+
 SCRIPTS = ["sac_baseline", "sac_furl", "sac_fudrl"]
 pytestmark = pytest.mark.slow  # bash and python processes, the smoke runs of the three scripts
 STEPS = ["environment", *(f"{kind}-{s}" for s in SCRIPTS for kind in ("smoke", "updates")), "throughput", "embeddings"]

@@ -8,7 +8,8 @@ from pathlib import Path
 
 import pytest
 
-ROOT = Path(__file__).resolve().parents[1]
+from conftest import ROOT
+
 MAIN_SCRIPTS = ["sac_baseline.py", "sac_furl.py", "sac_fudrl.py"]
 ABLATIONS = sorted((ROOT / "ablations").glob("*.py"))
 MARK = "# ABLATION"

@@ -1,4 +1,5 @@
-"""tools/evaluate.py: roll out a saved agent's deterministic policy, report success, write eval.json and a GIF.
+"""tools/evaluate.py: roll out a saved agent's deterministic policy, report success, write eval.json and a GIF; refuse
+an agent file whose pickle would run code, without running it.
 
 The agent files here are built by hand in the documented format ("fudrl-agent/1"), so that the tool is tested
 independently of the scripts' own saving; the last test evaluates the agent.pt a real (tiny) run leaves.
@@ -12,7 +13,7 @@ import pytest
 import torch
 
 import sac_baseline
-from conftest import load_script, run_python
+from conftest import ROOT, Payload, load_script, one_error_line, run_python
 
 EVALUATE = "tools/evaluate.py"
 
@@ -158,6 +159,23 @@ def test_bad_inputs_cli(tmp_path, case):
     lines = proc.stderr.strip().splitlines()
     assert len(lines) == 1 and lines[0].startswith("error:"), proc.stderr
     assert "Traceback" not in proc.stderr
+
+
+@pytest.mark.slow  # a process of its own
+def test_evaluate_refuses_an_agent_file_that_would_run_code(tmp_path, capsys):
+    marker, path = tmp_path / "MARKER", tmp_path / "agent.pt"
+    torch.save({"format": "fudrl-agent/1", "script": "sac_baseline.py", "args": {"task": "door-open"}, "obs_dim": 39,
+                "act_dim": 4, "actor": {}, "evil": Payload(marker)}, path)
+    ev = load_script("tools/evaluate.py")
+    assert ev.main([str(path), "--episodes", "1", "--device", "cpu"]) == 2
+    line = one_error_line(capsys.readouterr().err)
+    assert line == (f"error: {str(path)!r} holds objects a safe load refuses (it names posix.system); only agent "
+                    "files written by this code can be evaluated")
+    assert not marker.exists()
+
+    proc = run_python(ROOT / "tools" / "evaluate.py", path, "--episodes", 1, "--device", "cpu", timeout=120)
+    assert proc.returncode == 2 and one_error_line(proc.stderr) == line, proc.stderr
+    assert not marker.exists() and not (tmp_path / "eval.json").exists()
 
 
 @pytest.mark.runs("base")

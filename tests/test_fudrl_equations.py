@@ -18,7 +18,7 @@ import torch
 import torch.nn.functional as F
 
 import sac_fudrl as sd
-from conftest import load_script, without_rendering
+from conftest import HEAD_ARGS, first_component, load_script, without_rendering
 
 D = 2  # embedding size of the hand-built examples
 CPU = torch.device("cpu")
@@ -333,17 +333,8 @@ def test_episode_return_of_sums():
     assert no_positional.shaped_reward(-480.0, 100.0, 2.0, 0.05, 80.0) == pytest.approx(-472.0)
 
 
-
 # ---------------------------------------------------------------------------------------------------------------
 # head_losses: (L^P, L^D) of each stage (Algorithm 1)
-
-
-def first_component(x, text):
-    """A fake r_P(s, g): the first component of s."""
-    return x[:, 0]
-
-
-HEAD_ARGS = SimpleNamespace(batch_size=8, rank_margin=0.25, l2_margin=0.2)
 
 
 def test_head_losses_stage1_on_the_replay_batch():

@@ -12,7 +12,7 @@ import pytest
 import torch
 
 import sac_furl as sf
-from conftest import without_rendering
+from conftest import HEAD_ARGS, first_component, without_rendering
 
 CPU = torch.device("cpu")
 
@@ -100,14 +100,6 @@ def test_stage2_gradient_raises_positives_and_lowers_negatives():
 
 # ---------------------------------------------------------------------------------------------------------------
 # head_losses: Eq. 3 on the replay batch in Stage 1, Eq. 5 on the rings in Stage 2
-
-
-def first_component(x, text):
-    """A fake r_P(s, g): the first component of s."""
-    return x[:, 0]
-
-
-HEAD_ARGS = SimpleNamespace(batch_size=8, rank_margin=0.25, l2_margin=0.2)
 
 
 def test_head_losses_stage1_is_eq3_on_the_batch():

@@ -5,9 +5,9 @@ import subprocess
 from pathlib import Path
 
 import pytest
-from conftest import start_process
 
-ROOT = Path(__file__).resolve().parents[1]
+from conftest import ROOT, start_process
+
 VLM_SCRIPTS = ["sac_furl.py", "sac_fudrl.py", "ablations/sac_fudrl_dir_only.py",
                "ablations/sac_fudrl_no_positional.py", "ablations/sac_fudrl_generic_baseline.py"]
 SCRIPTS = ["sac_baseline.py", *VLM_SCRIPTS]

@@ -1,5 +1,6 @@
 """Positives files ("fudrl-positives/1"): written by `fudrl_utils.positives_file.Writer`, read by `load`, and refused
-when they were made for another task, seed, VLM, embedding size, VLM weights or image pipeline."""
+when they were made for another task, seed, VLM, embedding size, VLM weights or image pipeline, or when their arrays
+do not fit together."""
 import json
 from types import SimpleNamespace
 
@@ -9,7 +10,7 @@ import torch
 
 import sac_fudrl as sd
 import sac_furl as sf
-from conftest import FAST_IMAGE, run_script, write_positives
+from conftest import FAST_IMAGE, rewrite_npz, run_script, write_positives
 from fudrl_utils import PROJECT_VERSION, positives_file
 
 DIM = 4
@@ -232,3 +233,68 @@ def test_emb_dim_mismatch_is_one_line_on_the_command_line(tmp_path):
         "error: --preload-positives: embeddings of dim 8, --vlm random:tiny gives 64"
     ], proc.stderr
     assert not (tmp_path / "runs").exists()
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# load: arrays of the wrong shape, episode ends, embeddings; check_vlm: the VLM weights' fingerprint
+
+
+@pytest.fixture
+def two_episodes(tmp_path):
+    """conftest's file: 2 episodes of 500 steps (1,000 transitions), the second successful, 8-d embeddings."""
+    return write_positives(tmp_path / "pos.npz", successes=(False, True), emb_dim=8)
+
+
+@pytest.mark.parametrize(
+    "key, shape, message",
+    [
+        ("obs", (1000, 38), r"obs has shape \(1000, 38\), expected \(1000, 39\)"),
+        ("actions", (1000, 3), r"actions has shape \(1000, 3\), expected \(1000, 4\)"),
+        ("next_obs", (999, 39), r"next_obs has shape \(999, 39\), expected \(1000, 39\)"),
+        ("success", (999,), r"obs has shape \(1000, 39\), expected \(999, 39\)"),  # T is read off `success`
+        ("emb", (1000, 7), r"emb has shape \(1000, 7\), expected \(1000, 8\)"),  # emb_dim 8 in the metadata
+        ("reset_emb", (3, 8), r"reset_emb has shape \(3, 8\), expected \(2, 8\)"),  # one per episode
+    ],
+)
+def test_load_refuses_arrays_of_the_wrong_shape(two_episodes, key, shape, message):
+    dtype = {"success": bool, "emb": np.float16, "reset_emb": np.float16}.get(key, np.float32)
+    rewrite_npz(two_episodes, **{key: np.zeros(shape, dtype)})
+    with pytest.raises(SystemExit, match=message):
+        load(two_episodes)
+
+
+def test_load_refuses_bad_episode_ends(two_episodes):
+    rewrite_npz(two_episodes, episode_ends=np.array([500.0, 1000.0]))
+    with pytest.raises(SystemExit, match="episode_ends must be a non-empty 1-d integer array"):
+        load(two_episodes)
+    rewrite_npz(two_episodes, episode_ends=np.array([400, 1000]))  # episodes of 400 and 600 steps
+    with pytest.raises(SystemExit, match="not 500 steps long"):
+        load(two_episodes)
+    rewrite_npz(two_episodes, episode_ends=np.array([500]))  # one episode: 500 of the 1,000 transitions
+    with pytest.raises(SystemExit, match=r"reset_emb has shape \(2, 8\), expected \(1, 8\)"):
+        load(two_episodes)  # a VLM run: the two reset frames disagree with one episode first
+    with pytest.raises(SystemExit, match="episode_ends disagrees with its arrays"):
+        load(two_episodes, vlm=None)  # the state part alone: the ends disagree with the 1,000 transitions
+
+
+def test_a_vlm_run_needs_embeddings_but_the_baseline_does_not(two_episodes):
+    with np.load(two_episodes) as f:
+        data = {k: f[k] for k in f.files if k not in ("emb", "reset_emb")}
+    with open(two_episodes, "wb") as f:
+        np.savez(f, **data)
+    with pytest.raises(SystemExit, match="holds no embeddings"):
+        load(two_episodes)
+    assert len(load(two_episodes, vlm=None)["episodes"]) == 1
+
+
+def test_check_vlm(capsys):
+    meta = {"emb_dim": 64, "vlm_fingerprint": "0123456789abcdef"}
+    positives_file.check_vlm(meta, 64, "0123456789abcdef", "random:tiny")
+    assert capsys.readouterr().out == ""
+    with pytest.raises(SystemExit, match=r"file made with other weights under --vlm random:tiny \(fingerprint "
+                                         r"0123456789abcdef, this run's fedcba9876543210\)"):  # fmt: skip
+        positives_file.check_vlm(meta, 64, "fedcba9876543210", "random:tiny")
+    with pytest.raises(SystemExit, match="embeddings of dim 64, --vlm liv gives 1024"):
+        positives_file.check_vlm(meta, 1024, "0123456789abcdef", "liv")
+    positives_file.check_vlm({"emb_dim": 64}, 64, "fedcba9876543210", "random:tiny")  # an older file: no fingerprint
+    assert capsys.readouterr().out.startswith("warning: the positives file records no VLM weights fingerprint")

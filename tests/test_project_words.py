@@ -17,7 +17,7 @@ FORBIDDEN = [
     (r"(?<![\w.])/(work|root|home|opt|mnt/data)/", "an absolute path of one machine"),
     (r"/tmp/site\b", "the build machine's install folder"),
     (r"\bissues? ?#?\d+|(?<![\w&/#])#\d+\b|\bPR ?#?\d+", "an issue or pull-request number"),
-    (r"\bdevice tool\b|\bto carry\b|`carry`|\bKINDS\.md\b|\.library\b", "a tool of the machine the code was written on"),
+    (r"\bdevice tool\b|\bto carry\b|`carry`|\bKINDS\.md\b|\.library\b", "a tool of the build machine"),
     (r"\b(a|this|short|next|earlier|later) session\b", "a working session, not the user's"),
     (r"\bsub-?agents?\b|\bhelper (agent|session)s?\b|\bcoding agent\b", "the authors' tooling"),
     (r"\blent\b|\bbare GPU machine\b", "a borrowed machine, not the user's"),
@@ -28,7 +28,8 @@ SESSION_OK = re.compile(r"\bpytest session\b|\bsession's\b|scope=\"session\"|req
 
 def tracked_text_files() -> list:
     names = subprocess.run(["git", "ls-files"], cwd=ROOT, capture_output=True, text=True, check=True).stdout.split()
-    return [n for n in names if n.endswith(TEXT) and n != THIS and not n.startswith("tests/data/")]
+    return [n for n in names if n.endswith(TEXT) and n != THIS and not n.startswith("tests/data/")
+            and (ROOT / n).is_file()]  # a file deleted and not yet committed is gone
 
 
 def offending_lines(path: str) -> list:

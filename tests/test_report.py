@@ -1,6 +1,5 @@
-"""benchmark/report.py on synthetic run folders whose RAS and TTFS are worked out by hand."""
-import csv
-import importlib.util
+"""benchmark/report.py on synthetic run folders whose RAS and TTFS are worked out by hand, and on a sweep folder that
+holds broken runs (each skipped with its reason)."""
 import json
 import subprocess
 import sys
@@ -9,46 +8,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from conftest import ROOT, run_python
-sys.path.insert(0, str(ROOT))
-_spec = importlib.util.spec_from_file_location("report", ROOT / "benchmark" / "report.py")
-report = importlib.util.module_from_spec(_spec)
-_spec.loader.exec_module(report)
+from conftest import EPISODE_COLUMNS, ROOT, episode_rows, load_script, run_python, write_run_folder
 
-EP_LEN = 500
-
-
-def make_run(root: Path, task: str, exp_name: str, seed: int, successes: list, finished: bool = True,
-             unix_time: int = 1_700_000_000, budget: int = 2000, w: int = 2, traces: dict = None,
-             args: dict = None) -> Path:
-    """A run folder as the sac_*.py scripts write it: 500-step episodes with the given successes; `args` go into
-    summary.json's args beside task, seed, exp_name and total_timesteps."""
-    run_dir = root / f"{task}__{exp_name}__{seed}__{unix_time}"
-    run_dir.mkdir(parents=True)
-    with open(run_dir / "episodes.csv", "w", newline="") as f:
-        writer = csv.writer(f)
-        writer.writerow(["global_step", "episode", "success", "first_success_step", "episodic_return", "wall_time"])
-        for i, z in enumerate(successes):
-            writer.writerow([(i + 1) * EP_LEN, i + 1, z, 7 if z else "", -493.0 if z else -500.0, i])
-    if finished:
-        end_steps = [(i + 1) * EP_LEN for i in range(len(successes))]
-        summary = {
-            "args": {"task": task, "seed": seed, "exp_name": exp_name, "total_timesteps": budget, **(args or {})},
-            "episodes": len(successes),
-            "ras_at_budget": report.ras_at_budget(end_steps, successes, budget, w),
-            "ras_window": w,
-            "ttfs": report.time_to_first_success(successes),
-            "sps": 100.0,
-        }
-        (run_dir / "summary.json").write_text(json.dumps(summary))
-    for name, r_D in (traces or {}).items():
-        (run_dir / "traces").mkdir(exist_ok=True)
-        with open(run_dir / "traces" / f"{name}.csv", "w", newline="") as f:
-            writer = csv.writer(f)
-            writer.writerow(["step", "r_P", "r_D", "success"])
-            for t, d in enumerate(r_D):
-                writer.writerow([t + 1, t / len(r_D), d, int(name == "last_success" and t == len(r_D) - 1)])
-    return run_dir
+report = load_script("benchmark/report.py")
 
 
 def table_row(text: str, label: str) -> list:
@@ -102,32 +64,32 @@ def runs_root(tmp_path_factory):
     Bold: door-open 100.0 (lam=80), push 50.0 (sac), Avg 62.5 (lam=80).
     """
     root = tmp_path_factory.mktemp("report") / "runs"
-    make_run(root, "door-open", "sac", 0, [0, 1, 1, 0])
-    make_run(root, "door-open", "sac", 1, [0, 0, 0, 1], finished=False)  # read from folder name + csv
-    make_run(root, "push", "sac", 0, [0, 0, 0, 0])
-    make_run(root, "push", "sac", 1, [0, 0, 1, 1])
+    write_run_folder(root, "door-open", "sac", 0, [0, 1, 1, 0])
+    write_run_folder(root, "door-open", "sac", 1, [0, 0, 0, 1], finished=False)  # read from folder name + csv
+    write_run_folder(root, "push", "sac", 0, [0, 0, 0, 0])
+    write_run_folder(root, "push", "sac", 1, [0, 0, 1, 1])
     # Fig. 6: r_D > 0.5 on 7 steps of the positive episode and 1 of the negative (0.5 itself is not high)
-    make_run(root, "door-open", "fudrl_rho0.05_lam80", 0, [0, 1, 1, 1], traces={
+    write_run_folder(root, "door-open", "fudrl_rho0.05_lam80", 0, [0, 1, 1, 1], traces={
         "last_success": [0.9] * 7 + [0.1] * 3,
         "last_failure": [0.6, 0.5, 0.4, 0.0, -0.3],
     })
-    make_run(root, "door-open", "fudrl_rho0.05_lam80", 1, [0, 0, 1, 1])
-    furl = make_run(root, "door-open", "furl_rho1.0", 0, [0, 0, 1, 0])  # FuRL traces hold r_P only
+    write_run_folder(root, "door-open", "fudrl_rho0.05_lam80", 1, [0, 0, 1, 1])
+    furl = write_run_folder(root, "door-open", "furl_rho1.0", 0, [0, 0, 1, 0])  # FuRL traces hold r_P only
     (furl / "traces").mkdir()
     for name in ("last_success", "last_failure"):
         (furl / "traces" / f"{name}.csv").write_text("step,r_P,success\n1,0.5,0\n")
-    make_run(root, "push", "fudrl_rho0.05_lam80", 0, [0, 0, 1, 0])
-    make_run(root, "push", "fudrl_rho0.05_lam80", 1, [0, 0, 0, 0], finished=False)
+    write_run_folder(root, "push", "fudrl_rho0.05_lam80", 0, [0, 0, 1, 0])
+    write_run_folder(root, "push", "fudrl_rho0.05_lam80", 1, [0, 0, 0, 0], finished=False)
     # an older run of the same key is replaced by the newer one
-    make_run(root, "push", "fudrl_rho0.05_lam80", 0, [1, 1, 1, 1], unix_time=1_600_000_000)
+    write_run_folder(root, "push", "fudrl_rho0.05_lam80", 0, [1, 1, 1, 1], unix_time=1_600_000_000)
 
     # Table I, 8 episodes: door-open TTFS 2 and 6, seed 2 never -> mean 4, std (ddof 0) |6 - 2| / 2 = 2
     #                      push TTFS 3 and 3 -> 3 ± 0
-    make_run(root, "door-open", "furl_scratch_rho0.05", 0, [0, 1, 0, 0, 0, 0, 0, 0], budget=4000)
-    make_run(root, "door-open", "furl_scratch_rho0.05", 1, [0, 0, 0, 0, 0, 1, 1, 0], budget=4000)
-    make_run(root, "door-open", "furl_scratch_rho0.05", 2, [0] * 8, budget=4000)
-    make_run(root, "push", "furl_scratch_rho0.05", 0, [0, 0, 1, 0, 1, 0, 0, 0], budget=4000)
-    make_run(root, "push", "furl_scratch_rho0.05", 1, [0, 0, 1, 1, 1, 1, 1, 1], budget=4000)
+    write_run_folder(root, "door-open", "furl_scratch_rho0.05", 0, [0, 1, 0, 0, 0, 0, 0, 0], budget=4000)
+    write_run_folder(root, "door-open", "furl_scratch_rho0.05", 1, [0, 0, 0, 0, 0, 1, 1, 0], budget=4000)
+    write_run_folder(root, "door-open", "furl_scratch_rho0.05", 2, [0] * 8, budget=4000)
+    write_run_folder(root, "push", "furl_scratch_rho0.05", 0, [0, 0, 1, 0, 1, 0, 0, 0], budget=4000)
+    write_run_folder(root, "push", "furl_scratch_rho0.05", 1, [0, 0, 1, 1, 1, 1, 1, 1], budget=4000)
 
     return root
 
@@ -276,8 +238,8 @@ def full_runs(tmp_path_factory):
     root = tmp_path_factory.mktemp("full") / "runs"
     for task, budget in paper_budgets().items():
         n = budget // 500
-        make_run(root, task, "sac", 0, [0] * (n - 2) + [1, 0] + [1] * (1000 - n), budget=500_000,
-                 args={"preload_positives": "p.npz"})
+        write_run_folder(root, task, "sac", 0, [0] * (n - 2) + [1, 0] + [1] * (1000 - n), budget=500_000,
+                         args={"preload_positives": "p.npz"})
     return root
 
 
@@ -303,10 +265,10 @@ def test_short_runs_are_marked_in_the_table_and_on_the_console(tmp_path, capsys)
     """door-open's budget is 200k (episode 400). A run of 200 episodes (100k steps) is scored at its last episode:
     marked short, by how much, and listed on the console; a run of 400 episodes is not."""
     root = tmp_path / "runs"
-    make_run(root, "door-open", "sac", 0, [0] * 198 + [1, 1], budget=100_000)  # RAS at episode 200: 100%
-    make_run(root, "door-open", "sac", 1, [0] * 398 + [1, 0], budget=200_000)  # RAS at episode 400: 50%
-    make_run(root, "door-open", "furl_rho1.0", 0, [0] * 400, budget=200_000)
-    make_run(root, "door-open", "furl_scratch_rho0.05", 0, [0] * 4)  # Table I: TTFS only, no RAS to mark
+    write_run_folder(root, "door-open", "sac", 0, [0] * 198 + [1, 1], budget=100_000)  # RAS at episode 200: 100%
+    write_run_folder(root, "door-open", "sac", 1, [0] * 398 + [1, 0], budget=200_000)  # RAS at episode 400: 50%
+    write_run_folder(root, "door-open", "furl_rho1.0", 0, [0] * 400, budget=200_000)
+    write_run_folder(root, "door-open", "furl_scratch_rho0.05", 0, [0] * 4)  # Table I: TTFS only, no RAS to mark
     text = report.main(["--runs", str(root), "--out", str(tmp_path / "out"), "--window", "2", "--no-figures"])
     assert table_row(text, "SAC (`sac`)")[0] == "75.0 (short: 100k-200k of 200k, 1/2 seeds)"
     assert table_row(text, "SAC (`sac`)")[1].endswith("(short runs)")
@@ -320,8 +282,8 @@ def test_cells_at_different_steps_are_marked_and_not_bold(tmp_path):
     """--budget run: SAC's runs are 4 episodes (2k steps), FuRL's 8 (4k); each cell says its step and no column is
     bold. At --budget 2000 both are scored at 2k: bold again."""
     root = tmp_path / "runs"
-    make_run(root, "door-open", "sac", 0, [0, 0, 1, 1], budget=2000)  # w=2 at episode 4: 100%
-    make_run(root, "door-open", "furl_rho1.0", 0, [0, 0, 1, 0, 0, 0, 0, 1], budget=4000)  # at episode 8: 50%
+    write_run_folder(root, "door-open", "sac", 0, [0, 0, 1, 1], budget=2000)  # w=2 at episode 4: 100%
+    write_run_folder(root, "door-open", "furl_rho1.0", 0, [0, 0, 1, 0, 0, 0, 0, 1], budget=4000)  # at episode 8: 50%
     text = report.main(["--runs", str(root), "--out", str(tmp_path / "out"), "--window", "2", "--budget", "run",
                         "--no-figures"])
     assert table_row(text, "SAC (`sac`)")[:2] == ["100.0 (at 2k)", "100.0 (1/6 tasks)"]
@@ -336,8 +298,8 @@ def test_a_row_of_runs_of_different_lengths_is_marked(tmp_path):
     """--budget run, one row: door-open's run is 4 episodes (2k steps), push's 8 (4k); its cells and Avg say so.
     At --budget 2000 both are scored at 2k: no mark."""
     root = tmp_path / "runs"
-    make_run(root, "door-open", "sac", 0, [0, 0, 1, 1], budget=2000)  # w=2 at episode 4: 100%
-    make_run(root, "push", "sac", 0, [0, 0, 0, 0, 0, 0, 1, 0], budget=4000)  # at episode 8: 50%
+    write_run_folder(root, "door-open", "sac", 0, [0, 0, 1, 1], budget=2000)  # w=2 at episode 4: 100%
+    write_run_folder(root, "push", "sac", 0, [0, 0, 0, 0, 0, 0, 1, 0], budget=4000)  # at episode 8: 50%
     text = report.main(["--runs", str(root), "--out", str(tmp_path / "out"), "--window", "2", "--budget", "run",
                         "--no-figures"])
     assert table_row(text, "SAC (`sac`)")[:3] == ["100.0 (at 2k)", "50.0 (at 4k)",
@@ -373,9 +335,7 @@ def test_setting_name_from_the_script_and_its_flags():
 def test_setting_name_gives_every_launcher_row_its_exp_name():
     """Each row of benchmark/experiments.py, run by hand with the same script and flags but no --exp-name (so under
     the script's file name), gets the exp name the launcher gives it."""
-    spec = importlib.util.spec_from_file_location("experiments", ROOT / "benchmark" / "experiments.py")
-    experiments = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(experiments)
+    experiments = load_script("benchmark/experiments.py")
     checked = 0
     for experiment in experiments.EXPERIMENTS.values():
         for row in experiment.rows:
@@ -398,11 +358,13 @@ def test_runs_under_default_exp_names_fill_the_rows(tmp_path):
     ablations' file names, in the rows their flags make."""
     root = tmp_path / "runs"
     stage2 = {"preload_positives": "positives/door-open__0.npz", "num_preload": 50}
-    make_run(root, "door-open", "sac_baseline", 0, [0, 0, 1, 1], args=stage2)  # w=2: 100%
-    make_run(root, "door-open", "sac_baseline", 1, [0, 0, 0, 1])  # no positives preloaded: 50%
-    make_run(root, "door-open", "sac_fudrl", 0, [0, 0, 1, 0], args={"rho": 0.05, "lam": 80.0, **stage2})  # 50%
-    make_run(root, "door-open", "sac_fudrl_dir_only", 0, [0, 0, 0, 0], args={"rho": 0.05, "lam": 30.0, **stage2})
-    make_run(root, "door-open", "sac_furl", 0, [0, 1, 0, 0], args={"rho": 0.05})  # TTFS 2
+    write_run_folder(root, "door-open", "sac_baseline", 0, [0, 0, 1, 1], args=stage2)  # w=2: 100%
+    write_run_folder(root, "door-open", "sac_baseline", 1, [0, 0, 0, 1])  # no positives preloaded: 50%
+    write_run_folder(root, "door-open", "sac_fudrl", 0, [0, 0, 1, 0],
+                     args={"rho": 0.05, "lam": 80.0, **stage2})  # 50%
+    write_run_folder(root, "door-open", "sac_fudrl_dir_only", 0, [0, 0, 0, 0],
+                     args={"rho": 0.05, "lam": 30.0, **stage2})
+    write_run_folder(root, "door-open", "sac_furl", 0, [0, 1, 0, 0], args={"rho": 0.05})  # TTFS 2
     text = report.main(["--runs", str(root), "--out", str(tmp_path / "out"), "--window", "2", "--budget", "2000",
                         "--no-figures"])
     table3 = text.split("### Table III")[1].split("###")[0]
@@ -427,10 +389,10 @@ def test_fig4_title_legend_band_and_hidden_curves(tmp_path):
     """Fig. 4 on door-open, w=2: SAC with two seeds, FuRL rho=1.0 and FuD-RL lam=80 with one seed each and the
     same successes (so the same curve)."""
     root = tmp_path / "runs"
-    make_run(root, "door-open", "sac", 0, [0, 0, 0, 0])  # RAS 0, 0, 0, 0
-    make_run(root, "door-open", "sac", 1, [1, 1, 1, 1])  # RAS 100 at every episode; TTFS episode 1, step 500
-    make_run(root, "door-open", "furl_rho1.0", 0, [0, 1, 0, 0])
-    make_run(root, "door-open", "fudrl_rho0.05_lam80", 0, [0, 1, 0, 0])
+    write_run_folder(root, "door-open", "sac", 0, [0, 0, 0, 0])  # RAS 0, 0, 0, 0
+    write_run_folder(root, "door-open", "sac", 1, [1, 1, 1, 1])  # RAS 100 at every episode; TTFS episode 1, step 500
+    write_run_folder(root, "door-open", "furl_rho1.0", 0, [0, 1, 0, 0])
+    write_run_folder(root, "door-open", "fudrl_rho0.05_lam80", 0, [0, 1, 0, 0])
     fig = report.curves_figure(settings_of(root), report.FIG4_EXPS, ["door-open"], 2, "Fig. 4", max_cols=1)
     ax = fig.axes[0]
     title = " ".join(fig._suptitle.get_text().split())  # wrapped to the figure's width
@@ -456,7 +418,7 @@ def test_fig4_title_legend_band_and_hidden_curves(tmp_path):
 
 def test_only_the_kits_sac_is_called_sac_in_green(tmp_path):
     root = tmp_path / "runs"
-    make_run(root, "door-open", "sac_baseline", 0, [0, 0, 1, 1])  # no positives: it keeps its name
+    write_run_folder(root, "door-open", "sac_baseline", 0, [0, 0, 1, 1])  # no positives: it keeps its name
     fig = report.curves_figure(settings_of(root), ["sac_baseline"], ["door-open"], 2, "Other settings")
     assert "SAC in green" not in fig._suptitle.get_text()
     assert fig.axes[0].get_lines()[0].get_color() != "tab:green"
@@ -465,8 +427,8 @@ def test_only_the_kits_sac_is_called_sac_in_green(tmp_path):
 
 def test_fig3_says_no_success(tmp_path):
     root = tmp_path / "runs"
-    make_run(root, "door-open", "furl_scratch_rho0.05", 0, [0, 1, 0, 0])
-    make_run(root, "door-open", "furl_scratch_rho0.05", 1, [0, 0, 0, 0, 0, 0])
+    write_run_folder(root, "door-open", "furl_scratch_rho0.05", 0, [0, 1, 0, 0])
+    write_run_folder(root, "door-open", "furl_scratch_rho0.05", 1, [0, 0, 0, 0, 0, 0])
     fig = report.curves_figure(settings_of(root), [report.FIG3_EXP], ["door-open"], 2, "Fig. 3", per_seed=True)
     ax = fig.axes[0]
     legend = [t.get_text() for t in ax.get_legend().get_texts()]
@@ -503,6 +465,81 @@ def test_fig6_without_a_positive_episode(tmp_path):
     fig = report.traces_figure(run, {"negative": trace([0.1, 0.2], [0.7, 0.1])}, 0.5)
     assert fig.axes[0].get_title().endswith("negative episode 1; no positive episode (the run had no success)")
     root = tmp_path / "runs"
-    make_run(root, "door-open", "fudrl_rho0.05_lam80", 0, [0, 0, 0, 0], traces={"last_failure": [0.6, 0.1]})
+    write_run_folder(root, "door-open", "fudrl_rho0.05_lam80", 0, [0, 0, 0, 0], traces={"last_failure": [0.6, 0.1]})
     text = report.main(["--runs", str(root), "--out", str(tmp_path / "out"), "--window", "2", "--no-figures"])
     assert "positive episode: none (the run had no success), negative episode: 1" in text
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# A sweep folder that holds broken runs
+
+
+@pytest.fixture
+def sweep(tmp_path):
+    """Good runs of `sac`, w = 2 at 2,000 steps (episodes 3 and 4; RAS = their mean):
+    door-open seed 0 [0, 1, 1, 0] -> 0.5, seed 1 [0, 0, 1, 1] -> 1.0: 75.0
+    push seed 0, unfinished, [0, 1, 1] and a last row cut short (dropped): episode 3 ends closest to 2,000,
+        episodes 2 and 3 -> 1.0: 100.0
+    Avg 87.5. Every broken run succeeds in every episode: were one read, door-open would not be 75.0."""
+    root = tmp_path / "runs"
+    write_run_folder(root, "door-open", "sac", 0, [0, 1, 1, 0])
+    write_run_folder(root, "door-open", "sac", 1, [0, 0, 1, 1])
+    rows = "\n".join(",".join(map(str, r)) for r in [EPISODE_COLUMNS, *episode_rows([0, 1, 1])])
+    write_run_folder(root, "push", "sac", 0, [0, 1, 1], finished=False, csv_text=rows + "\n2000,4,0,,-5")
+    broken = {
+        "half-written summary": write_run_folder(root, "door-open", "sac", 2, [1, 1, 1, 1]),
+        "summary, no episodes.csv": write_run_folder(root, "door-open", "sac", 3, [1, 1, 1, 1], csv_text=""),
+        "half row": write_run_folder(root, "door-open", "sac", 4, [1, 1, 1, 1], csv_text="\n".join(
+            ",".join(map(str, r)) for r in [EPISODE_COLUMNS, *episode_rows([1, 1, 1])]) + "\n2000,4,1\n"),
+        "cut at a row boundary": write_run_folder(root, "door-open", "sac", 5, [1, 1, 1, 1], csv_text="\n".join(
+            ",".join(map(str, r)) for r in [EPISODE_COLUMNS, *episode_rows([1, 1])]) + "\n"),
+    }
+    summary = broken["half-written summary"] / "summary.json"
+    summary.write_text(summary.read_text()[:40])
+    for name, content in (("tensorboard_export", '{"loss": [0.5, 0.25]}'), ("a_list", "[1, 2]")):
+        (root / name).mkdir()
+        (root / name / "summary.json").write_text(content)
+    (root / "other_tool").mkdir()
+    (root / "other_tool" / "episodes.csv").write_text("episode,reward\n1,3.0\n")
+    return root
+
+
+def test_report_skips_broken_folders_and_reports_the_rest(sweep, tmp_path, capsys):
+    text = report.main(["--runs", str(sweep), "--out", str(tmp_path / "out"), "--window", "2", "--budget", "2000",
+                        "--no-figures"])
+    row = next(line for line in text.splitlines() if line.startswith("| SAC (`sac`)"))
+    # push's run stopped at step 1,500 of the 2,000 it is scored at: marked short, and the average with it
+    assert [c.strip() for c in row.strip("|").split("|")][1:] == ["75.0", "100.0 (short: 1.5k of 2k)",
+                                                                  "87.5 (2/6 tasks) (short runs)", "1-2"]
+    assert "- `push__sac__0__1700000000`: 3 episodes, last step 1500" in text
+    assert "Skipped: 7 folders that could not be read as runs" in text
+    assert "Skipped: 7 folders" in (tmp_path / "out" / "report.md").read_text()
+
+    err = capsys.readouterr().err.strip().splitlines()
+    warnings = [line for line in err if line.startswith("warning: skipped ")]
+    reasons = {
+        "door-open__sac__2__1700000000": "summary.json is not valid JSON (JSONDecodeError:",
+        "door-open__sac__3__1700000000": "no episodes.csv beside its summary.json",
+        "door-open__sac__4__1700000000": "episodes.csv row 5 is cut short or not numbers ('2000,4,1')",
+        "door-open__sac__5__1700000000": "episodes.csv holds 2 episodes, summary.json says 4",
+        "tensorboard_export": "summary.json is not a run summary (no args with task, exp_name and seed)",
+        "a_list": "summary.json is not a run summary",
+        "other_tool": "neither summary.json nor a run-folder name",
+    }
+    assert len(warnings) == len(reasons) == 7, err
+    for folder, reason in reasons.items():
+        assert any(line.startswith(f"warning: skipped {sweep / folder}: {reason}") for line in warnings), folder
+    assert err[-1] == "skipped 7 of 10 folders: not readable runs (see the warnings above)"
+
+
+@pytest.mark.slow  # a process of its own
+def test_report_of_only_broken_folders_is_one_error(tmp_path):
+    (tmp_path / "runs" / "x").mkdir(parents=True)
+    (tmp_path / "runs" / "x" / "summary.json").write_text('{"args": ')
+    proc = run_python(ROOT / "benchmark" / "report.py", "--runs", tmp_path / "runs", "--out", tmp_path / "out",
+                      "--no-figures", timeout=120)
+    assert proc.returncode == 1 and "Traceback" not in proc.stderr
+    lines = proc.stderr.strip().splitlines()
+    assert lines[0].startswith(f"warning: skipped {tmp_path / 'runs' / 'x'}: summary.json is not valid JSON")
+    assert lines[1:] == [f"error: no run folders (episodes.csv or summary.json) under {tmp_path / 'runs'} that can "
+                         "be read (1 skipped)"]

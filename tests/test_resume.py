@@ -29,7 +29,7 @@ import pytest
 import torch
 import tyro
 
-from conftest import ABLATION_SCRIPTS, LOG_EVERY, REFERENCE, ROOT, read_episodes, run_python
+from conftest import ABLATION_SCRIPTS, LOG_EVERY, REFERENCE, ROOT, read_episodes, run_python, tree
 
 CHAINS = list(REFERENCE)
 LOSSES = {  # the logged losses of each script: all of them depend on the restored networks, buffers and RNGs
@@ -83,10 +83,6 @@ def one_line_error(capsys, call) -> str:
     lines = capsys.readouterr().err.strip().splitlines()
     assert lines == [f"error: {e.value}"]
     return lines[0]
-
-
-def tree(root: Path) -> dict:
-    return {str(p): (p.stat().st_size, p.stat().st_mtime_ns) for p in [root, *root.rglob("*")]}
 
 
 # ---------------------------------------------------------------------------------------------------------------

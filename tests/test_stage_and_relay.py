@@ -16,7 +16,7 @@ import torch.nn.functional as F
 
 import sac_fudrl as sd
 import sac_furl as sf
-from conftest import without_rendering
+from conftest import first_component, without_rendering
 from fudrl_utils import tower
 
 CPU = torch.device("cpu")
@@ -35,11 +35,6 @@ def end_episode(module, positives, negatives, frames: torch.Tensor, success: lis
 
 def successes_at(steps) -> list:
     return [t in steps for t in range(T)]
-
-
-def first_component(x, text):
-    """A fake r_P(s, g): the first component of s."""
-    return x[:, 0]
 
 
 def first_of_change(s, delta, d):

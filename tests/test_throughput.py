@@ -1,19 +1,11 @@
 """benchmark/throughput.py: the device check dry run's quick run, the timers' bookkeeping, the positives file."""
-import importlib.util
 import json
-import sys
-from pathlib import Path
 
 import pytest
 
-ROOT = Path(__file__).resolve().parents[1]
-if str(ROOT) not in sys.path:
-    sys.path.insert(0, str(ROOT))
+from conftest import load_script
 
-
-spec = importlib.util.spec_from_file_location("throughput", ROOT / "benchmark" / "throughput.py")
-throughput = importlib.util.module_from_spec(spec)
-spec.loader.exec_module(throughput)
+throughput = load_script("benchmark/throughput.py")
 
 COLUMNS = ["config", "device", "stage", "VLM dtype", "steps/s", "total ms", "env", "render", "VLM", "VLM alone", "act",
            "SAC", "upd/step", "heads", "buffer", "other", "learn%", "max RSS MB", "CUDA peak MB", "B/trans",

@@ -8,7 +8,6 @@ clip-anytorch; its `clip/__init__.py` imports pkg_resources, so `clip/model.py` 
 same way and check that the script's loader gives the same embeddings as the model they came from.
 """
 import importlib.machinery
-import importlib.util
 import socket
 import threading
 
@@ -17,7 +16,7 @@ import pytest
 import torch
 
 import sac_furl as sf
-from conftest import ROOT, run_python, run_script, start_process
+from conftest import ROOT, load_script, run_python, run_script, start_process
 from fudrl_utils import records, weights
 
 CPU = torch.device("cpu")
@@ -27,11 +26,7 @@ CLIP_STD = (0.26862954, 0.26130258, 0.27577711)
 
 
 def openai_clip_module():
-    path = importlib.machinery.PathFinder.find_spec("clip").submodule_search_locations[0] + "/model.py"
-    spec = importlib.util.spec_from_file_location("openai_clip_model", path)
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
+    return load_script(importlib.machinery.PathFinder.find_spec("clip").submodule_search_locations[0] + "/model.py")
 
 
 OPENAI_ARCHS = {

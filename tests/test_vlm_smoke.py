@@ -150,17 +150,24 @@ def test_scratch_run_is_stage1_with_relay(runs, config):
     assert (summary["positive_frames"], summary["negative_frames"]) == (0, 500)  # the failed episode: negatives
 
 
+def head_loss_tags(run, stage: int, directional: bool) -> list:
+    """Asserts that the run logs its heads' losses of `stage` at every logged step and none of the other stage's
+    (and, without a directional stream, no directional tag at all); returns the run's tags."""
+    tags, other = run.tags(), 3 - stage
+    assert [s for s, _ in run.scalars(f"losses/head_positional_stage{stage}")] == run.spec.logged_steps
+    assert f"losses/head_positional_stage{other}" not in tags
+    if directional:
+        assert [s for s, _ in run.scalars(f"losses/head_directional_stage{stage}")] == run.spec.logged_steps
+        assert f"losses/head_directional_stage{other}" not in tags
+    else:
+        assert not any("directional" in t for t in tags)
+    return tags
+
+
 @pytest.mark.parametrize("config", SCRATCH)
 def test_scratch_run_logs_stage1_head_losses(runs, config):
     run = runs.get(config)
-    tags = run.tags()
-    assert [s for s, _ in run.scalars("losses/head_positional_stage1")] == run.spec.logged_steps
-    assert "losses/head_positional_stage2" not in tags
-    if config == "fudrl_scratch":
-        assert [s for s, _ in run.scalars("losses/head_directional_stage1")] == run.spec.logged_steps
-        assert "losses/head_directional_stage2" not in tags
-    else:
-        assert not any("directional" in t for t in tags)
+    tags = head_loss_tags(run, 1, directional=config == "fudrl_scratch")
     for tag in ("losses/qf_loss", "losses/actor_loss", "losses/alpha", "charts/episodic_success", "charts/ras",
                 "charts/SPS"):
         assert tag in tags, tag
@@ -299,14 +306,8 @@ def test_preload_run_starts_in_stage2_with_relay_off(runs, config):
 @pytest.mark.parametrize("config", PRELOAD)
 def test_preload_run_logs_stage2_head_losses(runs, config):
     run = runs.get(config)
-    tags = run.tags()
-    assert [s for s, _ in run.scalars("losses/head_positional_stage2")] == run.spec.logged_steps
-    assert "losses/head_positional_stage1" not in tags
-    if config == "furl_preload":
-        assert not any("directional" in t for t in tags)
-    else:
-        assert [s for s, _ in run.scalars("losses/head_directional_stage2")] == run.spec.logged_steps
-        assert "losses/head_directional_stage1" not in tags
+    tags = head_loss_tags(run, 2, directional=config != "furl_preload")
+    if config != "furl_preload":
         for tag in ("rewards/r_D_mean", "rewards/r_D_high_count", "rewards/r_D_high_frac", "rewards/r_D_batch_mean"):
             assert tag in tags, tag
 
