@@ -615,8 +615,8 @@ class RankingBuffer:
         for name, value in batch.items():
             self.data[name][idx] = value[n - keep :].to(self.data[name].dtype)
         self.ptr, self.count = (self.ptr + n) % self.size, self.count + n
-        if "valid" in self.data:  # one host sync per episode end
-            self.valid_rows = self.data["valid"][: len(self)].nonzero().squeeze(1)
+        if "valid" in self.data and len(rows := self.data["valid"][: len(self)].nonzero().squeeze(1)):  # a host sync
+            self.valid_rows = rows  # a ring refilled without anchors keeps the last ones' rows: Stage 2 is for good
 
     def sample(self, batch_size: int) -> dict:
         if "valid" in self.data:
@@ -822,7 +822,7 @@ def main(args: Args) -> dict:
     if preload is not None:
         preload_episodes(preload, rb, ep, positives, negatives, s_g, args)
     stage = stage_of(positives)  # for good, once it is 2
-    relay_on = args.relay and len(positives) < args.relay_off_positives
+    relay_on = args.relay and positives.count < args.relay_off_positives
     obs = reset_episode(env, render, vlm, rb, ep)
     relay_freq, frames, episode = random.choice(RELAY_FREQS), [], 0
 
@@ -869,7 +869,7 @@ def main(args: Args) -> dict:
             # ALGO LOGIC: the episode's frames go to the positive or negative ring; Stage 2 and relay-off are for good
             add_episode_to_ranking_buffers(ep, positives, negatives, args)
             stage = stage_of(positives)
-            relay_on = relay_on and len(positives) < args.relay_off_positives
+            relay_on = relay_on and positives.count < args.relay_off_positives  # frames stored, the ring's size aside
             episode += 1
             if log_episode(run, args, ep, global_step + 1, stage, relay_on, frames):
                 break

@@ -53,6 +53,11 @@ print(mujoco.Renderer.__name__, a.shape, a.dtype, int(a.std() > 10), int(np.abs(
                             timeout=120) for env in (script_process.stand_in_env(SUBPROCESS_ENV), SUBPROCESS_ENV)]
     assert fresh[0].stdout.split() == ["script_process", "StandInRenderer"], fresh[0].stderr
     assert fresh[1].stdout.split() == ["mujoco.renderer", "Renderer"], fresh[1].stderr
+    # an interpreter that never imports mujoco (a library's `python -c` probe, which inherits PYTHONPATH) does not
+    # import it either: the stand-in comes in with the script's own import
+    idle = subprocess.run([sys.executable, "-c", "import sys; print('mujoco' in sys.modules)"], cwd=ROOT,
+                          env=script_process.stand_in_env(SUBPROCESS_ENV), capture_output=True, text=True, timeout=120)
+    assert idle.stdout.split() == ["False"], idle.stderr
 
 
 @pytest.mark.slow  # processes of their own
