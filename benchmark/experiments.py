@@ -5,7 +5,10 @@ steps). Stage 1 saves the positive episodes of each task and seed to POSITIVES/{
 protocol of Tables II-VII preloads the file of the same task and seed. Columns shared between tables are one
 setting run once: Table IV's task-specific column and Table VII's concatenated one are table3's
 fudrl_rho0.05_lam80; Table V's "with r_P" column and Table VI's (0.05, 80) are table4's fudrl_generic_rho0.05_lam80
-(table6 lists it too; with --skip-done it is not run twice).
+(table6 lists it too), and Table III's FuRL at rho 1.0 is table2's furl_rho1.0 (table3 lists it too). A shared run
+is run once: the launcher leaves out a run that a Slurm job of yours has queued or running, and --skip-done one
+that has finished. A Stage-1 run that comes short of its positives keeps its checkpoint.pt, so that it can be
+continued with a larger budget (`benchmark/launch.py positives` prints the command).
 """
 from dataclasses import dataclass
 from typing import Optional

@@ -413,9 +413,10 @@ class Checkpointer:
         print(f"resumed at step {ckpt['loop']['global_step']:,} (episode {ckpt['loop']['log_rows']})")
         return ckpt["loop"]
 
-    def finish(self, global_step: int, loop: dict) -> None:
-        """At the end: keep a checkpoint to extend the run later (--keep-checkpoint), or remove it; save the agent."""
-        if self.args.keep_checkpoint:
+    def finish(self, global_step: int, loop: dict, keep: bool = False) -> None:
+        """At the end: keep a checkpoint to extend the run later (--keep-checkpoint, or `keep`), or remove it; save
+        the agent."""
+        if self.args.keep_checkpoint or keep:
             self.save(global_step, loop)
         else:
             (self.run_dir / CHECKPOINT).unlink(missing_ok=True)

@@ -110,20 +110,24 @@ class Run:
                 self.preemption.exit(self.dir, self.log, self.writer, *self.to_close)
 
     def finish(self, extra: Optional[dict] = None) -> dict:
-        """The end: the last checkpoint or agent.pt, summary.json, and the closing line."""
+        """The end: the last checkpoint or agent.pt, summary.json, and the closing line. A Stage 1 that came short of
+        --stop-after-successes keeps its checkpoint, so that `--resume RUN_DIR --total-timesteps N` can complete it."""
         self.preemption.release()
-        self.checkpointer.finish(self.steps_done, self.state())
+        extra = {**self.start, **(extra or {})}
+        saved, asked = len(self.positives_writer.episodes) if self.positives_writer else 0, None
+        if self.positives_writer is not None:
+            asked = self.args.stop_after_successes
+            extra.update(positives_saved=saved, positives_asked=asked)
+        short = asked is not None and saved < asked
+        self.checkpointer.finish(self.steps_done, self.state(), keep=short)
         for thing in self.to_close:
             thing.close()
         wall_time, sps = self.progress.elapsed(), self.progress.rate(self.steps_done)
-        extra = {**self.start, **(extra or {})}
-        if self.positives_writer is not None:
-            saved, asked = len(self.positives_writer.episodes), self.args.stop_after_successes
-            extra.update(positives_saved=saved, positives_asked=asked)
-            if asked is not None and saved < asked:
-                where = f"are in {self.args.save_positives}" if saved else "were saved: no positives file was written"
-                print(f"warning: Stage 1 came short: {saved} of the {asked} successful episodes asked for {where} "
-                      "(the budget ran out first)")
+        if short:
+            where = f"are in {self.args.save_positives}" if saved else "were saved: no positives file was written"
+            print(f"warning: Stage 1 came short: {saved} of the {asked} successful episodes asked for {where} "
+                  f"(the budget ran out first); its checkpoint is kept: continue with --resume {self.dir} "
+                  "--total-timesteps N")
         summary = records.write_summary(self.dir, self.args, self.log, sps, wall_time, extra)
         self.log.close()
         self.writer.close()

@@ -177,10 +177,19 @@ CHEAP = ("--gpus-per-task", "0", "--cpus", "1", "--mem", "400M", "--tasks", "doo
 # every 30 s); the preempted run is paused from step PAUSE_AT on until it comes. Updates from step 400 on, so that
 # they run before the stop, and the episode that ends at step 500 depends on the restored state.
 PREEMPTED_BUDGET, PAUSE_AT = 600, 450
+# (f) A run that stops on SIGTERM as the scripts do (exit 143), started by the array task as its interpreter
+# (--python): a task allowed one requeue, signalled at each start (scancel --signal=TERM --batch, what the time
+# limit's --signal=B:TERM sends) is requeued once, then not again.
+STOPPING_RUN = """#!/bin/bash
+trap 'echo "run: SIGTERM, checkpoint written"; exit 143' TERM
+echo "run: started"
+for i in $(seq 600); do sleep 0.1; done
+echo "run: not stopped"
+"""
 
 
 class Scenario:
-    """The submissions (a)-(d) on one cluster, played to the end by `play` in a thread of its own from the session's
+    """The submissions (a)-(f) on one cluster, played to the end by `play` in a thread of its own from the session's
     start (tests/conftest.py's JOBS), so that its waits overlap the rest of the suite; the tests read its record."""
 
     def __init__(self, cluster: Cluster, root: Path):
@@ -221,21 +230,45 @@ class Scenario:
                                        "--extra", f"{TRAIN} --learning-starts 50")}
         for name, proc in procs.items():
             self.finish(name, proc)
-        # right after Stage 1, before its positives exist: the Stage-2 table waits for both Stage-1 jobs
+        # right after Stage 1: the Stage-2 table waits for both Stage-1 jobs, seed 0's positives missing, seed 1's
+        # there but partial, as Stage 1 leaves its file while it runs (it rewrites it after each success) or as a
+        # resumed pair finds it (the file goes before the run starts: a new run would refuse it)
+        partial = self.pos / "door-open__1.npz"
+        partial.parent.mkdir(parents=True, exist_ok=True)
+        partial.write_bytes(b"the successful episodes so far")
         self.stage2_out = self.finish("stage2", self.launch(
             "table7", "--seeds", 0, 1, "--num-positives", 1, "--budget", 150,
             "--extra", f"{TRAIN} --learning-starts 100"))
+        partial.unlink()
         self.stage2_queued = self.cluster.run("squeue", "-h", "-j", self.jobs["stage2"], "-o", "%T|%r|%E").stdout
+        # (e) Stage 1 submitted again while queued: nothing submitted
+        queue = self.cluster.run("squeue", "-h", "-o", "%A").stdout.split()
+        self.again = self.launch("stage1", "--seeds", 1, "--num-positives", 1, "--budget", 60,
+                                 "--extra", f"{TRAIN} --learning-starts 50").communicate(timeout=600)
+        self.again_queue = queue, self.cluster.run("squeue", "-h", "-o", "%A").stdout.split()
+        # (f) the requeue cap, with the --setup line and an sbatch option passed through
+        run = self.root / "stopping_run"
+        run.write_text(STOPPING_RUN)
+        run.chmod(0o755)
+        self.finish("capped", self.launch("table1", "--seeds", 2, "--python", run, "--time", 2, "--signal-lead", 60,
+                                          "--max-requeues", 1, "--setup", "echo setup: $SLURM_JOB_NAME",
+                                          "--sbatch", "comment=requeue-cap", output_dir=self.root / "capped"))
         self.cluster.run("scontrol", "update", "PartitionName=debug", "State=UP")
 
     def watch(self, timeout: float = 600) -> None:
         """Until every job has ended: (b) the preempted run's first start is paused (SIGSTOP) once it has printed step
         PAUSE_AT, and goes on (SIGCONT) once the time limit's SIGTERM, passed on by its job, is pending; after its first
         checkpointed stop its limit is raised, so that the restart is not preempted again. (c) The cancelled run gets
-        scancel 2 s after its run folder appears. `self.paused` says what happened to (b)."""
+        scancel 2 s after its run folder appears. (f) The capped task gets SIGTERM at each start of its run.
+        `self.paused` says what happened to (b)."""
         out = self.runs / "slurm" / f"fudrl-table1_{self.jobs['preempt']}_0.out"
         self.paused, pid, raised, cancelled, end = [], 0, False, None, time.time() + timeout  # pid -1: ended unpaused
+        capped, signalled = self.root / "capped" / "slurm" / f"fudrl-table1_{self.jobs['capped']}_0.out", 0
         while time.time() < end:
+            starts = capped.read_text().count("run: started") if capped.exists() else 0
+            if starts > signalled:
+                self.cluster.run("scancel", "--signal=TERM", "--batch", f"{self.jobs['capped']}_0", check=False)
+                signalled = starts
             log = out.read_text() if out.exists() else ""
             if not raised and "checkpoint written" in log:
                 self.cluster.run("scontrol", "update", f"JobId={self.jobs['preempt']}_0", "TimeLimit=10")
@@ -267,8 +300,9 @@ class Scenario:
                                    for t in tasks)
 
     def play(self) -> "Scenario":
-        """(a)-(c) submitted and watched to their end, then (d): --skip-done of three of them submits nothing. The
-        record: `records` (scontrol's of each job), `skip_done` (the launcher's outputs), `queue_before`/`_after`."""
+        """(a)-(c) and (f) submitted and watched to their end, with (e) Stage 1 submitted again while queued, then
+        (d): --skip-done of three of them submits nothing. The record: `records` (scontrol's of each job), `again` and
+        `skip_done` (the launcher's outputs), `again_queue`, `queue_before`/`_after`."""
         self.submit_all()
         self.watch()
         self.records = {name: self.job(job_id) for name, job_id in self.jobs.items()}
@@ -293,8 +327,8 @@ class Scenario:
 
     def log(self, name: str, task: int) -> str:
         experiment = {"preempt": "table1", "reference": "table1", "cancel": "table1", "expert": "stage1-expert",
-                      "stage1": "stage1", "stage2": "table7"}[name]
-        root = self.ref if name == "reference" else self.runs
+                      "stage1": "stage1", "stage2": "table7", "capped": "table1"}[name]
+        root = {"reference": self.ref, "capped": self.root / "capped"}.get(name, self.runs)
         return (root / "slurm" / f"fudrl-{experiment}_{self.jobs[name]}_{task}.out").read_text()
 
 

@@ -1,8 +1,10 @@
 """benchmark/launch.py and benchmark/experiments.py: the commands of each experiment against the paper's protocol
 (runs per table, flags, exp names), flag routing by what each script takes, per-task texts, --skip-done and resume,
-local runs, the Slurm job script, the array task's preemption and requeue (with stand-in squeue / scontrol), the
-Stage-2 dependency on a queued Stage 1 (with stand-in squeue / sbatch) and Stage 1's positives report. The same
-paths on a real Slurm cluster: tests/test_slurm_cluster.py."""
+local runs, the Slurm job script and its options, the array task's preemption, requeue and its cap (with stand-in
+squeue / scontrol), the Stage-2 dependency on a queued or running Stage 1, runs left out because a job has them
+queued, the partition's limits (with stand-in squeue / sbatch / sinfo) and Stage 1's positives report with the
+commands that complete a short pair. The same paths on a real Slurm cluster: tests/test_slurm_cluster.py; the
+completing commands run at toy scale in tests/test_launch_positives.py."""
 import importlib.util
 import json
 import os
@@ -94,8 +96,7 @@ def test_runs_of_each_experiment_follow_the_paper(commands, name):
     assert sorted((c["--task"], c["--seed"], c["--exp-name"]) for c in cmds) == sorted(
         (t, s, row[1]) for t in TASKS for s in SEEDS for row in ROWS[name])
     assert all(c["--total-timesteps"] == "500000" and c["--output-dir"] == "runs" for c in cmds)
-    python = ".venv/bin/python" if (ROOT / ".venv" / "bin" / "python").exists() else "python"
-    assert all(c["python"] == python for c in cmds)
+    assert all(c["python"] == sys.executable for c in cmds)  # the launcher's own interpreter
     for c in cmds:
         if name in STAGE2:  # the Stage-2 protocol: the same task and seed's 50 positive trajectories
             assert c["--preload-positives"] == f"positives/{c['--task']}__{c['--seed']}.npz"
@@ -105,8 +106,9 @@ def test_runs_of_each_experiment_follow_the_paper(commands, name):
         if name == "stage1":  # stops after 50 successes and saves them where the Stage-2 tables look
             assert c["--save-positives"] == f"positives/{c['--task']}__{c['--seed']}.npz"
             assert c["--stop-after-successes"] == "50"
-        else:
+        else:  # a short Stage-1 run keeps its checkpoint by itself (training_run); no run asks to keep one
             assert "--save-positives" not in c
+        assert "--keep-checkpoint" not in c
 
 
 def test_exp_names_are_one_setting_each_and_known_to_the_report(commands):
@@ -178,6 +180,37 @@ def test_extra_goes_to_the_scripts_that_take_it(launch):
     (("table1", "--tasks", "push", "--goal-texts", "puhs=push it"),
      "error: texts are given for 'puhs', which is not in --tasks (push)\n"),
     (("table1", "--goal-texts", "push"), "error: --goal-texts takes TASK=TEXT, not 'push'\n"),
+    # the flags the launcher sets itself: finished runs, --skip-done and requeues look where they point
+    (("table1", "--extra", "--output-dir /elsewhere"), "error: --extra --output-dir: the launcher sets it for each run "
+     "(finished runs, --skip-done and requeues look where it points): give --output-dir instead\n"),
+    (("table1", "--extra", "--resume runs/x"), "error: --extra --resume: the launcher sets it for each run (finished "
+     "runs, --skip-done and requeues look where it points): give --skip-done instead\n"),
+    (("stage1", "--extra", "--seed=3"), "error: --extra --seed=3: the launcher sets it for each run (finished runs, "
+     "--skip-done and requeues look where it points): give --seeds instead\n"),
+    (("table2", "--extra", "--num_preload 3"), "error: --extra --num_preload: the launcher sets it for each run "
+     "(finished runs, --skip-done and requeues look where it points): give --num-positives instead\n"),
+    (("stage1", "--extra", "--save-positives p.npz"), "error: --extra --save-positives: the launcher sets it for each "
+     "run (finished runs, --skip-done and requeues look where it points): give --positives instead\n"),
+    # the same run twice
+    (("table1", "--tasks", "push", "push-v3"), "error: --tasks push push-v3: push is given twice (each run would run "
+     "twice)\n"),
+    (("table1", "--seeds", "0", "1", "0"), "error: --seeds 0 1 0: 0 is given twice (each run would run twice)\n"),
+    # Slurm's options: a lead of 900 s before a 5-minute limit (300 s) signals the task at its start, again and again
+    (("table1", "--time", "5", "--signal-lead", "900"), "error: --signal-lead 900: between 1 and half of --time 5 "
+     "(150 s): a task signalled sooner after its start than the lead before its limit would spend its time stopping, "
+     "and requeue again and again\n"),
+    (("table1", "--signal-lead", "-60"), "error: --signal-lead -60: between 1 and half of --time 12:00:00 (21600 s): "),
+    (("table1", "--time", "2 days"), "error: --time '2 days': not a Slurm time limit above 0 (MINUTES, "
+     "HOURS:MINUTES:SECONDS, DAYS-HOURS:MINUTES:SECONDS)\n"),
+    (("table1", "--time", "0"), "error: --time '0': not a Slurm time limit above 0 "),
+    (("table1", "--mem", "8 GB"), "error: --mem '8 GB': not a Slurm memory size (8G, 8000M, 8000)\n"),
+    (("table1", "--gpus-per-task", "a40"), "error: --gpus-per-task 'a40': not N or TYPE:N (1, a40:1)\n"),
+    (("table1", "--max-requeues", "-1"), "error: --max-requeues must be 0 or more, got -1\n"),
+    (("table1", "--sbatch", "time=1:00:00"), "error: --sbatch 'time=1:00:00': give it with --time\n"),
+    (("table1", "--sbatch", "array=0-3"), "error: --sbatch 'array=0-3': the job script sets it itself\n"),
+    (("table1", "--sbatch", "comment=two words"), "error: --sbatch 'comment=two words': not KEY=VALUE or KEY (an "
+     "sbatch long option without its dashes, a value without spaces)\n"),
+    (("table1", "--setup", " "), "error: --setup takes one shell line\n"),
 ])  # fmt: skip
 def test_bad_input_is_one_line_before_anything_starts(launch, tmp_path, args, message):
     status, out, err = launch(*args, "--output-dir", tmp_path, "--python", "echo")
@@ -186,7 +219,7 @@ def test_bad_input_is_one_line_before_anything_starts(launch, tmp_path, args, me
     assert list(tmp_path.iterdir()) == []
 
 
-def test_per_task_texts(launch, tmp_path):
+def test_per_task_texts(launch, tmp_path, monkeypatch):
     texts = tmp_path / "texts.json"
     texts.write_text(json.dumps({"door-close": {"goal_text": "close a door", "baseline_text": "open door"}}))
     status, out, err = launch("table3", "--dry-run", "--tasks", "door-close", "push", "--seeds", "0",
@@ -204,6 +237,11 @@ def test_per_task_texts(launch, tmp_path):
     # the generic-baseline ablation fixes l_b: only the goal text goes to it
     status, out, _ = launch("table4", "--dry-run", "--tasks", "door-close", "--seeds", "0", "--texts-file", texts)
     assert out.strip().endswith("--num-preload 50 --goal-text 'close a door'")
+    # a relative path is read from where the command was typed, not from the repository root the launcher moves to
+    monkeypatch.chdir(tmp_path)
+    status, out, err = launch("table4", "--dry-run", "--tasks", "door-close", "--seeds", "0", "--texts-file",
+                              "texts.json")
+    assert status == 0 and out.strip().endswith("--num-preload 50 --goal-text 'close a door'"), err
     texts.write_text(json.dumps({"door-close": {"goal_text": "close a door"}}))  # no l_b for FuD-RL
     status, _, err = launch("table3", "--dry-run", "--tasks", "door-close", "--texts-file", texts)
     assert status == 2 and "task 'door-close' has no baseline text l_b for sac_fudrl.py" in err
@@ -240,6 +278,33 @@ def test_skip_done_skips_finished_runs_and_resumes_interrupted_ones(launch, tmp_
     assert status == 0 and out == "" and err.endswith("nothing to run: every run is done\n")
 
 
+def test_runs_started_in_the_same_second_are_found(launch, tmp_path):
+    """Two runs of one key started in one second: the second's folder is KEY__T_1 (the scripts' make_run_dir), the
+    newer of the two."""
+    key = "push__furl_scratch_rho0.05__{}"
+    make_dir(tmp_path, key.format(0), 1700000000, "checkpoint.pt")
+    make_dir(tmp_path, key.format(0), "1700000000_1", "summary.json")  # finished
+    make_dir(tmp_path, key.format(1), 1700000000, "checkpoint.pt")
+    newer = make_dir(tmp_path, key.format(1), "1700000000_1", "checkpoint.pt")
+    make_dir(tmp_path, key.format(2), "1700000000_x", "summary.json")  # not a run folder's name: not a run
+    status, out, err = launch("table1", "--dry-run", "--skip-done", "--tasks", "push", "--seeds", 0, 1, 2,
+                              "--output-dir", tmp_path)
+    lines = out.splitlines()
+    assert status == 0 and "skip (done): push furl_scratch_rho0.05 seed 0\n" in err
+    assert len(lines) == 2 and lines[0].endswith(f"--resume {newer}") and "--resume" not in lines[1]
+
+
+@pytest.mark.slow  # a fresh interpreter
+def test_a_closed_stdout_ends_the_dry_run_quietly(tmp_path):
+    """`launch.py ... --dry-run | head`: the reader gone before the first line (its end of the pipe closed)."""
+    read_end, write_end = os.pipe()
+    os.close(read_end)
+    proc = subprocess.run([sys.executable, str(ROOT / "benchmark" / "launch.py"), "table1", "--dry-run"],
+                          stdout=write_end, stderr=subprocess.PIPE, text=True, timeout=120)
+    os.close(write_end)
+    assert (proc.returncode, proc.stderr) == (141, "")
+
+
 def test_local_runs_print_each_command_then_run_it(launch, tmp_path):
     status, out, _ = launch("table1", "--python", "echo", "--seeds", "0", "1", "--tasks", "push", "--output-dir",
                             tmp_path)
@@ -254,6 +319,13 @@ def test_local_runs_print_each_command_then_run_it(launch, tmp_path):
     logs = sorted((tmp_path / "logs").iterdir())
     assert [p.name for p in logs] == [f"push__furl_scratch_rho0.05__{s}.log" for s in range(3)]
     assert logs[2].read_text().startswith("sac_furl.py --task push --seed 2 ")
+
+
+def test_a_missing_interpreter_stops_local_runs_in_one_line(launch, tmp_path):
+    status, out, err = launch("table1", "--python", tmp_path / "nope", "--tasks", "push", "--seeds", 0, "--output-dir",
+                              tmp_path / "runs")
+    assert (status, out, err) == (1, "", f"error: --python {tmp_path}/nope: not found (the runs' interpreter)\n")
+    assert not (tmp_path / "runs").exists()
 
 
 def test_a_failed_local_run_is_reported_at_the_end_and_the_others_run(launch, tmp_path):
@@ -274,44 +346,110 @@ def test_stage2_runs_here_need_the_positives_files(launch, tmp_path):
     status, out, err = launch(*args)
     assert status == 1 and out == ""
     assert err == (f"error: missing positives file(s) {tmp_path}/push__0.npz: run `benchmark/launch.py stage1` "
-                   "first, or point --positives at the folder that holds them\n")
+                   "first, or point --positives at the folder that holds them (`benchmark/launch.py positives`: the "
+                   "pairs Stage 1 left short, and how to complete them)\n")
     (tmp_path / "push__0.npz").write_bytes(b"")
     status, out, _ = launch(*args)
     assert status == 0 and out.count("echo sac_furl.py") == 5
 
 
-def test_slurm_job_script(launch, tmp_path):
-    status, out, _ = launch("table3", "--slurm", "--dry-run", "--partition", "gpu", "--gpus-per-task", "2", "--time",
-                            "1:00:00", "--mem", "8G", "--cpus", "3", "--max-running", "10", "--signal-lead", "90",
-                            "--output-dir", tmp_path)
-    assert out.startswith("#!/bin/bash\n")
-    for line in ["--array=0-119%10", "--partition=gpu", "--gpus-per-task=2", "--time=1:00:00", "--mem=8G",
-                 "--cpus-per-task=3", "--requeue", "--signal=B:TERM@90", "--open-mode=append",
-                 f"--output={tmp_path}/slurm/%x_%A_%a.out"]:
-        assert f"#SBATCH {line}\n" in out
-    assert out.count("# array task ") == 120 and out.count("sac_fudrl.py --task") == 72
-    assert subprocess.run(["bash", "-n"], input=out, text=True).returncode == 0
-    status, out, _ = launch("table1", "--slurm", "--dry-run", "--gpus-per-task", "0")
-    assert "#SBATCH --gpus-per-task" not in out and "#SBATCH --array=0-23\n" in out
-    assert "#SBATCH --signal=B:TERM@300\n" in out  # five minutes before the limit by default
-
-
-def fake_slurm(tmp_path: Path, squeue_out: str = "", sbatch_id: str = "78") -> dict:
-    """PATH with stand-ins: squeue prints `squeue_out`, sbatch and scontrol record their arguments."""
+def fake_slurm(tmp_path: Path, squeue_out: str = "", first_id: int = 77, sinfo_out: str = "debug*|infinite|64000\n",
+               fails: str = "") -> dict:
+    """An environment whose PATH has stand-ins for Slurm's commands; each records its arguments in
+    tmp_path/NAME.args. sbatch gives job ids from `first_id` on and queues each task of the array it submits as
+    PENDING in tmp_path/queue (lines of `squeue -r -o %F|%K|%T|%o`); squeue prints that queue, then `squeue_out`;
+    sinfo prints `sinfo_out` (partition|time limit|node memory in MB). `fails`: the command that fails as it does
+    when the controller is unreachable."""
     bin_dir = tmp_path / "bin"
     bin_dir.mkdir(exist_ok=True)
-    (bin_dir / "squeue").write_text(f"#!/bin/bash\necho \"$@\" >>{tmp_path}/squeue.args\nprintf '{squeue_out}'\n")
-    (bin_dir / "sbatch").write_text(f'#!/bin/bash\necho "$@" >>{tmp_path}/sbatch.args\necho "{sbatch_id};c"\n')
-    (bin_dir / "scontrol").write_text(f'#!/bin/bash\necho "$@" >>{tmp_path}/scontrol.args\n')
-    for f in bin_dir.iterdir():
-        f.chmod(0o755)
+    (tmp_path / "squeue.out").write_text(squeue_out)
+    (tmp_path / "sinfo.out").write_text(sinfo_out)
+    scripts = {
+        "sbatch": f'n=$(cat {tmp_path}/sbatch.count 2>/dev/null || echo 0); echo $((n + 1)) >{tmp_path}/sbatch.count\n'
+                  f'id=$(({first_id} + n)); script="${{@: -1}}"\n'
+                  'last=$(sed -n "s/^#SBATCH --array=0-\\([0-9]*\\).*/\\1/p" "$script")\n'
+                  f'for i in $(seq 0 "$last"); do echo "$id|$i|PENDING|$script" >>{tmp_path}/queue; done\n'
+                  'echo "$id;cluster"\n',
+        "squeue": f"cat {tmp_path}/queue 2>/dev/null; cat {tmp_path}/squeue.out\n",
+        "sinfo": f"cat {tmp_path}/sinfo.out\n",
+        "scontrol": "",
+    }
+    for name, body in scripts.items():
+        if name == fails:
+            body = f'echo "{name}: error: Unable to contact slurm controller (connect failure)" >&2; exit 1\n'
+        (bin_dir / name).write_text(f'#!/bin/bash\necho "$@" >>{tmp_path}/{name}.args\n{body}')
+        (bin_dir / name).chmod(0o755)
     return {**os.environ, "PATH": f"{bin_dir}:{os.environ['PATH']}"}
+
+
+def lines_of(path: Path) -> list:
+    return path.read_text().splitlines() if path.exists() else []
+
+
+def test_slurm_job_script(launch, tmp_path, monkeypatch):
+    monkeypatch.setenv("PATH", fake_slurm(tmp_path, sinfo_out="debug*|infinite|64000\ngpu|2-00:00:00|256000\n")["PATH"])
+    setup = "module load cuda/12.1 && source .venv/bin/activate"
+    status, out, err = launch("table3", "--slurm", "--dry-run", "--partition", "gpu", "--gpus-per-task", "a40:2",
+                              "--time", "1:00:00", "--mem", "8G", "--cpus", "3", "--max-running", "10", "--signal-lead",
+                              "90", "--account", "lab", "--qos", "long", "--constraint", "ampere", "--sbatch",
+                              "mail-type=END", "--sbatch", "exclusive", "--setup", setup, "--output-dir", tmp_path)
+    assert status == 0, err
+    assert out.startswith("#!/bin/bash\n")
+    for line in ["--array=0-119%10", "--partition=gpu", "--gpus-per-task=a40:2", "--time=1:00:00", "--mem=8G",
+                 "--cpus-per-task=3", "--requeue", "--signal=B:TERM@90", "--open-mode=append", "--account=lab",
+                 "--qos=long", "--constraint=ampere", "--mail-type=END", "--exclusive",
+                 f"--output={tmp_path}/slurm/%x_%A_%a.out"]:
+        assert f"#SBATCH {line}\n" in out
+    assert f"\n{{ {setup}\n}} || " in out  # in the job's shell, before the task's command
+    assert out.count("# array task ") == 120 and out.count("sac_fudrl.py --task") == 72
+    assert subprocess.run(["bash", "-n"], input=out, text=True).returncode == 0
+    # the job file and the sbatch call it would use, with no dependency (no job of yours writes the positives)
+    exec_line = next(line for line in out.splitlines() if line.startswith("exec "))
+    job = Path(shlex.split(exec_line)[-1])
+    assert job.parent == tmp_path / "slurm" and job.name.startswith("table3_") and job.suffix == ".json"
+    assert f"# job file {job} (the runs' commands; written when submitted)\n" in out
+    assert f"# sbatch --parsable {job.with_suffix('.sbatch')}\n" in out
+    assert not (tmp_path / "slurm").exists() and not (tmp_path / "sbatch.args").exists()  # nothing written
+    # the defaults: one GPU, 12 h, 8 GB, the SIGTERM five minutes before the limit
+    status, out, _ = launch("table1", "--slurm", "--dry-run")
+    for line in ["--gpus-per-task=1", "--time=12:00:00", "--mem=8G", "--cpus-per-task=4", "--signal=B:TERM@300",
+                 "--array=0-23"]:
+        assert f"#SBATCH {line}\n" in out
+    assert "--account" not in out and "--partition" not in out and "--setup" not in out
+    status, out, _ = launch("table1", "--slurm", "--dry-run", "--gpus-per-task", "0")
+    assert "#SBATCH --gpus-per-task" not in out
+
+
+def test_slurm_dry_run_without_slurm_shows_the_script_and_says_what_it_leaves_out(launch, tmp_path, monkeypatch):
+    monkeypatch.setenv("PATH", str(tmp_path))  # no squeue, no sinfo
+    status, out, err = launch("table7", "--slurm", "--dry-run", "--tasks", "push", "--seeds", "0")
+    assert status == 0 and out.startswith("#!/bin/bash\n") and "# array task 0: " in out
+    assert err == "note: squeue not found: the dry run leaves out no queued run and shows no dependency\n"
+
+
+@pytest.mark.slow  # bash and the launcher's array task as processes
+def test_setup_line_runs_in_the_jobs_shell_and_its_failure_ends_the_task(launch, tmp_path, monkeypatch):
+    monkeypatch.setenv("PATH", fake_slurm(tmp_path)["PATH"])
+    scripts = {}
+    for name, setup in (("ok", "export SETUP_SAYS=activated && echo setup: $SETUP_SAYS"),
+                        ("bad", "echo setup: starts; false")):
+        status, out, err = launch("table1", "--slurm", "--dry-run", "--tasks", "push", "--seeds", "0", "--setup", setup)
+        scripts[name] = tmp_path / f"{name}.sbatch"
+        scripts[name].write_text(out)
+    env = {k: v for k, v in os.environ.items() if not k.startswith("SLURM_")}
+    ok = subprocess.run(["bash", scripts["ok"]], capture_output=True, text=True, env=env, cwd=ROOT, timeout=60)
+    # the set-up ran, then the job's command: the array task, which without Slurm's variables says so in one line
+    assert ok.stdout == "setup: activated\n" and ok.returncode == 2
+    assert ok.stderr.startswith("error: array-task runs one task of a job array that `benchmark/launch.py "
+                                "EXPERIMENT --slurm` submitted: SLURM_ARRAY_TASK_ID is not set")
+    bad = subprocess.run(["bash", scripts["bad"]], capture_output=True, text=True, env=env, cwd=ROOT, timeout=60)
+    assert (bad.returncode, bad.stdout) == (1, "setup: starts\nerror: the --setup line failed (exit status 1)\n")
 
 
 def test_stage2_submission_waits_for_the_queued_stage1(launch, tmp_path, monkeypatch):
     runs, pos = tmp_path / "runs", tmp_path / "pos"
     common = ("--tasks", "push", "--seeds", "0", "1", "--output-dir", runs, "--positives", pos, "--gpus-per-task", 0)
-    monkeypatch.setenv("PATH", fake_slurm(tmp_path, sbatch_id="77")["PATH"])
+    monkeypatch.setenv("PATH", fake_slurm(tmp_path, squeue_out="5|N/A|RUNNING|/elsewhere/job.sh\n")["PATH"])
     status, out, err = launch("stage1", "--slurm", "--max-running", "1", *common)
     assert status == 0, err
     script = next((runs / "slurm").glob("stage1_*.sbatch"))
@@ -319,32 +457,154 @@ def test_stage2_submission_waits_for_the_queued_stage1(launch, tmp_path, monkeyp
         "submitted job 77: stage1, 2 array tasks, at most 1 at once",
         f"job script {script}, logs {runs}/slurm/fudrl-stage1_77_*.out",
         "progress: squeue -j 77   (afterwards: sacct -j 77 -X)"]
-    assert (tmp_path / "sbatch.args").read_text() == f"--parsable {script}\n"
+    assert lines_of(tmp_path / "sbatch.args") == [f"--parsable {script}"]
     assert "#SBATCH --array=0-1%1\n" in script.read_text()
+    assert lines_of(tmp_path / "squeue.args") == ["--me -h -r -o %F|%K|%T|%o"]  # one line per array task
 
-    # squeue lists the Stage-1 array (its job script names the job file): the Stage-2 table depends on it
-    (tmp_path / "sbatch.args").unlink()
-    monkeypatch.setenv("PATH", fake_slurm(tmp_path, squeue_out=f"77|{script}\\n5|/elsewhere/job.sh\\n")["PATH"])
+    # Stage 1's two tasks are queued (its job script names the job file): the Stage-2 table depends on it; the dry
+    # run shows the same dependency
+    status, out, err = launch("table7", "--slurm", "--dry-run", *common)
+    assert status == 0 and "\n# sbatch --parsable --dependency=afterany:77 " in out, err
     status, out, err = launch("table7", "--slurm", *common)
     assert status == 0, err
     table7 = next((runs / "slurm").glob("table7_*.sbatch"))
-    assert (tmp_path / "sbatch.args").read_text() == f"--parsable --dependency=afterany:77 {table7}\n"
+    assert lines_of(tmp_path / "sbatch.args")[-1] == f"--parsable --dependency=afterany:77 {table7}"
     assert out.splitlines()[0] == "submitted job 78: table7, 2 array tasks, after job(s) 77 (Stage 1: its positives files)"
 
-    # the positives there: no dependency; neither there nor queued: an error, nothing submitted
-    pos.mkdir(exist_ok=True)
+    # Stage 1 running, its files there but partial (it rewrites its file after each success): still the dependency
+    pos.mkdir()
     for seed in (0, 1):
-        (pos / f"push__{seed}.npz").write_bytes(b"")
-    (tmp_path / "sbatch.args").unlink()
-    assert launch("table7", "--slurm", *common)[0] == 0
-    assert "--dependency" not in (tmp_path / "sbatch.args").read_text()
-    (pos / "push__1.npz").unlink()
-    (tmp_path / "sbatch.args").unlink()
-    monkeypatch.setenv("PATH", fake_slurm(tmp_path, squeue_out="")["PATH"])
+        (pos / f"push__{seed}.npz").write_bytes(b"3 of 50 episodes so far")
+    (tmp_path / "queue").write_text(f"77|0|RUNNING|{script}\n77|1|RUNNING|{script}\n")
     status, out, err = launch("table7", "--slurm", *common)
-    assert status == 1 and not (tmp_path / "sbatch.args").exists()
+    assert status == 0 and out.startswith("submitted job 79: table7, 2 array tasks, after job(s) 77 "), err
+    assert lines_of(tmp_path / "sbatch.args")[-1].startswith("--parsable --dependency=afterany:77 ")
+
+    # Stage 1 over (not in the queue), the files there: no dependency
+    (tmp_path / "queue").write_text("")
+    assert launch("table7", "--slurm", *common)[0] == 0
+    assert "--dependency" not in lines_of(tmp_path / "sbatch.args")[-1]
+
+    # two jobs write one file (Stage 1 and the expert tool for seed 1): the table waits for both
+    (tmp_path / "queue").write_text("")
+    assert launch("stage1-expert", "--slurm", "--tasks", "push", "--seeds", "1", *common[5:])[0] == 0  # job 81
+    expert = next((runs / "slurm").glob("stage1-expert_*.sbatch"))
+    (tmp_path / "queue").write_text(f"77|1|RUNNING|{script}\n81|0|PENDING|{expert}\n")
+    status, out, err = launch("table7", "--slurm", *common)
+    assert status == 0 and "after job(s) 77, 81 " in out, err
+    assert lines_of(tmp_path / "sbatch.args")[-1].startswith("--parsable --dependency=afterany:77:81 ")
+
+    # the file missing and no job writing it: an error, nothing submitted
+    (pos / "push__1.npz").unlink()
+    (tmp_path / "queue").write_text("")
+    submitted = len(lines_of(tmp_path / "sbatch.args"))
+    status, out, err = launch("table7", "--slurm", *common)
+    assert status == 1 and len(lines_of(tmp_path / "sbatch.args")) == submitted
     assert err.startswith(f"error: missing positives file {pos}/push__1.npz, and no queued or running job of yours "
-                          "writes it: submit `benchmark/launch.py stage1 --slurm` first")
+                          "writes it: submit `benchmark/launch.py stage1 --slurm` first") and err.count("\n") == 1
+
+
+def test_jobs_of_other_programs_in_the_queue_are_left_alone(launch, tmp_path, monkeypatch):
+    """Another project's X.sbatch with an X.json beside it: not this launcher's job file, so no writer of anything."""
+    pos, other = tmp_path / "pos", tmp_path / "other"
+    other.mkdir()
+    queue = ""
+    for i, content in enumerate(['{"jobs": []}', '{"runs": "all of them"}', '{"runs": [{"key": 1}]}', "not json"]):
+        (other / f"x{i}.sbatch").write_text("#!/bin/bash\n")
+        (other / f"x{i}.json").write_text(content)
+        queue += f"{900 + i}|0|RUNNING|{other}/x{i}.sbatch\n"
+    monkeypatch.setenv("PATH", fake_slurm(tmp_path, squeue_out=queue)["PATH"])
+    status, out, err = launch("table7", "--slurm", "--tasks", "push", "--seeds", "0", "--positives", pos,
+                              "--output-dir", tmp_path / "runs")
+    assert status == 1 and err.startswith(f"error: missing positives file {pos}/push__0.npz, and no queued or "
+                                          "running job of yours writes it"), err
+
+
+def test_an_unreachable_controller_stops_the_submission_in_one_line(launch, tmp_path, monkeypatch):
+    for command in ("squeue", "sinfo"):
+        monkeypatch.setenv("PATH", fake_slurm(tmp_path, fails=command)["PATH"])
+        status, out, err = launch("table1", "--slurm", "--tasks", "push", "--seeds", "0", "--output-dir", tmp_path)
+        assert status == 1 and out == "" and not (tmp_path / "sbatch.args").exists()
+        what = "squeue --me -h -r -o '%F|%K|%T|%o'" if command == "squeue" else "sinfo -h -o '%P|%l|%m'"
+        assert err == (f"error: {what} failed: {command}: error: Unable to contact slurm controller (connect "
+                       "failure)\n")
+
+
+def test_a_run_queued_or_running_already_is_not_submitted_again(launch, tmp_path, monkeypatch):
+    runs = tmp_path / "runs"
+    common = ("--tasks", "push", "--output-dir", runs, "--positives", tmp_path / "pos", "--gpus-per-task", 0)
+    monkeypatch.setenv("PATH", fake_slurm(tmp_path)["PATH"])
+    assert launch("stage1", "--slurm", "--seeds", 0, 1, *common)[0] == 0
+    status, out, err = launch("stage1", "--slurm", "--seeds", 0, 1, *common)  # the same again: nothing submitted
+    assert status == 0 and out == "" and len(lines_of(tmp_path / "sbatch.args")) == 1
+    assert err.splitlines() == ["skip (queued): push furl_stage1_rho0.05 seed 0: job 77_0 is PENDING",
+                                "skip (queued): push furl_stage1_rho0.05 seed 1: job 77_1 is PENDING",
+                                "nothing to run: every run is done or queued"]
+    status, out, err = launch("stage1", "--slurm", "--seeds", 0, 1, 2, *common)  # one more seed: only that one
+    assert status == 0 and out.startswith("submitted job 78: stage1, 1 array tasks")
+    job = Path(lines_of(tmp_path / "sbatch.args")[-1].split()[-1]).with_suffix(".json")
+    assert [r["key"] for r in json.loads(job.read_text())["runs"]] == ["push__furl_stage1_rho0.05__2"]
+    # the expert tool writes the same file as Stage 1: not while Stage 1 writes it
+    status, out, err = launch("stage1-expert", "--slurm", "--seeds", 1, *common)
+    assert status == 0 and out == "" and "skip (queued): push expert seed 1: job 77_1 is PENDING\n" in err
+
+    # --skip-done while a task runs: its folder is the live task's, not resumed by a second writer
+    make_dir(runs, "push__furl_stage1_rho0.05__0", int(time.time()), "checkpoint.pt")
+    (tmp_path / "queue").write_text((tmp_path / "queue").read_text().replace("77|0|PENDING", "77|0|RUNNING"))
+    status, out, err = launch("stage1", "--slurm", "--skip-done", "--seeds", 0, *common)
+    assert status == 0 and out == "" and "resume:" not in err
+    assert err.splitlines() == ["skip (queued): push furl_stage1_rho0.05 seed 0: job 77_0 is RUNNING",
+                                "nothing to run: every run is done or queued"]
+    # another OUTPUT_DIR and positives folder: another run; another OUTPUT_DIR only: the same positives file written
+    other = ("--tasks", "push", "--seeds", 0, "--output-dir", tmp_path / "other", "--gpus-per-task", 0)
+    status, out, err = launch("stage1", "--slurm", *other, "--positives", tmp_path / "pos")
+    assert out == "" and "skip (queued): push furl_stage1_rho0.05 seed 0: job 77_0 is RUNNING\n" in err
+    status, out, err = launch("stage1", "--slurm", *other, "--positives", tmp_path / "other_pos")
+    assert status == 0 and out.startswith("submitted job 79: stage1, 1 array tasks"), err
+
+
+def test_every_table_submitted_in_turn_queues_each_distinct_run_once(launch, tmp_path, monkeypatch):
+    """Tables II and III share furl_rho1.0, Tables IV and VI fudrl_generic_rho0.05_lam80: 432 runs in the
+    experiments, 384 distinct (24 task/seed pairs x 16 settings)."""
+    monkeypatch.setenv("PATH", fake_slurm(tmp_path)["PATH"])
+    skipped = {}
+    for name in ("stage1", "table1", "table2", "table3", "table4", "table5", "table6", "table7"):
+        status, out, err = launch(name, "--slurm", "--output-dir", tmp_path / "runs", "--positives", tmp_path / "pos")
+        assert status == 0, err
+        skipped[name] = sorted({line.split()[3] for line in err.splitlines() if line.startswith("skip (queued):")})
+    assert skipped == {**{name: [] for name in skipped}, "table3": ["furl_rho1.0"],
+                       "table6": ["fudrl_generic_rho0.05_lam80"]}
+    queued = lines_of(tmp_path / "queue")
+    keys = set()
+    for line in queued:
+        job_id, index, _, script = line.split("|")
+        keys.add(json.loads(Path(script).with_suffix(".json").read_text())["runs"][int(index)]["key"])
+    assert len(queued) == len(keys) == 384
+
+
+def test_a_request_over_the_partitions_limits_stops_the_submission(launch, tmp_path, monkeypatch):
+    monkeypatch.setenv("PATH", fake_slurm(tmp_path, sinfo_out="debug*|1-00:00:00|64000\ngpu|2-00:00:00|512000\n"
+                                                              "gpu|2-00:00:00|256000+\n")["PATH"])
+    args = ("table1", "--slurm", "--tasks", "push", "--seeds", 0, "--output-dir", tmp_path / "runs")
+    for extra, message in [
+        (("--time", "48:00:00"), "error: --time 48:00:00 is over partition debug's limit of 1-00:00:00: give --time "
+                                 "1-00:00:00 or less (a longer run checkpoints and requeues at the limit); the tasks "
+                                 "would pend forever\n"),
+        (("--mem", "100G"), "error: --mem 100G is more than the 64000 MB of partition debug's largest node; the tasks "
+                            "would pend forever\n"),
+        (("--partition", "gpu", "--mem", "1T"), "error: --mem 1T is more than the 512000 MB of partition gpu's largest "
+                                                "node; the tasks would pend forever\n"),
+        (("--partition", "gpux"), "error: --partition gpux: no partition 'gpux' on this cluster (sinfo lists debug, "
+                                  "gpu)\n"),
+    ]:
+        status, out, err = launch(*args, *extra)
+        assert (status, out, err) == (1, "", message)
+    assert not (tmp_path / "sbatch.args").exists()
+    for extra in (("--time", "1-00:00:00"), ("--time", "48:00:00", "--partition", "gpu"),
+                  ("--time", "36:00:00", "--mem", "100G", "--partition", "debug,gpu")):
+        status, out, err = launch(*args, *extra)
+        assert status == 0 and out.startswith("submitted job "), err
+        (tmp_path / "queue").unlink()  # so that the next one is not a run queued already
 
 
 def job_file(tmp_path: Path, runs: list, **job) -> Path:
@@ -365,15 +625,25 @@ def array_task(job: Path, env: dict, task_id: int = 0, **kwargs):
                             stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
 
 
-@pytest.mark.parametrize("state, requeued", [("RUNNING", True), ("COMPLETING", False)])
-def test_array_task_passes_sigterm_on_and_requeues(tmp_path, state, requeued):
+@pytest.mark.slow  # the array task and its run as processes
+@pytest.mark.parametrize("state, restarts, cap, fails, outcome", [
+    ("RUNNING", "", 10, "", "requeued"),
+    ("COMPLETING", "", 10, "", "not requeued"),  # scancel: SIGTERM too, but the job is no longer RUNNING
+    ("RUNNING", "3", 3, "", "capped"),  # requeued 3 times already: the cap
+    ("RUNNING", "2", 3, "", "requeued"),
+    ("RUNNING", "", 10, "scontrol", "requeue failed"),
+    ("", "", 10, "squeue", "requeued"),  # its state unknown: requeued, which fails for a cancelled job
+])  # fmt: skip
+def test_array_task_passes_sigterm_on_and_requeues(tmp_path, state, restarts, cap, fails, outcome):
     # a run that, on SIGTERM, "writes its checkpoint" and exits with 143, as the scripts do
     fake = tmp_path / "fakepython"
     fake.write_text(f'#!/bin/bash\ntrap \'echo "run: SIGTERM, checkpoint written"; exit 143\' TERM\n'
                     f'touch {tmp_path}/started\nfor i in $(seq 300); do sleep 0.1; done\necho "run: not stopped"\n')
     fake.chmod(0o755)
-    job = job_file(tmp_path, [run_entry(["true"]), run_entry([str(fake), "sac_furl.py", "--seed", "1"])])
-    proc = array_task(job, fake_slurm(tmp_path, squeue_out=state), task_id=1)
+    job = job_file(tmp_path, [run_entry(["true"]), run_entry([str(fake), "sac_furl.py", "--seed", "1"])],
+                   max_requeues=cap)
+    proc = array_task(job, fake_slurm(tmp_path, squeue_out=state, fails=fails), task_id=1,
+                      SLURM_RESTART_COUNT=restarts)
     end = time.time() + 120
     while not (tmp_path / "started").exists() and time.time() < end:  # its trap set
         time.sleep(0.05)
@@ -382,13 +652,27 @@ def test_array_task_passes_sigterm_on_and_requeues(tmp_path, state, requeued):
     assert proc.returncode == 143, out
     assert out.splitlines()[0] == f"{fake} sac_furl.py --seed 1"
     assert "run: SIGTERM, checkpoint written" in out and "not stopped" not in out
-    assert (tmp_path / "squeue.args").read_text() == "-h -j 123_1 -o %T\n"
-    if requeued:
-        assert (tmp_path / "scontrol.args").read_text() == "requeue 123_1\n"
-    else:  # scancel: SIGTERM too, but the job is no longer RUNNING
-        assert not (tmp_path / "scontrol.args").exists() and f"not requeued: job 123_1 is {state}" in out
+    requeue = ["requeue 123_1"] if outcome in ("requeued", "requeue failed") else []
+    assert lines_of(tmp_path / "squeue.args") == ([] if outcome == "capped" else ["-h -j 123_1 -o %T"])
+    assert lines_of(tmp_path / "scontrol.args") == requeue
+    last = out.splitlines()[-1]
+    if outcome == "requeued":
+        assert last == "requeue 123_1: it resumes from its checkpoint when it starts again"
+    elif outcome == "not requeued":
+        assert last == f"not requeued: job 123_1 is {state}"
+    elif outcome == "capped":
+        assert last == ("not requeued: 123_1 has been requeued 3 times (--max-requeues 3); its checkpoint stays: "
+                        "submit the experiment again with --skip-done to resume it")
+    else:
+        assert last == ("error: scontrol requeue 123_1 failed (scontrol: error: Unable to contact slurm controller "
+                        "(connect failure)): the task ends here; its checkpoint stays: submit the experiment again "
+                        "with --skip-done to resume it")
+    if fails == "squeue":
+        assert ("squeue -j 123_1 failed (squeue: error: Unable to contact slurm controller (connect failure)): "
+                "requeued as if RUNNING") in out
 
 
+@pytest.mark.slow  # the array task and its run as processes
 def test_array_task_exit_status_without_preemption(tmp_path):
     job = job_file(tmp_path, [run_entry(["bash", "-c", "exit 3"])])
     proc = array_task(job, fake_slurm(tmp_path, squeue_out="RUNNING"))
@@ -396,11 +680,16 @@ def test_array_task_exit_status_without_preemption(tmp_path):
     assert proc.returncode == 3 and not (tmp_path / "scontrol.args").exists()  # a failed run is not requeued
 
 
+@pytest.mark.slow  # the array task and its run as processes
 @pytest.mark.parametrize("restarts, skip_done, resumed", [("", False, False), ("1", False, True), ("", True, True)])
-def test_array_task_resumes_its_run_folder_when_restarted(tmp_path, restarts, skip_done, resumed):
+@pytest.mark.parametrize("second", [False, True])  # the folder of a second run started in the same second: T_1
+def test_array_task_resumes_its_run_folder_when_restarted(tmp_path, restarts, skip_done, resumed, second):
     runs = tmp_path / "runs"
     old = make_dir(runs, "push__furl_scratch_rho0.05__1", 1600000000, "checkpoint.pt")  # before the submission
-    folder = make_dir(runs, "push__furl_scratch_rho0.05__1", 1700000000, "checkpoint.pt")
+    if second:
+        make_dir(runs, "push__furl_scratch_rho0.05__1", 1700000000, "checkpoint.pt")
+    folder = make_dir(runs, "push__furl_scratch_rho0.05__1", "1700000000_1" if second else 1700000000,
+                      "checkpoint.pt")
     make_dir(runs, "push__furl_scratch_rho0.05__0", 1700000100, "checkpoint.pt")  # another run's
     job = job_file(tmp_path, [run_entry(["echo", "run"])], submitted_at=1650000000, skip_done=skip_done)
     out, _ = array_task(job, os.environ, SLURM_RESTART_COUNT=restarts).communicate(timeout=30)
@@ -412,9 +701,11 @@ def test_array_task_resumes_its_run_folder_when_restarted(tmp_path, restarts, sk
     assert old.exists()
 
 
-def test_array_task_of_a_finished_run_is_not_run_again(tmp_path):
+@pytest.mark.slow  # the array task as a process
+@pytest.mark.parametrize("suffix", [1700000000, "1700000000_1"])
+def test_array_task_of_a_finished_run_is_not_run_again(tmp_path, suffix):
     runs = tmp_path / "runs"
-    make_dir(runs, "push__furl_scratch_rho0.05__1", 1700000000, "checkpoint.pt", "summary.json")
+    make_dir(runs, "push__furl_scratch_rho0.05__1", suffix, "checkpoint.pt", "summary.json")
     job = job_file(tmp_path, [run_entry(["echo", "run"])], submitted_at=1650000000)
     proc = array_task(job, os.environ, SLURM_RESTART_COUNT="2")
     out, _ = proc.communicate(timeout=30)
@@ -422,6 +713,7 @@ def test_array_task_of_a_finished_run_is_not_run_again(tmp_path):
     assert out == "done already: push__furl_scratch_rho0.05__1 (restart 2): not run again\n"
 
 
+@pytest.mark.slow  # the array task as a process
 def test_array_task_without_its_positives_fails_in_one_line(tmp_path):
     missing = tmp_path / "pos" / "push__1.npz"
     job = job_file(tmp_path, [run_entry(["echo", "run"], reads=str(missing))], after=["77"])
@@ -429,24 +721,65 @@ def test_array_task_without_its_positives_fails_in_one_line(tmp_path):
     out, _ = proc.communicate(timeout=30)
     assert proc.returncode == 1
     assert out == (f"error: {missing} is missing: Stage 1 of push seed 1 (job 77) came short of 50 positive "
-                   "episodes or failed; nothing is trained without them\n")
+                   "episodes or failed; nothing is trained without them (`benchmark/launch.py positives` prints the "
+                   "command that completes the pair)\n")
 
 
-def stage1_summary(root: Path, task: str, seed: int, unix_time: int, saved, asked=50) -> Path:
+@pytest.mark.slow  # the array task as a process
+def test_array_task_outside_slurm_or_without_its_interpreter_fails_in_one_line(tmp_path):
+    job = job_file(tmp_path, [run_entry([str(tmp_path / "no-python"), "sac_furl.py"])])
+    env = {k: v for k, v in os.environ.items() if not k.startswith("SLURM_")}
+    for environ, path, status, message in [
+        (env, job, 2, "error: array-task runs one task of a job array that `benchmark/launch.py EXPERIMENT --slurm` "
+                      "submitted: SLURM_ARRAY_TASK_ID is not set (Slurm sets it)\n"),
+        ({**env, "SLURM_ARRAY_TASK_ID": "0"}, tmp_path / "gone.json", 2,
+         f"error: array-task {tmp_path}/gone.json: not a job file of benchmark/launch.py (missing, unreadable or "
+         "another format)\n"),
+        ({**env, "SLURM_ARRAY_TASK_ID": "4"}, job, 2, f"error: array-task {job}: no run 4 (the file holds 1)\n"),
+        ({**env, "SLURM_ARRAY_TASK_ID": "0"}, job, 127,
+         f"error: cannot start the run: {tmp_path}/no-python: No such file or directory (--python names the runs' "
+         "interpreter)\n"),
+    ]:
+        proc = subprocess.run([sys.executable, str(ROOT / "benchmark" / "launch.py"), "array-task", str(path)],
+                              env=environ, capture_output=True, text=True, timeout=60)
+        assert (proc.returncode, proc.stderr) == (status, message), proc.stderr
+
+
+@pytest.mark.slow  # the array task as a process
+def test_a_restarted_stage1_task_without_a_checkpoint_replaces_its_own_positives_file(tmp_path):
+    """Stopped after a success but before its first checkpoint: the file is this task's, the new start replaces it
+    (a first start never does: an existing file is the script's to refuse)."""
+    saved = tmp_path / "pos" / "push__1.npz"
+    saved.parent.mkdir()
+    saved.write_bytes(b"1 episode")
+    make_dir(tmp_path / "runs", "push__furl_stage1_rho0.05__1", 1700000000)  # the stopped start: no checkpoint
+    job = job_file(tmp_path, [run_entry(["echo", "run"], key="push__furl_stage1_rho0.05__1", writes=str(saved))],
+                   submitted_at=1650000000)
+    for restarts, expected in (("1", "run --overwrite"), ("", "run")):
+        out, _ = array_task(job, os.environ, SLURM_RESTART_COUNT=restarts).communicate(timeout=30)
+        assert out.splitlines()[-1] == expected
+
+
+def stage1_summary(root: Path, task: str, seed: int, unix_time: int, saved, asked=50, **args) -> Path:
     run_dir = make_dir(root, f"{task}__furl_stage1_rho0.05__{seed}", unix_time)
-    summary = {"args": {"task": task, "seed": seed}, "positives_asked": asked}
+    summary = {"args": {"task": task, "seed": seed, **args}, "positives_asked": asked}
     if saved is not None:
         summary["positives_saved"] = saved
     (run_dir / "summary.json").write_text(json.dumps(summary))
     return run_dir
 
 
-def test_stage1_reports_pairs_short_of_50_positives(launch, tmp_path):
+def test_stage1_reports_pairs_short_of_50_positives(launch, tmp_path, monkeypatch):
     runs = tmp_path / "runs"
     stage1_summary(runs, "push", 0, 1700000000, 50)
     stage1_summary(runs, "push", 1, 1700000000, 50)
-    short = stage1_summary(runs, "push", 1, 1700000100, 37)  # the newer run of the pair counts
-    stage1_summary(runs, "door-open", 0, 1700000000, None)  # a summary without the field
+    short = stage1_summary(runs, "push", 1, 1700000100, 37, total_timesteps=500000)  # the newer run counts
+    (short / "checkpoint.pt").write_bytes(b"kept")  # a short Stage 1 keeps it: continued with twice the budget
+    # a summary without the field, and no checkpoint left: started again, the positives file replaced; 250k steps
+    # twice would be the script's default budget, so three times
+    stage1_summary(runs, "door-open", 0, 1700000000, None, exp_name="furl_stage1_rho0.05", cuda=False, vlm="liv",
+                   total_timesteps=250000, keep_checkpoint=True, save_positives="positives/door-open__0.npz",
+                   stop_after_successes=50, overwrite=False)
     (runs / "door-open__furl_stage1_rho0.05__1__1700000000").mkdir()  # no summary.json: not finished
     args = ("--tasks", "push", "door-open", "--seeds", "0", "1", "--output-dir", runs, "--positives", tmp_path / "pos")
     expected = [
@@ -455,10 +788,18 @@ def test_stage1_reports_pairs_short_of_50_positives(launch, tmp_path):
         f"{runs}/door-open__furl_stage1_rho0.05__0__1700000000, {tmp_path}/pos/door-open__0.npz)",
         "not finished: door-open seed 1 (no summary.json)",
     ]
+    commands = [
+        f"{sys.executable} sac_furl.py --resume {short} --total-timesteps 1000000",
+        f"{sys.executable} sac_furl.py --exp-name furl_stage1_rho0.05 --no-cuda --keep-checkpoint --total-timesteps "
+        "750000 --save-positives positives/door-open__0.npz --stop-after-successes 50 --overwrite",
+    ]
     status, out, _ = launch("positives", *args)
     lines = out.splitlines()
-    assert status == 0 and [line.strip() for line in lines if line.startswith("  ")] == expected
+    assert status == 0 and [line.strip() for line in lines if line.startswith("  ")] == expected + commands
     assert "positives: 1 of 4 task/seed pairs have 50, 2 short, 1 not finished" in lines
+    assert [line.strip() for line in lines if line.startswith("    ")] == commands  # after the line that says how
+    assert lines[lines.index(f"    {commands[0]}") - 1].startswith("Tables II-VII preload 50 per task and seed. To "
+                                                                   "complete the short pairs, run from the repository")
 
     status, out, _ = launch("stage1", "--python", "echo", *args)  # after local runs, the same report
     lines = out.splitlines()
@@ -466,5 +807,6 @@ def test_stage1_reports_pairs_short_of_50_positives(launch, tmp_path):
                                                                          "2 short, 1 not finished")
     failed = launch("stage1", "--python", "false", *args)  # a failed run: exit 1, with the report
     assert failed[0] == 1 and "positives: 1 of 4 task/seed pairs have 50" in failed[1]
+    monkeypatch.setenv("PATH", fake_slurm(tmp_path)["PATH"])
     for extra in (["--dry-run"], ["--slurm", "--dry-run"]):  # no runs, no report
         assert "positives:" not in launch("stage1", *extra, *args)[1]

@@ -6,11 +6,14 @@ slurmctld, slurmd and munged are stopped at the end, also when a test fails.
     .venv/bin/python -m pytest -q tests/test_slurm_cluster.py
 
 Scenarios, with --vlm random:tiny --render-quality fast and small budgets: (a) a Stage-1 array and a Stage-2 table
-submitted right after it, held back by the dependency until the positives exist; (b) a run preempted by its time
-limit writes its checkpoint, is requeued, resumes and ends with the episodes.csv of an uninterrupted run (the run
-is paused, SIGSTOP, from its step PAUSE_AT until the time limit's SIGTERM is pending, so that it is still running
-when the signal comes however fast the machine, and waits for it without using the CPU); (c) scancel of a running
-task leaves it cancelled, not requeued; (d) --skip-done after everything finished submits nothing.
+submitted right after it, held back by the dependency until the Stage-1 jobs end, the one positives file that is
+there already (partial, as Stage 1 leaves it while it runs) included; (b) a run preempted by its time limit writes
+its checkpoint, is requeued, resumes and ends with the episodes.csv of an uninterrupted run (the run is paused,
+SIGSTOP, from its step PAUSE_AT until the time limit's SIGTERM is pending, so that it is still running when the
+signal comes however fast the machine, and waits for it without using the CPU); (c) scancel of a running task leaves
+it cancelled, not requeued; (d) --skip-done after everything finished submits nothing; (e) Stage 1 submitted again
+while it is queued submits nothing; (f) a task allowed one requeue (--max-requeues 1), signalled at each start, is
+requeued once and then ends failed, its --setup line run at each start and its --sbatch option passed through.
 """
 import csv
 import time
@@ -95,7 +98,8 @@ def test_stage2_waits_for_stage1_and_fails_in_one_line_where_it_came_short(submi
     assert s.log("stage2", 1) == (
         f"error: {s.pos}/door-open__1.npz is missing: Stage 1 of door-open seed 1 (job "
         f"{', '.join(sorted([s.jobs['expert'], s.jobs['stage1']]))}) came short of 1 positive episodes or failed; "
-        "nothing is trained without them\n")
+        "nothing is trained without them (`benchmark/launch.py positives` prints the command that completes the "
+        "pair)\n")
     assert run_folders(s.runs, "door-open__fudrl_dironly_rho0.05_lam30__1") == []
 
 
@@ -105,3 +109,26 @@ def test_skip_done_after_everything_finished_submits_nothing(submitted):
         assert out == "" and err.splitlines()[-1] == "nothing to run: every run is done", err
         assert err.splitlines()[0].startswith("skip (done): door-open ")
     assert s.queue_after == s.queue_before
+
+
+def test_a_submission_queued_already_is_not_submitted_again(submitted):
+    s = submitted
+    out, err = s.again
+    assert out == "" and err.splitlines() == [
+        f"skip (queued): door-open furl_stage1_rho0.05 seed 1: job {s.jobs['stage1']}_0 is PENDING",
+        "nothing to run: every run is done or queued"], err
+    before, after = s.again_queue
+    assert after == before and s.jobs["stage1"] in before
+
+
+def test_requeues_stop_at_the_cap(submitted):
+    s = submitted
+    (record,) = s.records["capped"]
+    task, log = f"{s.jobs['capped']}_0", s.log("capped", 0)
+    assert (record["JobState"], record["Restarts"], record["ExitCode"]) == ("FAILED", "1", "143:0"), (record, log)
+    assert record["Comment"] == "requeue-cap"  # --sbatch comment=requeue-cap
+    assert log.count("setup: fudrl-table1\n") == log.count("run: started\n") == 2  # --setup, before each start
+    assert log.count("run: SIGTERM, checkpoint written") == 2
+    assert log.count(f"requeue {task}: it resumes from its checkpoint when it starts again") == 1
+    assert log.rstrip().endswith(f"not requeued: {task} has been requeued 1 times (--max-requeues 1); its checkpoint "
+                                 "stays: submit the experiment again with --skip-done to resume it")

@@ -421,6 +421,7 @@ def test_stop_after_successes_stops_at_the_nth_successful_episode(recorded, name
     assert rec.step == 2000 and len(rec.rows) == 4  # of a 2,500-step budget
     assert "stopping: 3 successful episodes (--stop-after-successes)" in rec.out
     assert "came short" not in rec.out
+    assert not (rec.run_dir / "checkpoint.pt").exists()  # complete: nothing to continue (a short one keeps it)
     assert (rec.summary["positives_saved"], rec.summary["positives_asked"]) == (3, 3)
     assert (rec.summary["episodes"], rec.summary["ttfs"]) == (4, 2)
 

@@ -194,7 +194,9 @@ def test_stage1_that_comes_short_says_so(runs):
     run = runs.get("furl_scratch")
     lines = [line for line in run.stdout[0].splitlines() if line.startswith("warning: Stage 1 came short")]
     assert lines == [f"warning: Stage 1 came short: 0 of the {STAGE1_ASKED} successful episodes asked for were "
-                     "saved: no positives file was written (the budget ran out first)"], run.stdout[0][-2000:]
+                     "saved: no positives file was written (the budget ran out first); its checkpoint is kept: "
+                     f"continue with --resume {run.run_dir} --total-timesteps N"], run.stdout[0][-2000:]
+    assert (run.run_dir / "checkpoint.pt").is_file() and "--keep-checkpoint" not in run.spec.flags  # kept: short
     assert "stopping:" not in run.stdout[0]  # the budget ended the run, not --stop-after-successes
     summary = run.summary
     assert (summary["positives_saved"], summary["positives_asked"]) == (0, STAGE1_ASKED)
