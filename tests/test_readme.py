@@ -232,3 +232,49 @@ def test_reproduction_size_follows_the_kit():
     text = one_line(README)
     assert f"{runs} distinct runs ({pairs} task-seed pairs × {len(settings)} settings" in text
     assert f"up to {PAPER_BUDGET:,} env steps each, at most {runs * PAPER_BUDGET // 10**6} million steps" in text
+
+
+ROMAN = {"table1": "I", "table2": "II", "table3": "III", "table4": "IV", "table5": "V", "table6": "VI", "table7": "VII"}
+
+
+def test_benchmark_readme_lists_every_setting_shared_between_tables():
+    """benchmark/README.md's table of shared settings against the kit: every exp name that two experiments list or two
+    of the report's tables read is a row; its "run by" column names exactly the experiments that list it, its "read by"
+    column every table that reads it; and the sentence below counts the runs the kit lists and the distinct ones."""
+    from benchmark.experiments import EXPERIMENTS, PAPER_SEEDS, PAPER_TASKS
+
+    report = load_script("benchmark/report.py")
+    doc = (ROOT / "benchmark" / "README.md").read_text()
+    section = doc[doc.index("**Settings shared between tables.**"):]
+    rows = {m[0]: (m[1], m[2]) for m in re.findall(r"^\| `([\w.]+)` \| (.*?) \| (.*?) \|$", section, re.M)}
+    run_by, read_by = {}, {}
+    for name, experiment in EXPERIMENTS.items():
+        for row in experiment.rows:
+            run_by.setdefault(row.exp_name, []).append(name)
+    for table, (_, _, exp_names) in report.TABLES.items():
+        for exp_name in exp_names:
+            read_by.setdefault(exp_name, []).append(table)
+    shared = {e for e, xs in run_by.items() if len(xs) > 1} | {e for e, ts in read_by.items() if len(ts) > 1}
+    assert shared and shared <= rows.keys(), shared - rows.keys()
+    for exp_name, (runs, reads) in rows.items():
+        assert re.findall(r"`(\w+)`", runs) == run_by[exp_name], exp_name
+        for table in read_by.get(exp_name, []):
+            assert re.search(rf"Table {ROMAN[table]}\b", reads), (exp_name, table)
+    pairs = len(PAPER_TASKS) * len(PAPER_SEEDS)
+    kit = [e for name, e in EXPERIMENTS.items() if name != "stage1-expert"]
+    listed = pairs * sum(len(e.rows) for e in kit)
+    distinct = pairs * len({row.exp_name for e in kit for row in e.rows})
+    assert f"list {listed} runs; less the {listed - distinct} listed twice, that is {distinct} distinct runs" in \
+        one_line(doc)
+
+
+def test_the_suites_time_is_stated_in_one_place():
+    """tests/README.md states the suite's measured time, with the CPU and the commit it came from; README.md and
+    benchmark/README.md point there and state none of their own."""
+    for doc in (README, (ROOT / "benchmark" / "README.md").read_text()):
+        assert not re.search(r"make test(-fast)?\b[^\n]*\b\d+(\.\d+)? ?(s|min|minutes)\b", doc)
+    assert "its time on a measured CPU are in [tests/README.md](tests/README.md)" in one_line(README)
+    timed = re.findall(r"`make test` took (\d+) s .*? at commit ([0-9a-f]{7,40})", one_line(TESTS_README))
+    assert len(timed) == 1, timed
+    commit = timed[0][1]
+    assert subprocess.run(["git", "cat-file", "-e", f"{commit}^{{commit}}"], cwd=ROOT).returncode == 0, commit

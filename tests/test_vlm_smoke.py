@@ -123,7 +123,9 @@ def test_every_configuration_runs_to_the_end_cleanly(runs, config):
     for text in (*run.stdout, *run.stderr):
         assert "Traceback" not in text and "Exception ignored" not in text, text[-3000:]
     assert re.search(r"^done: ", run.stdout[0], re.M)
-    assert (run.run_dir / "agent.pt").is_file() and not (run.run_dir / "checkpoint.pt").exists()
+    assert (run.run_dir / "agent.pt").is_file()
+    # removed at the end, but by furl_scratch: a Stage 1 short of its --stop-after-successes keeps it to be continued
+    assert (run.run_dir / "checkpoint.pt").exists() == (config == "furl_scratch")
     assert [s for s, _ in run.scalars("losses/qf_loss")] == run.spec.logged_steps  # optimizer steps ran
     assert re.fullmatch(rf"door-open__{script_stem(config)}__0__\d+", run.run_dir.name)
     ends = run.spec.episode_ends  # 500 (and 1,000 for the LONG runs)
