@@ -134,8 +134,8 @@ def test_readme_fits_a_first_read():
 
 def test_make_run_hours_follow_the_throughput_table():
     """`make run` is sac_fudrl.py at its default budget from scratch: hours = budget / steps/s of the table's Stage-1
-    RN50 rows (random:RN50 costs what LIV costs). By hand for 6.3, 15.9, 2.3 and 3.8 steps/s: 500,000 / 6.3 / 3600 =
-    22.05 h, 8.73 h, 60.39 h, 36.55 h, written to the hour from 10 h up and to a tenth below."""
+    RN50 rows (random:RN50 costs what LIV costs). By hand for 6.3, 15.9, 3.0 and 4.1 steps/s: 500,000 / 6.3 / 3600 =
+    22.05 h, 8.73 h, 46.30 h, 33.88 h, written to the hour from 10 h up and to a tenth below."""
     budget = load_script("sac_fudrl.py").Args().total_timesteps
     rows = markdown_table(THROUGHPUT, "CPU")
     text = one_line(README)
@@ -215,9 +215,13 @@ def test_relative_links_resolve(doc):
 
 @pytest.mark.parametrize("doc", ["README.md", "docs/throughput.md"])
 def test_no_history_in_the_user_docs(doc):
-    """What is true now, not how it came to be: no commit hashes, no targets and verdicts."""
+    """What is true now, not how it came to be: no targets and verdicts, and no commit hashes but the commit a
+    measurement states (`commit 2ade42d`), which must be one of this repository's."""
     hashes = [w for w in re.findall(r"\b[0-9a-f]{7,40}\b", DOCS[doc]) if re.search(r"\d", w) and re.search(r"[a-f]", w)]
-    assert not hashes, hashes
+    measured = re.findall(r"\bcommit ([0-9a-f]{7,40})\b", DOCS[doc])
+    assert set(hashes) == set(measured), set(hashes) - set(measured)
+    for commit in measured:
+        assert subprocess.run(["git", "cat-file", "-e", f"{commit}^{{commit}}"], cwd=ROOT).returncode == 0, commit
     assert not re.search(r"\b(NOT )?met\b|[Tt]argets?:|[Ee]arlier steps|slow minute", DOCS[doc])
 
 
@@ -274,7 +278,7 @@ def test_the_suites_time_is_stated_in_one_place():
     for doc in (README, (ROOT / "benchmark" / "README.md").read_text()):
         assert not re.search(r"make test(-fast)?\b[^\n]*\b\d+(\.\d+)? ?(s|min|minutes)\b", doc)
     assert "its time on a measured CPU are in [tests/README.md](tests/README.md)" in one_line(README)
-    timed = re.findall(r"`make test` took (\d+) s .*? at commit ([0-9a-f]{7,40})", one_line(TESTS_README))
+    timed = re.findall(r"`make test` took (\d+) s\b.*? at commit ([0-9a-f]{7,40})", one_line(TESTS_README))
     assert len(timed) == 1, timed
     commit = timed[0][1]
     assert subprocess.run(["git", "cat-file", "-e", f"{commit}^{{commit}}"], cwd=ROOT).returncode == 0, commit
