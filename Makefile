@@ -59,7 +59,7 @@ test-fast: setup
 	$(TEST_FAST_CMD)
 
 # the suite as a CPU without native bfloat16 runs it (AVX2, as an AMD Zen 2): oneDNN capped, and the code's own
-# question (fudrl_utils.records.cpu_has_bf16) answers no, so the float32 image tower and its tests run
+# question (fudrl_utils.hardware.cpu_has_bf16) answers no, so the float32 image tower and its tests run
 test-no-bf16: setup
 	ONEDNN_MAX_CPU_ISA=AVX2 $(TEST_CMD)
 

@@ -22,7 +22,7 @@ import torch.nn as nn
 import torch.nn.functional as F
 import tyro
 
-from fudrl_utils import checks, positives_file, records, resume, training_run
+from fudrl_utils import checks, hardware, positives_file, resume, training_run
 
 # The default texts of a task (--goal-text and --baseline-text replace them). The paper's six tasks: goal text l_g
 # (FuRL code) and task-specific baseline text l_b (authors' code); then FuRL's goal texts of four more tasks, which
@@ -106,12 +106,9 @@ class Args:
 
 # TRY NOT TO MODIFY: the environment and the image pipeline
 def make_env(task: str, seed: int):
-    """MetaWorld v3 task with a fixed goal, as FuRL's `-goal-hidden` envs.
-
-    Object and goal positions are drawn once from `seed` and stay the same on every reset (MetaWorld ignores
-    `reset(seed=...)`); the 3 goal dimensions of the 39-d observation are zeros. Episodes are truncated at
-    500 steps and never terminate.
-    """
+    """MetaWorld v3 task with a fixed goal, as FuRL's `-goal-hidden` envs: object and goal positions are drawn once
+    from `seed` and stay the same on every reset (MetaWorld ignores `reset(seed=...)`); the 3 goal dimensions of the
+    39-d observation are zeros. Episodes are truncated at 500 steps and never terminate."""
     from metaworld.env_dict import ALL_V3_ENVIRONMENTS_GOAL_HIDDEN
 
     env = ALL_V3_ENVIRONMENTS_GOAL_HIDDEN[f"{task}-v3-goal-hidden"](seed=seed)
@@ -199,8 +196,7 @@ class TwinQ(nn.Module):
     def __init__(self, obs_dim: int, act_dim: int, hidden: int = 256, n: int = 2):
         super().__init__()
         dims = [obs_dim + act_dim, hidden, hidden, 1]
-        self.weights = nn.ParameterList()
-        self.biases = nn.ParameterList()
+        self.weights, self.biases = nn.ParameterList(), nn.ParameterList()
         for d_in, d_out in zip(dims[:-1], dims[1:]):
             std = math.sqrt(1.0 / d_in) / 0.87962566103423978  # Flax Dense's LeCun-normal, per critic (dense_init_)
             w = nn.init.trunc_normal_(torch.empty(n, d_in, d_out), std=std, a=-2 * std, b=2 * std)
@@ -297,8 +293,7 @@ class ReplayBuffer:
 
     def sample(self, batch_size: int) -> dict:
         idx = self.sample_idx(batch_size)
-        names = ("obs", "actions", "r_task", "next_obs", "dones")
-        return {"idx": idx, **{name: getattr(self, name)[idx] for name in names}}
+        return {"idx": idx, **{n: getattr(self, n)[idx] for n in ("obs", "actions", "r_task", "next_obs", "dones")}}
 
 
 # TRY NOT TO MODIFY: argument checks (fudrl_utils/checks.py)
@@ -313,12 +308,20 @@ def check_args(args: Args) -> None:
 EPISODE_FIELDS = ["global_step", "episode", "success", "first_success_step", "episodic_return", "wall_time"]
 
 
+@dataclass
+class LoopState:
+    """What the loop carries from one step to the next: saved with every checkpoint as it is, put back on resume."""
+    obs: np.ndarray  # o_t
+    ep_success: list  # the running episode's success, step by step
+    episode: int = 0  # episodes finished
+
+
 def main(args: Args) -> dict:
     # TRY NOT TO MODIFY: checks, then the run folder (a start that fails writes nothing)
-    args, ckpt = resume.resume_args(args, Args(), Path(__file__).stem) if args.resume else (args, None)
+    args, ckpt = resume.resume_args(args, Args(), Path(__file__).stem, LoopState) if args.resume else (args, None)
     check_args(args)
     preload = positives_file.load_for_run(args, ckpt, MAX_EPISODE_STEPS)  # None: nothing to preload
-    device = records.pick_device(args.cuda)
+    device = hardware.pick_device(args.cuda)
     run = training_run.Run(args, __file__, device, ckpt)
 
     # TRY NOT TO MODIFY: seeding
@@ -338,15 +341,11 @@ def main(args: Args) -> dict:
                 rb.add(e["obs"][t], e["actions"][t], float(e["success"][t]) - 1.0, e["next_obs"][t], False)
         print(f"preloaded {len(preload['episodes'])} successful episodes of {preload['path']} ({len(rb)} transitions) "
               "into the replay buffer")
-    obs, _ = env.reset()
-    ep_success, frames, episode = [], [], 0
+    state, video = LoopState(env.reset()[0], []), []  # video: the episode's frames, for its GIF (--capture-video)
 
     # TRY NOT TO MODIFY: checkpoints and resume of these objects
-    loop = run.track(env, nets={"agent": agent, "rb": rb}, agent={"actor": agent.actor, "qf": agent.qf},
-                     dims=(obs_dim, act_dim, None), fields=EPISODE_FIELDS, close=(render,),
-                     loop_state=lambda: {"obs": obs, "ep_success": ep_success})
-    if loop is not None:
-        obs, ep_success, episode = loop["obs"], loop["ep_success"], loop["log_rows"]
+    state = run.track(env, nets={"agent": agent, "rb": rb}, agent={"actor": agent.actor, "qf": agent.qf},
+                      dims=(obs_dim, act_dim, None), fields=EPISODE_FIELDS, close=(render,), state=state)
 
     # TRY NOT TO MODIFY: start the game
     if render is not None:
@@ -356,22 +355,22 @@ def main(args: Args) -> dict:
         if global_step < args.learning_starts:
             action = env.action_space.sample()
         else:
-            action = agent.act(torch.as_tensor(obs, dtype=torch.float32, device=device)[None])[0].cpu().numpy()
+            action = agent.act(torch.as_tensor(state.obs, dtype=torch.float32, device=device)[None])[0].cpu().numpy()
 
         # TRY NOT TO MODIFY: execute the game and store the transition
         next_obs, _, terminated, truncated, info = env.step(action)
         success = float(info["success"])
         r_task = success - 1.0  # FuRL: sparse reward in {-1, 0}; MetaWorld's dense reward is never used
-        rb.add(obs, action, r_task, next_obs, terminated)  # done = terminated only: truncation bootstraps
-        ep_success.append(bool(success))
-        if render is not None and episode % args.video_interval == 0:
-            frames.append(render())
-        obs = next_obs
+        rb.add(state.obs, action, r_task, next_obs, terminated)  # done = terminated only: truncation bootstraps
+        state.ep_success.append(bool(success))
+        if render is not None and state.episode % args.video_interval == 0:
+            video.append(render())
+        state.obs = next_obs
 
         if terminated or truncated:
-            episode += 1  # the episode's return: r_task = success - 1 per step
-            run.episode_end(global_step + 1, ep_success, sum(ep_success) - len(ep_success), frames)
-            (obs, _), ep_success, frames = env.reset(), [], []
+            state.episode += 1  # the episode's return: r_task = success - 1 per step
+            run.episode_end(global_step + 1, state.ep_success, sum(state.ep_success) - len(state.ep_success), video)
+            (state.obs, _), state.ep_success, video = env.reset(), [], []
             if render is not None:
                 render.after_reset()
 

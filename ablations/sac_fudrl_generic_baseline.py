@@ -25,7 +25,7 @@ import torch.nn as nn
 import torch.nn.functional as F
 import tyro
 
-from fudrl_utils import checks, positives_file, records, resume, tower, training_run, weights
+from fudrl_utils import checks, hardware, positives_file, resume, tower, training_run, weights
 
 # The default texts of a task (--goal-text and --baseline-text replace them). The paper's six tasks: goal text l_g
 # (FuRL code) and task-specific baseline text l_b (authors' code); then FuRL's goal texts of four more tasks, which
@@ -155,12 +155,9 @@ class Args:
 
 # TRY NOT TO MODIFY: the environment and the image pipeline
 def make_env(task: str, seed: int):
-    """MetaWorld v3 task with a fixed goal, as FuRL's `-goal-hidden` envs.
-
-    Object and goal positions are drawn once from `seed` and stay the same on every reset (MetaWorld ignores
-    `reset(seed=...)`); the 3 goal dimensions of the 39-d observation are zeros. Episodes are truncated at
-    500 steps and never terminate.
-    """
+    """MetaWorld v3 task with a fixed goal, as FuRL's `-goal-hidden` envs: object and goal positions are drawn once
+    from `seed` and stay the same on every reset (MetaWorld ignores `reset(seed=...)`); the 3 goal dimensions of the
+    39-d observation are zeros. Episodes are truncated at 500 steps and never terminate."""
     from metaworld.env_dict import ALL_V3_ENVIRONMENTS_GOAL_HIDDEN
 
     env = ALL_V3_ENVIRONMENTS_GOAL_HIDDEN[f"{task}-v3-goal-hidden"](seed=seed)
@@ -227,10 +224,8 @@ def expert_policy(task: str):
 
 def run_expert(env, task: str) -> None:
     """Reset the env and roll the task's scripted expert up to its first successful step, where the env is left; an
-    expert that does not succeed within 500 steps with this seed stops the run in one line.
-
-    The expert reads the goal from the observation, so it gets the goal-visible observation; the agent never does.
-    """
+    expert that does not succeed within 500 steps with this seed stops the run in one line. The expert reads the goal
+    from the observation, so it gets the goal-visible observation; the agent never does."""
     import mujoco
 
     policy = expert_policy(task)
@@ -290,7 +285,7 @@ def load_vlm(name: str, checkpoint: Optional[str], seed: int, device, dtype: str
     """`liv`, `openclip:MODEL:PRETRAINED`, `random:tiny` or `random:RN50`; `checkpoint` replaces any download."""
     model, tokenizer, resize = weights.load_clip(name, checkpoint, seed)
     if dtype == "auto":  # half precision where the hardware has it natively
-        dtype = "float16" if device.type == "cuda" else "bfloat16" if records.cpu_has_bf16() else "float32"
+        dtype = "float16" if device.type == "cuda" else "bfloat16" if hardware.cpu_has_bf16() else "float32"
     return VLM(model, tokenizer, name, device, getattr(torch, dtype), resize)
 
 
@@ -314,31 +309,33 @@ class Head(nn.Module):
         return self.net(x)
 
 
-class RewardHeads(nn.Module):
-    """One stream: image head f_I and text head f_L; reward = cos(f_I(image side), f_L(text side))."""
+class PositionalHeads(nn.Module):
+    """The positional heads f^P_I on s_t, f^P_L on g: r_P(s_t) = cos(f^P_I(s_t), f^P_L(g)) (FuRL's reward model)."""
 
     def __init__(self, d_image: int, d_text: int):
         super().__init__()
         self.f_I, self.f_L = Head(d_image), Head(d_text)
 
-    def forward(self, x, text):
-        return F.cosine_similarity(self.f_I(x), self.f_L(text), dim=-1)
+    def forward(self, s, g):
+        return F.cosine_similarity(self.f_I(s), self.f_L(g), dim=-1)
 
 
-class DirectionalHeads(RewardHeads):
-    """The directional stream: f^D_I on x_t = norm(s_t) (+) norm(Delta s_t) (2d wide), f^D_L on d."""
+class DirectionalHeads(nn.Module):
+    """The directional heads f^D_I on x_t = norm(s_t) (+) norm(Delta s_t) (2d wide), f^D_L on d."""
 
     def __init__(self, d_image: int, d_text: int):
-        super().__init__(2 * d_image, d_text)
+        super().__init__()
+        self.f_I, self.f_L = Head(2 * d_image), Head(d_text)
 
     def forward(self, s, delta_s, d):
-        """Eq. 2: r_D(x_t) = cos(f^D_I(x_t), f^D_L(d)), x_t = directional_input(s_t, Delta s_t): the plain form, first.
-        A tuple of changes at the same states s (Eqs. 4, 7) gives a tuple of r_D, f^D_I's first layer taking the part
-        of s_t once for all (the plain form's values to float32 rounding, tested; the saving: docs/throughput.md)."""
-        if not isinstance(delta_s, tuple):
-            return super().forward(directional_input(s, delta_s), d)
+        """Eq. 2: r_D(x_t) = cos(f^D_I(x_t), f^D_L(d)), x_t = directional_input(s_t, Delta s_t)."""
+        return F.cosine_similarity(self.f_I(directional_input(s, delta_s)), self.f_L(d), dim=-1)
+
+    def score_changes(self, s, changes: tuple, d) -> tuple:
+        """r_D of each of several changes at the same states s (Eqs. 4, 7), as forward gives it to float32 rounding
+        (tested): f^D_I's first layer takes the part of s_t once for all (the saving: docs/throughput.md)."""
         first, rest, n_s = self.f_I.net[0], self.f_I.net[1:], self.f_I.net[0].in_features - s.shape[-1]
-        x = [directional_input(s, delta) for delta in delta_s]
+        x = [directional_input(s, delta) for delta in changes]
         at_s = F.linear(x[0][:, :n_s], first.weight[:, :n_s], first.bias)  # the same in every x_t
         h = torch.cat([at_s + F.linear(x_t[:, n_s:], first.weight[:, n_s:]) for x_t in x])
         return F.cosine_similarity(rest(h), self.f_L(d), dim=-1).chunk(len(x))
@@ -370,14 +367,14 @@ def directional_input(s, delta):
 def directional_loss_negative(r_D, s, s_k, s_g, d):
     """Eq. 4: mean(r_D(s (+) norm(s - s_{t-k})) - r_D(s (+) norm(s_g - s))): at the same s, the goal-ward proxy must
     outscore the observed (unsuccessful) change. Raw differences, no hinge (paper and authors' code)."""
-    observed, goalward = r_D(s, (s - s_k, s_g - s), d)  # at the same states: one call of the heads
+    observed, goalward = r_D(s, (s - s_k, s_g - s), d)  # r_D of changes at the same s: DirectionalHeads.score_changes
     return (observed - goalward).mean()
 
 
 def directional_loss_positive(r_D, s, s_k, d):
     """Eq. 7: mean(r_D(s (+) norm(s_{t-k} - s)) - r_D(s (+) norm(s - s_{t-k}))): on a positive, the reverse of the
     observed change must score lower than the change itself. Raw differences, no hinge."""
-    reverse, observed = r_D(s, (s_k - s, s - s_k), d)  # at the same states: one call of the heads
+    reverse, observed = r_D(s, (s_k - s, s - s_k), d)
     return (reverse - observed).mean()
 
 
@@ -387,15 +384,15 @@ def head_losses(stage: int, pos_heads, dir_heads, batch: dict, positives, negati
     if stage == 1:
         r_P = pos_heads(batch["s"], g)
         loss_P = positional_loss_stage1(r_P, batch["dist_to_goal"], args.l2_margin, args.rank_margin)  # Eq. 3
-        return loss_P, directional_loss_negative(dir_heads, batch["s"], batch["s_k"], s_g, d)  # Eq. 4
+        return loss_P, directional_loss_negative(dir_heads.score_changes, batch["s"], batch["s_k"], s_g, d)  # Eq. 4
     pos = positives.sample(args.batch_size)  # anchors: valid positives only (in-episode index >= lag_gap)
     neg = negatives.sample(args.batch_size) if len(negatives) > 0 else None
     frames = [pos["s"], pos["lag"]] + ([neg["s"]] if neg is not None else [])
     r_pos, r_lag, *r_neg = pos_heads(torch.cat(frames), g).chunk(len(frames))  # one call of the heads
     loss_P = positional_loss_stage2(r_pos, r_lag, r_neg[0] if r_neg else None, args.rank_margin)  # Eq. 5
-    loss_D = directional_loss_positive(dir_heads, pos["s"], pos["s_k"], d)  # Eq. 7
+    loss_D = directional_loss_positive(dir_heads.score_changes, pos["s"], pos["s_k"], d)  # Eq. 7
     if neg is not None:
-        loss_D = loss_D + directional_loss_negative(dir_heads, neg["s"], neg["s_k"], s_g, d)  # Eq. 4 on the negatives
+        loss_D = loss_D + directional_loss_negative(dir_heads.score_changes, neg["s"], neg["s_k"], s_g, d)  # Eq. 4
     return loss_P, loss_D
 
 
@@ -434,8 +431,7 @@ class TwinQ(nn.Module):
     def __init__(self, obs_dim: int, act_dim: int, hidden: int = 256, n: int = 2):
         super().__init__()
         dims = [obs_dim + act_dim, hidden, hidden, 1]
-        self.weights = nn.ParameterList()
-        self.biases = nn.ParameterList()
+        self.weights, self.biases = nn.ParameterList(), nn.ParameterList()
         for d_in, d_out in zip(dims[:-1], dims[1:]):
             std = math.sqrt(1.0 / d_in) / 0.87962566103423978  # Flax Dense's LeCun-normal, per critic (dense_init_)
             w = nn.init.trunc_normal_(torch.empty(n, d_in, d_out), std=std, a=-2 * std, b=2 * std)
@@ -532,8 +528,7 @@ class ReplayBuffer:
 
     def sample(self, batch_size: int) -> dict:
         idx = self.sample_idx(batch_size)
-        names = ("obs", "actions", "r_task", "next_obs", "dones")
-        return {"idx": idx, **{name: getattr(self, name)[idx] for name in names}}
+        return {"idx": idx, **{n: getattr(self, n)[idx] for n in ("obs", "actions", "r_task", "next_obs", "dones")}}
 
 
 class EmbeddingReplayBuffer(ReplayBuffer):
@@ -590,10 +585,9 @@ class DirectionalReplayBuffer(EmbeddingReplayBuffer):
 
 
 class RankingBuffer:
-    """A ring of frames for the Stage-2 ranking (FuRL: 20,000 positives and 20,000 negatives), on the device.
-
-    With a `valid` field, `sample` draws only among the valid frames (FuRL: positives whose in-episode index is at
-    least the lag gap); `sample` returns float32."""
+    """A ring of frames for the Stage-2 ranking (FuRL: 20,000 positives and 20,000 negatives), on the device. With a
+    `valid` field, `sample` draws only among the valid frames (FuRL: positives whose in-episode index is at least the
+    lag gap); `sample` returns float32."""
 
     def __init__(self, size: int, fields: dict, device):
         self.size, self.ptr, self.count, self.device = size, 0, 0, device
@@ -700,7 +694,7 @@ def relay_acts(t: int, relay_freq: int, episode: int) -> bool:
     return (t // relay_freq + episode) % 2 == 1
 
 
-def act(agent: "SAC", obs: np.ndarray, device, noise: Optional[float] = None) -> np.ndarray:
+def env_action(agent: "SAC", obs: np.ndarray, device, noise: Optional[float] = None) -> np.ndarray:
     """The agent's sampled action; `noise` (the relay agent's): plus N(0, noise^2), clipped to the action box."""
     a = agent.act(torch.as_tensor(obs, dtype=torch.float32, device=device)[None])[0]
     return a.cpu().numpy() if noise is None else (a + noise * torch.randn_like(a)).clamp(-1, 1).cpu().numpy()
@@ -746,6 +740,16 @@ EPISODE_FIELDS = [
 ]
 
 
+@dataclass
+class LoopState:
+    """What the loop carries from one step to the next: saved with every checkpoint as it is, put back on resume."""
+    obs: np.ndarray  # o_t
+    stage: int  # 1 until a valid positive anchor is stored, then 2 for good
+    relay_on: bool  # until --relay-off-positives positive frames are stored, then off for good
+    relay_freq: int  # the episode's relay block length
+    episode: int = 0  # episodes finished
+
+
 def reset_episode(env, render: FrameRenderer, vlm: VLM, rb, ep: EpisodeFrames):
     obs, _ = env.reset()
     render.after_reset()
@@ -770,8 +774,8 @@ def preload_episodes(preload: dict, rb, ep, positives, negatives, s_g, args) -> 
           f"{len(positives)} positive frames, {positives.num_valid()} valid anchors; rule {args.preload_rule})")
 
 
-def log_episode(run, args, ep: EpisodeFrames, global_step: int, stage: int, relay_on: bool, frames: list) -> bool:
-    """One finished episode, its row of episodes.csv and the rewards of the time. Returns whether the run stops."""
+def log_episode(run, args, ep: EpisodeFrames, global_step: int, state: LoopState, frames: list) -> None:
+    """One finished episode: its row of episodes.csv, the rewards of the time, the positives file."""
     rewards = {name: r[: ep.t].cpu().numpy() for name, r in ep.rewards.items()}  # host syncs per episode only
     success = np.asarray(ep.success, dtype=bool)
     row = {f"{name}_mean": round(float(r.mean()), 6) for name, r in rewards.items()}
@@ -779,19 +783,19 @@ def log_episode(run, args, ep: EpisodeFrames, global_step: int, stage: int, rela
                                     args.lam)
     r_D_high = int((rewards["r_D"] > args.rd_high_threshold).sum())  # the directional diagnostic (Sec. V-F)
     row.update(r_D_high_count=r_D_high, r_D_high_frac=round(r_D_high / ep.t, 4))
-    return run.episode_end(global_step, success, episodic_return, frames, rewards, (ep.transitions, ep.emb[: ep.t + 1]),
-                           **row, stage=stage, relay=int(relay_on))
+    run.episode_end(global_step, success, episodic_return, frames, rewards, (ep.transitions, ep.emb[: ep.t + 1]),
+                    **row, stage=state.stage, relay=int(state.relay_on))
 
 
 def main(args: Args) -> dict:
     # TRY NOT TO MODIFY: checks and the scripted expert's rollout, then the run folder (a failed start writes nothing)
-    args, ckpt = resume.resume_args(args, Args(), Path(__file__).stem) if args.resume else (args, None)
+    args, ckpt = resume.resume_args(args, Args(), Path(__file__).stem, LoopState) if args.resume else (args, None)
     check_args(args)
     texts = {"goal_text": args.goal_text, "baseline_text": args.baseline_text}  # l_g, l_b
     preload = positives_file.load_for_run(args, ckpt, MAX_EPISODE_STEPS, image_pipeline(args), texts)  # or None
     env = make_env(args.task, args.seed)
     run_expert(env, args.task)  # o_g's rollout, once: a failing expert writes nothing; o_g is rendered below
-    device = records.pick_device(args.cuda)
+    device = hardware.pick_device(args.cuda)
     vlm = load_vlm(args.vlm, args.vlm_checkpoint, args.seed, device, args.vlm_dtype)  # no weights: one line, in seconds
     if preload is not None:
         positives_file.check_vlm(preload["meta"], vlm.dim, vlm.fingerprint, args.vlm)
@@ -805,7 +809,7 @@ def main(args: Args) -> dict:
 
     # ALGO LOGIC: Algorithm 1's Init: the heads, the agents, the goal's embeddings
     obs_dim, act_dim = env.observation_space.shape[0], env.action_space.shape[0]
-    pos_heads = RewardHeads(vlm.dim, vlm.dim).to(device)  # f^P_I, f^P_L
+    pos_heads = PositionalHeads(vlm.dim, vlm.dim).to(device)  # f^P_I, f^P_L
     dir_heads = DirectionalHeads(vlm.dim, vlm.dim).to(device)  # f^D_I on x_t, f^D_L on d
     heads = {"pos_heads": pos_heads, "dir_heads": dir_heads}  # the reward heads: one optimizer, saved with the agent
     head_optimizer = torch.optim.Adam([p for h in heads.values() for p in h.parameters()], lr=args.head_lr, fused=True)
@@ -820,59 +824,54 @@ def main(args: Args) -> dict:
     positives, negatives = ranking_buffers(args, vlm.dim, device)
     if preload is not None:
         preload_episodes(preload, rb, ep, positives, negatives, s_g, args)
-    stage = stage_of(positives)  # for good, once it is 2
-    relay_on = args.relay and positives.count < args.relay_off_positives
-    obs = reset_episode(env, render, vlm, rb, ep)
-    relay_freq, frames, episode = random.choice(RELAY_FREQS), [], 0
+    state = LoopState(reset_episode(env, render, vlm, rb, ep), stage_of(positives),  # obs, stage, relay_on, relay_freq
+                      args.relay and positives.count < args.relay_off_positives, random.choice(RELAY_FREQS))
+    video = []  # the episode's frames, for its GIF (--capture-video)
 
     # TRY NOT TO MODIFY: the positives file, checkpoints and resume of these objects
     run.save_positives(vlm, image_pipeline(args), texts)  # --save-positives
-    loop = run.track(env, nets={"agent": agent, "relay_agent": relay_agent, **heads, "head_optimizer": head_optimizer,
+    state = run.track(env, nets={"agent": agent, "relay_agent": relay_agent, **heads, "head_optimizer": head_optimizer,
                                 "rb": rb, "positives": positives, "negatives": negatives, "ep": ep},
                      agent={"actor": agent.actor, "qf": agent.qf, **heads},
-                     dims=(obs_dim, act_dim, vlm.dim), fields=EPISODE_FIELDS, close=(render,),
-                     loop_state=lambda: {"stage": stage, "relay_on": relay_on, "obs": obs, "relay_freq": relay_freq,
-                                         "episode": episode})
-    if loop is not None:  # resumed: the loop's counters at the checkpoint
-        stage, relay_on, obs, relay_freq, episode = (loop[k] for k in ("stage", "relay_on", "obs", "relay_freq",
-                                                                        "episode"))
-    print(f"stage {stage}, relay {'on' if relay_on else 'off'}")
+                     dims=(obs_dim, act_dim, vlm.dim), fields=EPISODE_FIELDS, close=(render,), state=state)
+    print(f"stage {state.stage}, relay {'on' if state.relay_on else 'off'}")
 
     # TRY NOT TO MODIFY: start the game
     for global_step in range(run.start_step, args.total_timesteps):
         # ALGO LOGIC: act: at random first, then the VLM agent, or the relay agent in its blocks of relay_freq steps
         if global_step < args.learning_starts:
             action = env.action_space.sample()
-        elif relay_on and relay_acts(ep.t, relay_freq, episode):
-            action = act(relay_agent, obs, device, noise=args.relay_noise)
+        elif state.relay_on and relay_acts(ep.t, state.relay_freq, state.episode):
+            action = env_action(relay_agent, state.obs, device, noise=args.relay_noise)
         else:
-            action = act(agent, obs, device)
+            action = env_action(agent, state.obs, device)
 
         # TRY NOT TO MODIFY: execute the game, encode the next frame, store the transition
         next_obs, _, terminated, truncated, info = env.step(action)
         success = float(info["success"])
         r_task = success - 1.0  # FuRL: sparse reward in {-1, 0}; MetaWorld's dense reward is never used
-        i = rb.add(obs, action, r_task, next_obs, terminated)  # done = terminated only: truncation bootstraps
+        i = rb.add(state.obs, action, r_task, next_obs, terminated)  # done = terminated only: truncation bootstraps
         frame = render()
         s = vlm.encode_images(frame[None])[0]  # transition t carries s_{t+1} = e(o_{t+1})
         store_frame(rb, i, s, s_g[0])
         with torch.no_grad():  # the rewards of the time, for the log only: SAC recomputes its rewards
             s_k = ep.emb[max(0, ep.t + 1 - args.k)]  # s_{t-k} of this frame, inside the episode (o_0 for t < k)
             now = {"r_P": pos_heads(s[None], g)[0], "r_D": dir_heads(s[None], (s - s_k)[None], d)[0]}
-        ep.add(i, s, bool(success), now, (obs, action, next_obs, success) if args.save_positives else None)
-        if args.capture_video and episode % args.video_interval == 0:
-            frames.append(frame)
-        obs = next_obs
+        ep.add(i, s, bool(success), now, (state.obs, action, next_obs, success) if args.save_positives else None)
+        if args.capture_video and state.episode % args.video_interval == 0:
+            video.append(frame)
+        state.obs = next_obs
 
         if terminated or truncated:
             # ALGO LOGIC: the episode's frames go to the positive or negative ring; Stage 2 and relay-off are for good
             add_episode_to_ranking_buffers(ep, positives, negatives, args)
-            stage = stage_of(positives)
-            relay_on = relay_on and positives.count < args.relay_off_positives  # frames stored, the ring's size aside
-            episode += 1
-            if log_episode(run, args, ep, global_step + 1, stage, relay_on, frames):
+            state.stage = stage_of(positives)
+            state.relay_on = state.relay_on and positives.count < args.relay_off_positives  # frames stored, not kept
+            state.episode += 1
+            log_episode(run, args, ep, global_step + 1, state, video)
+            if run.enough_successes():  # --stop-after-successes
                 break
-            obs, relay_freq, frames = reset_episode(env, render, vlm, rb, ep), random.choice(RELAY_FREQS), []
+            state.obs, state.relay_freq, video = reset_episode(env, render, vlm, rb, ep), random.choice(RELAY_FREQS), []
 
         # ALGO LOGIC: training: one head update and one SAC update per env step
         if global_step >= args.learning_starts:
@@ -881,15 +880,16 @@ def main(args: Args) -> dict:
             with torch.no_grad():  # the SAC reward from the stored embeddings, with the heads before this step's update
                 r_P, r_D = pos_heads(batch["s"], g), dir_heads(batch["s"], batch["s"] - batch["s_k"], d)
                 rewards = shaped_reward(batch["r_task"], r_P, r_D, args.rho, args.lam)
-            loss_P, loss_D = head_losses(stage, pos_heads, dir_heads, batch, positives, negatives, s_g, g, d, args)
+            loss_P, loss_D = head_losses(state.stage, pos_heads, dir_heads, batch, positives, negatives, s_g, g, d,
+                                         args)
             (loss_P + loss_D).backward()  # L = L^P + L^D
             head_optimizer.step()
             losses = agent.update(batch["obs"], batch["actions"], rewards, batch["next_obs"], batch["dones"])
-            if relay_on:  # the relay agent: same batch, task reward only
+            if state.relay_on:  # the relay agent: same batch, task reward only
                 relay_agent.update(batch["obs"], batch["actions"], batch["r_task"], batch["next_obs"], batch["dones"])
-            losses.update({f"head_positional_stage{stage}": loss_P, f"head_directional_stage{stage}": loss_D})
+            losses |= {f"head_positional_stage{state.stage}": loss_P, f"head_directional_stage{state.stage}": loss_D}
             run.log_scalars(global_step, losses, rewards={"r_P_batch_mean": r_P.mean(), "r_D_batch_mean": r_D.mean()})
-        run.step_end(global_step, terminated or truncated, stage=stage)  # progress, checkpoints, preemption
+        run.step_end(global_step, terminated or truncated, stage=state.stage)  # progress, checkpoints, preemption
 
     return run.finish({"vlm_dim": vlm.dim, "vlm_dtype": vlm.dtype_name, "vlm_fingerprint": vlm.fingerprint,
                        "positive_frames": len(positives), "negative_frames": len(negatives)})

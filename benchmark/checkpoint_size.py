@@ -34,7 +34,7 @@ def build(n: int, emb_dim: int):
         for v in ring.data.values():
             v.random_(0, 2) if v.dtype == torch.bool else v.normal_()
         ring.count = ring.size
-    pos_heads, dir_heads = fd.RewardHeads(emb_dim, emb_dim), fd.DirectionalHeads(emb_dim, emb_dim)
+    pos_heads, dir_heads = fd.PositionalHeads(emb_dim, emb_dim), fd.DirectionalHeads(emb_dim, emb_dim)
     head_opt = torch.optim.Adam([*pos_heads.parameters(), *dir_heads.parameters()], fused=True)
     agents = [fd.SAC(39, 4, args, cpu) for _ in range(2)]
     trained = [(pos_heads, head_opt)] + [(a.actor, a.actor_optimizer) for a in agents]

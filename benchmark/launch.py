@@ -137,7 +137,9 @@ class Options:
     checkpoint: 10 limits of 12 h cover a run at the slowest speed measured (2.3 steps/s, 60 h) twice"""
 
 @dataclass
-class Run:
+class PlannedRun:
+    """One run of a table, as the kit submits it: its key, its command and the positives files it writes or reads."""
+
     key: str  # {task}__{exp_name}__{seed}: its run folders are OUTPUT_DIR/KEY__{unix time}
     task: str
     seed: int
@@ -398,13 +400,13 @@ def build_runs(opts: Options) -> list:
             for row in rows:
                 runs.append(make_run(opts, experiment, row, task, seed, texts.get(task, {}), extra))
     return runs
-def make_run(opts, experiment, row, task, seed, texts: dict, extra: list) -> Run:
+def make_run(opts, experiment, row, task, seed, texts: dict, extra: list) -> PlannedRun:
     def given(flag, *values):
         return [flag, *map(str, values)] if takes(row.script, flag) else []
 
     argv = [opts.python, row.script, *given("--task", task), *given("--seed", seed), *given("--exp-name", row.exp_name),
             *given("--total-timesteps", opts.budget), *given("--output-dir", opts.output_dir), *row.flags]
-    run = Run(f"{task}__{row.exp_name}__{seed}", task, seed, argv, takes(row.script, "--resume"))
+    run = PlannedRun(f"{task}__{row.exp_name}__{seed}", task, seed, argv, takes(row.script, "--resume"))
     if experiment.saves:
         run.writes = positives_file(opts, task, seed)
         argv += [experiment.saves[0], run.writes, experiment.saves[1], str(opts.num_positives)]
@@ -419,7 +421,7 @@ def make_run(opts, experiment, row, task, seed, texts: dict, extra: list) -> Run
     return run
 
 
-def described(run: Run) -> str:
+def described(run: PlannedRun) -> str:
     """`push sac seed 0`."""
     task, exp_name, seed = run.key.split("__")
     return f"{task} {exp_name} seed {seed}"

@@ -128,7 +128,9 @@ ras_at_budget, time_to_first_success = metrics.ras_at_budget, metrics.time_to_fi
 
 # Run folders
 @dataclass
-class Run:
+class RunRecord:
+    """A run folder as the report reads it back: its setting, task, seed and episodes, and its summary."""
+
     path: Path
     exp_name: str
     task: str
@@ -226,7 +228,7 @@ def read_summary(path: Path) -> dict:
     return summary
 
 
-def read_run(run_dir: Path) -> Run:
+def read_run(run_dir: Path) -> RunRecord:
     """A run folder `{task}__{exp_name}__{seed}__{unix time}`; summary.json, when present, names the run. Raises
     NotARun for a folder that is not a readable run."""
     parts = run_dir.name.split("__")
@@ -245,12 +247,12 @@ def read_run(run_dir: Path) -> Run:
     if summary is not None and summary.get("episodes") not in (None, len(successes)):
         raise NotARun(f"episodes.csv holds {len(successes)} episodes, summary.json says {summary['episodes']}")
     setting = exp_name if summary is None else setting_name(exp_name, summary["args"])
-    return Run(run_dir, setting, task, seed, start_time, end_steps, successes, summary,
+    return RunRecord(run_dir, setting, task, seed, start_time, end_steps, successes, summary,
                exp_name if setting != exp_name else None)
 
 
 def load_runs(root: Path) -> tuple:
-    """({(exp_name, task, seed): Run} for every run folder under root, the latest run of each key; the number of
+    """({(exp_name, task, seed): RunRecord} for every run folder under root, the latest run of each key; the number of
     folders skipped as not readable runs, each with a one-line warning)."""
     folders = {p.parent for name in ("episodes.csv", "summary.json") for p in root.rglob(name)}
     runs, skipped = {}, 0
@@ -270,7 +272,7 @@ def load_runs(root: Path) -> tuple:
 
 
 def by_setting(runs: dict) -> dict:
-    """{exp_name: {task: [Run, ...] sorted by seed}}."""
+    """{exp_name: {task: [RunRecord, ...] sorted by seed}}."""
     out = {}
     for (exp_name, task, _), run in sorted(runs.items()):
         out.setdefault(exp_name, {}).setdefault(task, []).append(run)
@@ -579,7 +581,7 @@ def read_trace(path: Path) -> dict:
     return {k: np.array([float(r[k]) for r in rows]) for k in ("step", "r_P", "r_D")}
 
 
-def trace_paths(run: Run) -> dict:
+def trace_paths(run: RunRecord) -> dict:
     """The run's Fig. 6 traces that exist and carry r_D (FuRL runs trace r_P only): {"positive": path, ...}."""
     out = {}
     for kind, name in (("positive", "success"), ("negative", "failure")):
@@ -591,12 +593,12 @@ def trace_paths(run: Run) -> dict:
     return out
 
 
-def has_traces(run: Run) -> bool:
+def has_traces(run: RunRecord) -> bool:
     """Both Fig. 6 traces, with an r_D column."""
     return len(trace_paths(run)) == 2
 
 
-def find_trace_run(runs: dict, exp_name: str, task: str, seed: Optional[int]) -> Optional[Run]:
+def find_trace_run(runs: dict, exp_name: str, task: str, seed: Optional[int]) -> Optional[RunRecord]:
     """The run of Fig. 6: the requested setting (lowest seed), else the first run that has both traces."""
     both = [r for _, r in sorted(runs.items()) if has_traces(r)]
     some = [r for _, r in sorted(runs.items()) if trace_paths(r)]  # a run without a success has no positive trace
@@ -607,7 +609,7 @@ def find_trace_run(runs: dict, exp_name: str, task: str, seed: Optional[int]) ->
     return None
 
 
-def read_traces(run: Run) -> dict:
+def read_traces(run: RunRecord) -> dict:
     return {kind: read_trace(path) for kind, path in trace_paths(run).items()}
 
 
@@ -638,7 +640,7 @@ def cosine_axis(ax, series: list, name: str) -> None:
     inset.set_title(f"zoom: {name} from {low:.4g} to {high:.4g} (range {high - low:.2g})", fontsize=7)
 
 
-def traces_figure(run: Run, traces: dict, threshold: float):
+def traces_figure(run: RunRecord, traces: dict, threshold: float):
     """Fig. 6: r_P and r_D along the last positive and the last negative episode of a run."""
     import matplotlib.pyplot as plt
 
@@ -666,7 +668,7 @@ def traces_figure(run: Run, traces: dict, threshold: float):
     return fig
 
 
-def write_figures(settings: dict, others: dict, run6: Optional[Run], out: Path, w: int, threshold: float) -> str:
+def write_figures(settings: dict, others: dict, run6: Optional[RunRecord], out: Path, w: int, threshold: float) -> str:
     """Figs. 3, 4 and 6, and one set of curves per RAS table; returns the Markdown that shows them."""
     import matplotlib
 

@@ -29,11 +29,11 @@ Columns, in milliseconds per step:
           behind (the render before it in one thread, with the other core idle; caches)
   act     SAC.act (the policy's forward pass; the action's copy to the host is in `other`)
   SAC     SAC.update of the agent and of the relay agent (`upd/step`: updates per step, 2 while relay is on)
-  heads   RewardHeads.forward, directional_input, head_losses and shaped_reward wherever they run (also the
-          per-step r_P / r_D of the log), plus the whole training block from the end of the replay buffer's
-          sample to the start of the agent's SAC.update: the SAC reward recomputed through the heads, the head
-          losses, backward and the head optimizer's step. The buffer calls inside that block
-          (RankingBuffer.sample) are `buffer`
+  heads   PositionalHeads.forward, DirectionalHeads.forward and .score_changes, directional_input, head_losses
+          and shaped_reward wherever they run (also the per-step r_P / r_D of the log), plus the whole training
+          block from the end of the replay buffer's sample to the start of the agent's SAC.update: the SAC reward
+          recomputed through the heads, the head losses, backward and the head optimizer's step. The buffer calls
+          inside that block (RankingBuffer.sample) are `buffer`
   buffer  ReplayBuffer.add / sample, EmbeddingReplayBuffer.add_frame / sample, DirectionalReplayBuffer.add_frame /
           add_reset / emb_k / sample (the replay batch's gathers and the row of s_{t-k}), store_frame (the frame's
           embedding and its distance to s_g), RankingBuffer.add / sample, EpisodeFrames.add / reset,
@@ -106,7 +106,9 @@ HOOKS = [  # (qualified name in the script, column); names a script lacks are sk
     ("EpisodeFrames.add", "buffer"),
     ("EpisodeFrames.reset", "buffer"),
     ("add_episode_to_ranking_buffers", "buffer"),
-    ("RewardHeads.forward", "heads"),
+    ("PositionalHeads.forward", "heads"),
+    ("DirectionalHeads.forward", "heads"),
+    ("DirectionalHeads.score_changes", "heads"),
     ("directional_input", "heads"),
     ("head_losses", "heads"),
     ("shaped_reward", "heads"),
@@ -246,7 +248,7 @@ def instrument(module, prof: Profiler) -> dict:
             continue  # not in this script, or inherited (wrapped once, on the class that defines it)
         fn = vars(owner)[attr]
         setattr(owner, attr, prof.timed(qualname, column, fn, opens_span=qualname in SPAN_OPENERS))
-    prof.has_heads = hasattr(module, "RewardHeads")
+    prof.has_heads = hasattr(module, "PositionalHeads")
 
     make_env = module.make_env
     module.make_env = lambda task, seed: prof.timed_env(make_env(task, seed))
@@ -404,10 +406,10 @@ def encode_alone_ms(vlm, sync=None, n: int = 30) -> float:
 def cpu_name() -> str:
     import torch
 
-    from fudrl_utils import records
+    from fudrl_utils import hardware
 
-    bf16 = "native bfloat16" if records.cpu_has_bf16() else "no native bfloat16"
-    return f"{records.device_name(torch.device('cpu')).removeprefix('CPU: ')} ({os.cpu_count()} cores, {bf16})"
+    bf16 = "native bfloat16" if hardware.cpu_has_bf16() else "no native bfloat16"
+    return f"{hardware.device_name(torch.device('cpu')).removeprefix('CPU: ')} ({os.cpu_count()} cores, {bf16})"
 
 
 # ---------------------------------------------------------------- the parent: run the children, print the table

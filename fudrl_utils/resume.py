@@ -53,9 +53,10 @@ def typed_flags(argv: list, args) -> set:
     return typed
 
 
-def resume_args(args, defaults, script: str, argv: Optional[list] = None):
+def resume_args(args, defaults, script: str, loop_state=None, argv: Optional[list] = None):
     """The arguments of the run in `args.resume`: a flag given now must equal the run's value, except the budget and
-    what is written (RESUMABLE_CHANGES), which take the value given, even where it is the default.
+    what is written (RESUMABLE_CHANGES), which take the value given, even where it is the default. `loop_state`: the
+    script's LoopState, whose every field the checkpoint must hold (training_run.Run.track puts them back).
 
     A flag is given when the command line names it (`argv`, default sys.argv[1:]) or when its value is not the
     default; a flag not given takes the run's value, so `--resume RUN_DIR` alone continues a run as it was.
@@ -101,6 +102,10 @@ def resume_args(args, defaults, script: str, argv: Optional[list] = None):
     if merged["total_timesteps"] < ckpt["loop"]["global_step"]:
         fail(f"--resume: --total-timesteps {merged['total_timesteps']} is below the {ckpt['loop']['global_step']} "
              "steps the run has done")
+    missing = [f.name for f in (fields(loop_state) if loop_state else ()) if f.name not in ckpt.get("loop", {})]
+    if missing:
+        fail(f"--resume {args.resume!r}: {CHECKPOINT} holds no {', '.join(missing)} of the loop's state (an older "
+             f"{script}.py wrote it); resume it with that version of the code, or start the run again")
     return type(args)(**merged), ckpt
 
 

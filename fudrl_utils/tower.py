@@ -23,19 +23,19 @@ import warnings
 
 import torch
 
-from . import records
+from . import hardware
 
 
 def fuses_on_cpu(visual, dtype: torch.dtype) -> bool:
     """Whether oneDNN Graph can fuse this tower at this dtype on this CPU: open_clip's ResNets, float32 anywhere,
     bfloat16 only where the CPU has native bf16 (elsewhere oneDNN builds no bfloat16 fusion groups)."""
     resnet = type(visual).__name__ == "ModifiedResNet"
-    return resnet and (dtype == torch.float32 or (dtype == torch.bfloat16 and records.cpu_has_bf16()))
+    return resnet and (dtype == torch.float32 or (dtype == torch.bfloat16 and hardware.cpu_has_bf16()))
 
 
 def emulated_bf16_warning(device: torch.device, dtype: torch.dtype) -> None:
     """bfloat16 asked for on a CPU without it: it works, emulated, many times slower than float32. Say so once."""
-    if device.type == "cpu" and dtype == torch.bfloat16 and not records.cpu_has_bf16():
+    if device.type == "cpu" and dtype == torch.bfloat16 and not hardware.cpu_has_bf16():
         print("WARNING: --vlm-dtype bfloat16 on a CPU without native bfloat16 is emulated: the image tower runs many "
               "times slower than in float32; --vlm-dtype auto picks float32 on such a CPU")
 

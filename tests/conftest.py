@@ -368,7 +368,7 @@ def write_session_positives(path) -> Path:
 
 
 @dataclass
-class Run:
+class SessionRun:
     """A finished run: its folder and the output of each of its processes (one, or the stopped part, the resumed
     part, ...)."""
 
@@ -455,7 +455,7 @@ class SessionRuns:
                 self.futures[name] = (self.background if name in BACKGROUND else self.pool).submit(self.run, name)
             return self.futures[name]
 
-    def get(self, name: str) -> Run:
+    def get(self, name: str) -> SessionRun:
         return self.future(name).result()
 
     @staticmethod
@@ -479,12 +479,12 @@ class SessionRuns:
             write_positives(flags[flags.index("--save-positives") + 1])
         if spec.stop == "":
             stdout, stderr = finish_process(self.start(spec, *flags))
-            return Run(name, only_run_dir(out), [stdout], [stderr])
+            return SessionRun(name, only_run_dir(out), [stdout], [stderr])
         if spec.stop in ("budget", "purge"):
             return self.stopped_by_budget(name, spec, flags, out)
         return self.stopped_by_signal(name, spec, flags, out)
 
-    def stopped_by_budget(self, name: str, spec: RunSpec, flags: list, out: Path) -> Run:
+    def stopped_by_budget(self, name: str, spec: RunSpec, flags: list, out: Path) -> SessionRun:
         """The budget ends the first process at `stop_at` (--keep-checkpoint); `--resume DIR --total-timesteps TOTAL`
         alone goes on. "purge": resumed once to step 700 (logging 600 to 700), then from the checkpoint of `stop_at`
         again, with a garbage row appended to episodes.csv, to the end."""
@@ -501,13 +501,13 @@ class SessionRuns:
         rows = count_rows(run_dir / "episodes.csv")
         outputs.append(finish_process(self.start(spec, "--resume", run_dir, "--total-timesteps",
                                                     spec.total)))
-        return Run(name, run_dir, [o for o, _ in outputs], [e for _, e in outputs], rows)
+        return SessionRun(name, run_dir, [o for o, _ in outputs], [e for _, e in outputs], rows)
 
     def checkpoint_at_stop(self, name: str) -> Path:
         """A copy of the checkpoint a stopped run's first process left, which its resume started from."""
         return self.root / f"{name}_checkpoint_at_stop.pt"
 
-    def stopped_by_signal(self, name: str, spec: RunSpec, flags: list, out: Path) -> Run:
+    def stopped_by_signal(self, name: str, spec: RunSpec, flags: list, out: Path) -> SessionRun:
         """The run stops itself (SIGSTOP) once its progress line of step `stop_at` is written, however fast the
         machine; then SIGTERM and SIGCONT (it handles the signal before that step boundary's checks: a checkpoint at
         step `stop_at` and exit 143), or SIGKILL (no handler runs; with --checkpoint-every 1 the checkpoint of the
@@ -526,7 +526,7 @@ class SessionRuns:
         rows = count_rows(run_dir / "episodes.csv")
         self.checkpoint_at_stop(name).write_bytes((run_dir / "checkpoint.pt").read_bytes())
         second = finish_process(self.start(spec, "--resume", run_dir))
-        return Run(name, run_dir, [first[0], second[0]], [first[1], second[1]], rows)
+        return SessionRun(name, run_dir, [first[0], second[0]], [first[1], second[1]], rows)
 
 
 # Other work of the slow tests that takes a minute or more: started with the runs (`@pytest.mark.runs(

@@ -2,7 +2,7 @@
 
 Every case gives the fragment of the message it must produce (its cause), so that a case stopped by another check
 fails. Each case runs in process: the script's own tyro parser on the case's command line, then the script's `main`
-up to the run folder (`records.open_run` is replaced by a guard, so a start that gets past every check fails the
+up to the run folder (`run_folder.open_run` is replaced by a guard, so a start that gets past every check fails the
 test instead of training). The test asserts exit status 2; exactly one line on stderr, `error: ` and the cause (for a
 Literal choice such as --render-quality, tyro's own boxed "invalid choice" message); no other exception; an answer in
 seconds; and nothing written: no run folder, no new or changed file anywhere under the test's folders.
@@ -381,7 +381,7 @@ def case_args(case: Case, inputs: Path, out: Path) -> list:
 
 
 class PastTheChecks(Exception):
-    """Raised in place of records.open_run: the start got past every check."""
+    """Raised in place of run_folder.open_run: the start got past every check."""
 
 
 MODULES = {}
@@ -419,7 +419,7 @@ def script_module(script: str):
 
 def probe_in_process(case: Case, inputs: Path, folder: Path, monkeypatch) -> Probe:
     """The case's command line through the script's tyro parser and its main, up to the run folder."""
-    from fudrl_utils import records
+    from fudrl_utils import run_folder
 
     module = script_module(case.script)
     out = folder / "runs"
@@ -429,7 +429,7 @@ def probe_in_process(case: Case, inputs: Path, folder: Path, monkeypatch) -> Pro
     def guard(*args, **kwargs):
         raise PastTheChecks(f"{case.id} got past every check")
 
-    monkeypatch.setattr(records, "open_run", guard)
+    monkeypatch.setattr(run_folder, "open_run", guard)
     before = tree(folder, inputs)
     stdout, stderr, code = io.StringIO(), io.StringIO(), None
     t0 = time.thread_time()  # CPU time of this thread: the work done, which the machine's load does not change

@@ -157,17 +157,17 @@ def test_same_seed_same_run(runs):
 
 def start_in_process(argv, tmp_path, capsys) -> tuple:
     """sac_baseline.py's command line through its parser and main, up to the run folder: (exit status, stderr)."""
-    from fudrl_utils import records
+    from fudrl_utils import run_folder
 
     def guard(*args, **kwargs):
         raise AssertionError("got past the checks")
 
-    real, records.open_run = records.open_run, guard
+    real, run_folder.open_run = run_folder.open_run, guard
     try:
         with pytest.raises(SystemExit) as e:
             sb.main(tyro.cli(sb.Args, args=[*map(str, argv), "--output-dir", str(tmp_path / "runs")]))
     finally:
-        records.open_run = real
+        run_folder.open_run = real
     return e.value.code, capsys.readouterr().err
 
 

@@ -21,7 +21,7 @@ SHARED_BY_ALL = [
 ]  # fmt: skip
 # What sac_furl.py and sac_fudrl.py share: image pipeline, VLM encode, goal image, positional stream, rings, relay.
 SHARED_BY_VLM_SCRIPTS = SHARED_BY_ALL + [
-    "image_pipeline", "goal_frame", "VLM", "load_vlm", "Head", "RewardHeads", "positional_loss_stage1",
+    "image_pipeline", "goal_frame", "VLM", "load_vlm", "Head", "PositionalHeads", "positional_loss_stage1",
     "positional_loss_stage2", "EmbeddingReplayBuffer", "RankingBuffer", "episode_positive_end", "RELAY_FREQS",
     "relay_acts", "EpisodeFrames", "store_frame",
 ]  # fmt: skip

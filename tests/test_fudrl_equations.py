@@ -6,8 +6,8 @@ Every expected value is worked out by hand in the comment next to it, from the p
 taken on real DirectionalHeads whose weights are set by hand so that r_D(s, Delta s, d) = cos(f_I(x_t), f_L(d)) reads
 the first component of norm(Delta s), the part of x_t right after norm(s_t) (`component_reading_heads`), so that
 they can be worked out on paper. Eq. 2 itself, the heads' forward, is checked against the cosine of the heads' own
-layers applied by hand at the end of the Eq. 7 section, and its tuple form (several changes at the same states, as
-Eqs. 4 and 7 call it) against the plain form.
+layers applied by hand at the end of the Eq. 7 section, and DirectionalHeads.score_changes (several changes at the
+same states, as Eqs. 4 and 7 call it) against it.
 """
 import copy
 import math
@@ -54,19 +54,18 @@ def component_reading_heads(module=sd):
 
 
 class Recorded:
-    """Directional heads whose calls r_D(s, delta, d) are recorded; `changes` lists each change scored, with its
-    states and text side, whether it came alone or in a tuple of changes at the same states."""
+    """r_D of changes at the same states (DirectionalHeads.score_changes), its calls recorded; `changes` lists each
+    change scored, with its states and text side."""
 
-    def __init__(self, heads):
-        self.heads, self.calls = heads, []
+    def __init__(self, score_changes):
+        self.score_changes, self.calls = score_changes, []
 
     def __call__(self, s, delta, d):
         self.calls.append((s, delta, d))
-        return self.heads(s, delta, d)
+        return self.score_changes(s, delta, d)
 
     def changes(self) -> list:
-        return [(s, change, d) for s, delta, d in self.calls
-                for change in (delta if isinstance(delta, tuple) else (delta,))]
+        return [(s, change, d) for s, changes, d in self.calls for change in changes]
 
 
 # r_D = the first component of norm(Delta s), with real heads
@@ -124,12 +123,12 @@ EQ4 = (1 + 1 / math.sqrt(10)) / 2
 
 
 def test_eq4_by_hand():
-    loss = sd.directional_loss_negative(first_of_change, S, S_K, S_G, TEXT_D)
+    loss = sd.directional_loss_negative(first_of_change.score_changes, S, S_K, S_G, TEXT_D)
     assert loss.item() == pytest.approx(EQ4, abs=1e-6)
 
 
 def test_eq4_calls_r_D_at_the_same_state_with_d():
-    recording = Recorded(first_of_change)
+    recording = Recorded(first_of_change.score_changes)
     sd.directional_loss_negative(recording, S, S_K, S_G, TEXT_D)
     # both terms at the same states, with the text side d = g - b passed through untouched
     assert len(recording.changes()) == 2
@@ -141,7 +140,7 @@ def test_eq4_calls_r_D_at_the_same_state_with_d():
 
 def test_eq4_in_dir_only_ablation():
     # The same numbers: the change part is now all of x, the heads read its first component x[:, 0].
-    loss = dir_only.directional_loss_negative(component_reading_heads(dir_only), S, S_K, S_G, TEXT_D)
+    loss = dir_only.directional_loss_negative(component_reading_heads(dir_only).score_changes, S, S_K, S_G, TEXT_D)
     assert loss.item() == pytest.approx(EQ4, abs=1e-6)
 
 
@@ -155,14 +154,14 @@ def test_eq7_by_hand():
     # Sample 0: reverse (-1, 0) -> -1; observed (1, 0) -> 1; term -2.
     # Sample 1: reverse norm(-3, -4) = (-0.6, -0.8) -> -0.6; observed 0.6; term -1.2.
     # Eq. 7 = (-2 - 1.2) / 2 = -1.6
-    loss = sd.directional_loss_positive(first_of_change, s, s_k, TEXT_D)
+    loss = sd.directional_loss_positive(first_of_change.score_changes, s, s_k, TEXT_D)
     assert loss.item() == pytest.approx(-1.6, abs=1e-6)
-    loss = dir_only.directional_loss_positive(component_reading_heads(dir_only), s, s_k, TEXT_D)
+    loss = dir_only.directional_loss_positive(component_reading_heads(dir_only).score_changes, s, s_k, TEXT_D)
     assert loss.item() == pytest.approx(-1.6, abs=1e-6)
 
 
 def test_eq7_scores_the_observed_change_and_its_reverse_at_the_same_state():
-    recording = Recorded(first_of_change)
+    recording = Recorded(first_of_change.score_changes)
     s, s_k = torch.tensor([[1.0, 0.0], [3.0, 4.0]]), torch.tensor([[0.0, 0.0], [1.0, 1.0]])
     sd.directional_loss_positive(recording, s, s_k, TEXT_D)
     assert len(recording.changes()) == 2
@@ -173,7 +172,7 @@ def test_eq7_scores_the_observed_change_and_its_reverse_at_the_same_state():
 
 def test_eq7_zero_change_is_zero_not_nan():
     s = torch.tensor([[1.0, 2.0]])
-    loss = sd.directional_loss_positive(first_of_change, s, s.clone(), TEXT_D)
+    loss = sd.directional_loss_positive(first_of_change.score_changes, s, s.clone(), TEXT_D)
     assert loss.item() == 0.0
 
 
@@ -181,12 +180,12 @@ def test_eq4_and_eq7_are_raw_differences_not_hinges():
     # A change the loss already prefers (negative value) still contributes, with no clipping at 0.
     s, s_k = torch.tensor([[1.0, 0.0]]), torch.tensor([[2.0, 0.0]])
     # Eq. 7: reverse (1, 0) -> 1; observed (-1, 0) -> -1; term +2 (and -2 for the mirrored change)
-    assert sd.directional_loss_positive(first_of_change, s, s_k, TEXT_D).item() == pytest.approx(2.0)
-    assert sd.directional_loss_positive(first_of_change, s_k, s, TEXT_D).item() == pytest.approx(-2.0)
+    assert sd.directional_loss_positive(first_of_change.score_changes, s, s_k, TEXT_D).item() == pytest.approx(2.0)
+    assert sd.directional_loss_positive(first_of_change.score_changes, s_k, s, TEXT_D).item() == pytest.approx(-2.0)
     # Eq. 4, observed change (-1, 0) -> -1. Proxy s_g - s = (0, 0) - (1, 0) = (-1, 0), the same way: -1 - (-1) = 0;
     # proxy (5, 0) - (1, 0) = (4, 0), the opposite way: -1 - 1 = -2, not clipped to 0.
-    loss_same = sd.directional_loss_negative(first_of_change, s, s_k, torch.tensor([[0.0, 0.0]]), TEXT_D)
-    loss_opposite = sd.directional_loss_negative(first_of_change, s, s_k, torch.tensor([[5.0, 0.0]]), TEXT_D)
+    loss_same = sd.directional_loss_negative(first_of_change.score_changes, s, s_k, torch.tensor([[0.0, 0.0]]), TEXT_D)
+    loss_opposite = sd.directional_loss_negative(first_of_change.score_changes, s, s_k, torch.tensor([[5.0, 0.0]]), TEXT_D)
     assert (loss_same.item(), loss_opposite.item()) == pytest.approx((0.0, -2.0))
 
 
@@ -229,9 +228,9 @@ def test_eq2_forward_is_the_cosine_of_the_heads_on_x_t(module, change_only):
 
 
 @pytest.mark.parametrize("module", [sd, dir_only], ids=["fudrl", "dir_only"])
-def test_eq2_on_a_tuple_of_changes_is_the_plain_form_on_each(module):
-    """A tuple of changes at the same states (both sides of Eqs. 4 and 7 in one call, the s_t part of f_I's first
-    layer taken once) gives, change by change, the plain forward's values and gradients, to float32 rounding."""
+def test_score_changes_is_eq2_on_each_change(module):
+    """DirectionalHeads.score_changes, several changes at the same states (both sides of Eqs. 4 and 7 in one call,
+    the s_t part of f_I's first layer taken once), gives, change by change, the plain forward's values and gradients, to float32 rounding."""
     torch.manual_seed(0)
     dim, n = 32, 64
     heads = with_random_biases(module.DirectionalHeads(dim, dim))
@@ -243,14 +242,14 @@ def test_eq2_on_a_tuple_of_changes_is_the_plain_form_on_each(module):
         loss.backward()
         return [p.grad.clone() for p in heads.parameters()]
 
-    together = heads(s, changes, d)
+    together = heads.score_changes(s, changes, d)
     alone = [heads(s, delta, d) for delta in changes]
     assert isinstance(together, tuple) and len(together) == 3
     for got, want in zip(together, alone):
         assert got.shape == (n,)
         torch.testing.assert_close(got, want, rtol=0, atol=1e-6)
     weights = torch.tensor([1.0, -2.0, 0.5])  # a loss that weighs the changes differently
-    for g_got, g_want in zip(grads(sum(w * r.sum() for w, r in zip(weights, heads(s, changes, d)))),
+    for g_got, g_want in zip(grads(sum(w * r.sum() for w, r in zip(weights, heads.score_changes(s, changes, d)))),
                              grads(sum(w * r.sum() for w, r in zip(weights, alone)))):  # fmt: skip
         torch.testing.assert_close(g_got, g_want, rtol=1e-5, atol=1e-6)
     # Eqs. 4 and 7 as the scripts write them: their values and gradients on the plain form
@@ -259,9 +258,9 @@ def test_eq2_on_a_tuple_of_changes_is_the_plain_form_on_each(module):
         for g_got, g_want in zip(grads(got), grads(want)):
             torch.testing.assert_close(g_got, g_want, rtol=1e-5, atol=1e-6)
 
-    same_loss(module.directional_loss_negative(heads, s, s_k, s_g, d),
+    same_loss(module.directional_loss_negative(heads.score_changes, s, s_k, s_g, d),
               (heads(s, s - s_k, d) - heads(s, s_g - s, d)).mean())  # Eq. 4
-    same_loss(module.directional_loss_positive(heads, s, s_k, d),
+    same_loss(module.directional_loss_positive(heads.score_changes, s, s_k, d),
               (heads(s, s_k - s, d) - heads(s, s - s_k, d)).mean())  # Eq. 7
 
 
@@ -298,7 +297,7 @@ RHO, LAM = 0.05, 80.0
 
 
 def test_shaped_reward_by_hand():
-    pos_heads = hand_set_heads(sd.RewardHeads(D, D), image_start=0)
+    pos_heads = hand_set_heads(sd.PositionalHeads(D, D), image_start=0)
     dir_heads = hand_set_heads(sd.DirectionalHeads(D, D), image_start=D)  # reads the norm(Delta s) half of x_t
     with torch.no_grad():
         r_P = pos_heads(EMB, G)

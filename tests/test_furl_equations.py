@@ -143,8 +143,8 @@ def pick_first_two(head: sf.Head, start: int = 0) -> sf.Head:
     return head
 
 
-def hand_set_heads(d_image: int, d_text: int, image_start: int = 0) -> sf.RewardHeads:
-    heads = sf.RewardHeads(d_image, d_text)
+def hand_set_heads(d_image: int, d_text: int, image_start: int = 0) -> sf.PositionalHeads:
+    heads = sf.PositionalHeads(d_image, d_text)
     pick_first_two(heads.f_I, image_start)
     pick_first_two(heads.f_L)
     return heads
@@ -159,7 +159,7 @@ def test_head_architecture():
 
 def test_reward_heads_give_a_cosine_in_minus_one_one():
     torch.manual_seed(0)
-    heads = sf.RewardHeads(8, 8)
+    heads = sf.PositionalHeads(8, 8)
     r = heads(torch.randn(100, 8) * 10, torch.randn(1, 8))
     assert r.shape == (100,)
     assert bool(((r >= -1 - 1e-6) & (r <= 1 + 1e-6)).all())
@@ -342,7 +342,7 @@ def linears(module: torch.nn.Module) -> list:
 
 def test_actor_and_head_linears_are_lecun_normal_with_zero_bias():
     torch.manual_seed(0)
-    actor, heads = sf.Actor(39, 4), sf.RewardHeads(1024, 1024)
+    actor, heads = sf.Actor(39, 4), sf.PositionalHeads(1024, 1024)
     assert len(linears(actor)) == 4 and len(linears(heads)) == 4  # fc1, fc2, fc_mean, fc_std; f_I and f_L: 2 each
     for layer in linears(actor) + linears(heads):
         check_lecun(layer.weight, layer.in_features, layer.bias)

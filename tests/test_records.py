@@ -11,7 +11,7 @@ import torch
 
 import sac_furl as sf
 from conftest import Clock
-from fudrl_utils import records
+from fudrl_utils import hardware, records, run_folder
 
 
 # ---------------------------------------------------------------------------------------------------------------
@@ -96,7 +96,7 @@ def test_write_summary(tmp_path):
     log = records.EpisodeLog(tmp_path / "episodes.csv", FIELDS)
     for e, success in enumerate([0, 1, 1]):
         log.write({"global_step": 500 * (e + 1), "episode": e + 1, "success": success})
-    summary = records.write_summary(tmp_path, Args(), log, 12.5, 61.04, {"note": "x"})
+    summary = run_folder.write_summary(tmp_path, Args(), log, 12.5, 61.04, {"note": "x"})
     log.close()
     # budget 1200: closest end step 1000 (episode 2); RAS(2; w=2) = (0 + 1) / 2; first success: episode 2
     assert (summary["episodes"], summary["ras_at_budget"], summary["ttfs"]) == (3, 0.5, 2)
@@ -146,7 +146,7 @@ def test_progress_of_a_resumed_run(monkeypatch):
 
 
 def test_pick_device_without_cuda():
-    assert records.pick_device(False) == torch.device("cpu")
+    assert hardware.pick_device(False) == torch.device("cpu")
 
 
 # ---------------------------------------------------------------------------------------------------------------
@@ -155,25 +155,25 @@ def test_pick_device_without_cuda():
 
 def test_the_commit_is_recorded_when_the_run_folder_is_made(tmp_path):
     args = sf.Args(output_dir=str(tmp_path), vlm="random:tiny")
-    run_dir, writer, _ = records.open_run(args, torch.device("cpu"), None)
+    run_dir, writer, _ = run_folder.open_run(args, torch.device("cpu"), None)
     writer.close()
     start = json.loads((run_dir / "start.json").read_text())
-    assert start == {**records.git_state(), "started": start["started"], "args": start["args"]}
+    assert start == {**run_folder.git_state(), "started": start["started"], "args": start["args"]}
     assert start["args"]["vlm"] == "random:tiny"
 
 
 def test_the_summary_keeps_the_start_commit_and_says_when_the_tree_changed(tmp_path, monkeypatch):
     args = sf.Args(output_dir=str(tmp_path), total_timesteps=1000, learning_starts=0)
     states = iter([{"git_commit": "a" * 40, "git_dirty": False}, {"git_commit": "b" * 40, "git_dirty": True}])
-    monkeypatch.setattr(records, "git_state", lambda: next(states))
-    run_dir, writer, _ = records.open_run(args, torch.device("cpu"), None)
+    monkeypatch.setattr(run_folder, "git_state", lambda: next(states))
+    run_dir, writer, _ = run_folder.open_run(args, torch.device("cpu"), None)
     writer.close()
     log = records.EpisodeLog(run_dir / "episodes.csv", ["global_step", "success"])
-    summary = records.write_summary(run_dir, args, log, 1.0, 1.0, {})
+    summary = run_folder.write_summary(run_dir, args, log, 1.0, 1.0, {})
     assert (summary["git_commit"], summary["git_dirty"]) == ("a" * 40, False)  # the code the run started with
     assert summary["git_at_end"] == {"git_commit": "b" * 40, "git_dirty": True}
-    monkeypatch.setattr(records, "git_state", lambda: {"git_commit": "a" * 40, "git_dirty": False})
-    assert "git_at_end" not in records.write_summary(run_dir, args, log, 1.0, 1.0, {})  # unchanged: no second key
+    monkeypatch.setattr(run_folder, "git_state", lambda: {"git_commit": "a" * 40, "git_dirty": False})
+    assert "git_at_end" not in run_folder.write_summary(run_dir, args, log, 1.0, 1.0, {})  # unchanged: no second key
 
 
 # ---------------------------------------------------------------------------------------------------------------

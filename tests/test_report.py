@@ -39,11 +39,13 @@ def test_ras_and_ttfs_hand_worked():
 
 def test_the_report_and_the_runs_share_one_definition_of_each_metric():
     """RAS, RAS at a budget and TTFS are fudrl_utils/metrics.py's, for the runs' summary.json and for the report."""
-    from fudrl_utils import metrics, records
+    from fudrl_utils import metrics, records, run_folder
 
     for name in ("running_average_success", "ras_at_budget", "time_to_first_success"):
-        assert getattr(report, name) is getattr(metrics, name) is getattr(records, name), name
-    assert report.PAPER_BUDGETS is metrics.PAPER_RAS_BUDGETS is records.PAPER_RAS_BUDGETS
+        assert getattr(report, name) is getattr(metrics, name), name
+        for module in (records, run_folder):  # the runs' records import it or do without it
+            assert getattr(module, name, getattr(metrics, name)) is getattr(metrics, name), (module, name)
+    assert report.PAPER_BUDGETS is metrics.PAPER_RAS_BUDGETS is run_folder.PAPER_RAS_BUDGETS
 
 
 def test_the_metrics_module_needs_no_torch():
@@ -198,12 +200,12 @@ def test_help_shows_the_defaults():
 def test_ras_budget_is_the_papers_per_task_budget(tmp_path):
     """Sec. V-C: RAS at a budget that varies by task; window-open's is 100k steps = episode 200 of 500 steps."""
     successes = [0] * 200 + [1] * 300  # 500 episodes, every one after episode 200 a success
-    run = report.Run(tmp_path, "x", "window-open", 0, 0, [500 * (i + 1) for i in range(500)], successes, None)
+    run = report.RunRecord(tmp_path, "x", "window-open", 0, 0, [500 * (i + 1) for i in range(500)], successes, None)
     assert run.budget("paper") == 100_000
     assert run.ras("paper", 150) == 0.0  # episodes 51-200: none succeeded
     assert run.ras("run", 150) == 1.0  # the last 150 of 500 (no summary: 500k)
     assert run.ras(150_000, 150) == pytest.approx(100 / 150)  # episodes 151-300: 100 successes
-    door = report.Run(tmp_path, "x", "push", 0, 0, [500 * (i + 1) for i in range(1000)], [0] * 1000, None)
+    door = report.RunRecord(tmp_path, "x", "push", 0, 0, [500 * (i + 1) for i in range(1000)], [0] * 1000, None)
     assert door.budget("paper") == 497_500
 
 
@@ -443,7 +445,7 @@ def trace(values_P: list, values_D: list) -> dict:
 
 
 def test_fig6_axes_are_cosines_and_a_narrow_range_is_zoomed_with_its_scale(tmp_path):
-    run = report.Run(tmp_path, "fudrl_rho0.05_lam80", "door-open", 0, 0, [], [], None)
+    run = report.RunRecord(tmp_path, "fudrl_rho0.05_lam80", "door-open", 0, 0, [], [], None)
     # r_P spans 0.3000 to 0.3010 (noise of 0.001), r_D spans -0.9 to 0.9
     traces = {"positive": trace([0.3, 0.3005, 0.301], [0.9, 0.8, -0.9]),
               "negative": trace([0.3002, 0.3008, 0.3001], [0.6, 0.4, -0.2])}
@@ -461,7 +463,7 @@ def test_fig6_axes_are_cosines_and_a_narrow_range_is_zoomed_with_its_scale(tmp_p
 
 
 def test_fig6_without_a_positive_episode(tmp_path):
-    run = report.Run(tmp_path, "fudrl_rho0.05_lam80", "door-open", 0, 0, [], [], None)
+    run = report.RunRecord(tmp_path, "fudrl_rho0.05_lam80", "door-open", 0, 0, [], [], None)
     fig = report.traces_figure(run, {"negative": trace([0.1, 0.2], [0.7, 0.1])}, 0.5)
     assert fig.axes[0].get_title().endswith("negative episode 1; no positive episode (the run had no success)")
     root = tmp_path / "runs"

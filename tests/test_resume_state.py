@@ -146,6 +146,31 @@ def test_resume_args(tmp_path):
         resume.resume_args(RunArgs(resume=str(tmp_path)), RunArgs(), "sac_x")
 
 
+@dataclass
+class Loop:
+    """A script's LoopState: the fields the loop carries from step to step."""
+    obs: np.ndarray
+    episode: int = 0
+
+
+def test_a_checkpoint_without_a_field_of_the_loops_state_is_refused_in_one_line(tmp_path, capsys):
+    """A checkpoint of a script whose LoopState had other fields (an older version of the script) is refused before
+    anything starts; one that holds every field resumes, with the run's own entries beside them."""
+    run_dir = tmp_path / "run"
+    run_dir.mkdir()
+    loop = {"global_step": 50, "obs": np.zeros(3), "log_rows": 1}
+    resume.save_checkpoint(run_dir, "sac_x", RunArgs(), {"loop": loop})
+    with pytest.raises(SystemExit) as stop:
+        resume.resume_args(RunArgs(resume=str(run_dir)), RunArgs(), "sac_x", Loop)
+    assert stop.value.code == 2
+    assert one_error_line(capsys.readouterr().err) == (
+        f"error: --resume {str(run_dir)!r}: checkpoint.pt holds no episode of the loop's state (an older sac_x.py "
+        "wrote it); resume it with that version of the code, or start the run again")
+    resume.save_checkpoint(run_dir, "sac_x", RunArgs(), {"loop": {**loop, "episode": 1}})
+    _, ckpt = resume.resume_args(RunArgs(resume=str(run_dir)), RunArgs(), "sac_x", Loop)
+    assert ckpt["loop"]["episode"] == 1 and ckpt["loop"]["obs"].tolist() == [0.0, 0.0, 0.0]
+
+
 # ---------------------------------------------------------------------------------------------------------------
 # Safe checkpoints: a checkpoint whose pickle would run code is refused, and the code does not run
 

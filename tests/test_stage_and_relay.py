@@ -38,17 +38,19 @@ def successes_at(steps) -> list:
 
 
 def first_of_change(s, delta, d):
-    """A fake r_D(s, Delta s, d): the first component of norm(Delta s) (0 for a zero change); of each change, for a
-    tuple of changes at the same states (the scripts' DirectionalHeads API)."""
-    if isinstance(delta, tuple):
-        return tuple(first_of_change(s, change, d) for change in delta)
+    """A fake r_D(s, Delta s, d): the first component of norm(Delta s) (0 for a zero change)."""
     return F.normalize(delta, dim=-1)[:, 0]
+
+
+# fake directional heads: r_D of each of several changes at the same states (DirectionalHeads.score_changes)
+FIRST_OF_CHANGE_HEADS = SimpleNamespace(score_changes=lambda s, changes, d: tuple(first_of_change(s, c, d)
+                                                                                  for c in changes))
 
 
 def losses(module, stage, batch, positives, negatives, s_g, args):
     """head_losses of the script with the fake heads: (L^P, L^D), L^D None in FuRL."""
     if module is sd:
-        return module.head_losses(stage, first_component, first_of_change, batch, positives, negatives, s_g, None,
+        return module.head_losses(stage, first_component, FIRST_OF_CHANGE_HEADS, batch, positives, negatives, s_g, None,
                                   torch.zeros(1, D), args)  # fmt: skip
     return module.head_losses(stage, first_component, batch, positives, negatives, None, args), None
 
@@ -111,7 +113,7 @@ def test_stage2_begins_with_the_first_valid_anchor_not_the_first_positive(name):
 
 
 # ---------------------------------------------------------------------------------------------------------------
-# act(): the relay agent's noise
+# env_action(): the relay agent's noise
 
 
 class FixedAgent:
@@ -143,7 +145,7 @@ def test_relay_noise_is_gaussian_and_clipped(name):
     torch.manual_seed(0)
     stub = FixedAgent(A0)
     obs = np.linspace(-1, 1, 39)
-    draws = np.stack([module.act(stub, obs, CPU, noise=SIGMA) for _ in range(N)])
+    draws = np.stack([module.env_action(stub, obs, CPU, noise=SIGMA) for _ in range(N)])
     assert draws.shape == (N, 4)
     # the agent saw the observation, as float32 and batched
     assert stub.seen[0].dtype == torch.float32 and stub.seen[0].shape == (1, 39)
@@ -167,7 +169,7 @@ def test_relay_noise_is_gaussian_and_clipped(name):
     assert near.mean() == pytest.approx(want_mean, abs=4 * SIGMA / math.sqrt(N))
     assert (near > 1.0).sum() == 0 and (near < 1.0).mean() > 0.5
     # no noise (the VLM agent): exactly a0, every time
-    exact = np.stack([module.act(stub, obs, CPU) for _ in range(1000)])
+    exact = np.stack([module.env_action(stub, obs, CPU) for _ in range(1000)])
     assert exact.dtype == np.float32 and (exact == np.float32(A0)).all()
 
 
@@ -182,7 +184,7 @@ def test_main_acts_with_the_relay_noise_for_the_relay_agent_only(name, relay, mo
     without_rendering(module, monkeypatch)
     monkeypatch.setattr(tower, "fuses_on_cpu", lambda visual, dtype: False)  # the image tower eager: no trace to build
     agents, acts, stored = [], [], []
-    init, act, add = module.SAC.__init__, module.act, module.EmbeddingReplayBuffer.add
+    init, act, add = module.SAC.__init__, module.env_action, module.EmbeddingReplayBuffer.add
 
     def recording_init(self, *a, **kw):
         agents.append(self)  # the VLM agent first, then the relay agent
@@ -198,21 +200,21 @@ def test_main_acts_with_the_relay_noise_for_the_relay_agent_only(name, relay, mo
         return add(rb, obs, action, *rest)
 
     monkeypatch.setattr(module.SAC, "__init__", recording_init)
-    monkeypatch.setattr(module, "act", recording_act)
+    monkeypatch.setattr(module, "env_action", recording_act)
     monkeypatch.setattr(module.EmbeddingReplayBuffer, "add", recording_add)
     monkeypatch.setattr(module, "RELAY_FREQS", (3,))  # blocks of 3 steps
     args = module.Args(vlm="random:tiny", render_quality="fast", output_dir=str(tmp_path / "runs"), total_timesteps=12,
                        learning_starts=2, batch_size=8, buffer_size=1000, relay=relay, relay_noise=0.3,
                        save_model=False)  # fmt: skip
     module.main(args)
-    # steps 0-1: uniform random actions, no act(); steps 2-11 of episode 0: the relay agent in blocks (t // 3) odd,
+    # steps 0-1: uniform random actions, no env_action(); steps 2-11 of episode 0: the relay agent in blocks (t // 3) odd,
     # t = 3-5 and 9-11, with noise 0.3; the VLM agent at t = 2 and 6-8, without noise. No relay: the VLM agent alone.
     assert len(agents) == (2 if relay else 1)
     vlm_agent, relay_agent = agents[0], agents[-1]
     relay_steps = {3, 4, 5, 9, 10, 11} if relay else set()
     want = [(relay_agent, 0.3) if t in relay_steps else (vlm_agent, None) for t in range(2, 12)]
     assert [(agent, noise) for agent, noise, _ in acts] == want
-    # the actions taken (and stored) are act()'s
+    # the actions taken (and stored) are env_action()'s
     assert len(stored) == 12
     for (_, _, out), action in zip(acts, stored[2:]):
         assert action is out

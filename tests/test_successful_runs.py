@@ -116,7 +116,7 @@ class Recorded:
     updates: list = field(default_factory=list)  # (step, agent index: 0 the VLM agent, 1 the relay agent, its rewards
     #                                               equal the batch's r_task, the batch has a success)
     head_stages: list = field(default_factory=list)  # (step, stage) of each head update
-    acts: list = field(default_factory=list)  # (step, noise) of each act() call
+    acts: list = field(default_factory=list)  # (step, noise) of each env_action() call
     logged: dict = field(default_factory=dict)  # step -> (r_P, r_D) recomputed by the test at that step
     batches: list = field(default_factory=list)  # (idx, s_k) of the replay batches (directional scripts)
     anchors: list = field(default_factory=list)  # the positive ring's samples (s, lag, s_k)
@@ -145,7 +145,7 @@ def run_main(name: str, tmp: Path, scenario: Scenario, **flags) -> Recorded:
         changes.update(k=K, rd_high_threshold=THRESHOLD)
     rec = Recorded(name, module.Args(**changes))
     agents, texts = [], []
-    sac_init, sac_update, act, head_losses = module.SAC.__init__, module.SAC.update, module.act, module.head_losses
+    sac_init, sac_update, act, head_losses = module.SAC.__init__, module.SAC.update, module.env_action, module.head_losses
     stage_of, add_episode, ep_add = module.stage_of, module.add_episode_to_ranking_buffers, module.EpisodeFrames.add
     replay = getattr(module, "DirectionalReplayBuffer", module.EmbeddingReplayBuffer)
     sample, ring_sample, encode_texts, track = (replay.sample, module.RankingBuffer.sample, module.VLM.encode_texts,
@@ -228,7 +228,7 @@ def run_main(name: str, tmp: Path, scenario: Scenario, **flags) -> Recorded:
         success_hook.install(scenario.schedule, mp)
         for owner, attr, wrapper in [
             (module.SAC, "__init__", recording_init), (module.SAC, "update", recording_update),
-            (module, "act", recording_act), (module, "head_losses", recording_head_losses),
+            (module, "env_action", recording_act), (module, "head_losses", recording_head_losses),
             (module, "stage_of", recording_stage_of), (module, "add_episode_to_ranking_buffers", recording_add_episode),
             (module.EpisodeFrames, "add", recording_ep_add), (replay, "sample", recording_sample),
             (module.RankingBuffer, "sample", recording_ring_sample),

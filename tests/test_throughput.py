@@ -35,9 +35,9 @@ def test_quick_run_prints_the_table(runs):
         assert float(row[column]) > 0, (column, row[column])
     assert float(row["upd/step"]) == 2.0  # Stage 1 from scratch: the relay agent updates too
     assert float(row["VLM alone"]) > 0 and dict(zip(header, rows[0]))["VLM alone"] == "-"  # the baseline has no VLM
-    import fudrl_utils.records as records  # --vlm-dtype auto: bfloat16 on a CPU with native bf16, else float32
+    import fudrl_utils.hardware as hardware  # --vlm-dtype auto: bfloat16 on a CPU with native bf16, else float32
 
-    assert row["VLM dtype"] == ("bfloat16" if records.cpu_has_bf16() else "float32")
+    assert row["VLM dtype"] == ("bfloat16" if hardware.cpu_has_bf16() else "float32")
     assert "Targets:" in stdout and "fp16 replay buffer at 500k LIV" in stdout
     assert "- fudrl-RN50-fast >= 14 steps/s (cpu, stage 2): not measured\n" in stdout
 
@@ -54,7 +54,8 @@ def test_quick_run_prints_the_table(runs):
     assert calls["DirectionalReplayBuffer.sample"] == calls["store_frame"] == calls["head_losses"] == steps
     assert calls["EmbeddingReplayBuffer.sample"] == calls["ReplayBuffer.sample"] == steps
     assert calls["DirectionalReplayBuffer.emb_k"] == steps
-    assert calls["shaped_reward"] >= steps and calls["RewardHeads.forward"] >= 2 * steps  # + the log's per-step r_P, r_D
+    assert calls["shaped_reward"] >= steps and calls["PositionalHeads.forward"] >= steps  # + the log's per-step r_P
+    assert calls["DirectionalHeads.forward"] >= steps and calls["DirectionalHeads.score_changes"] >= steps  # r_D; Eq. 4
     assert result["emb_dim"] == 64 and result["buffer_size"] == 500_000
     assert 1.1 < result["replay_gb_500k_liv"] < 1.3  # fp16 embeddings: about 2.4 kB a transition
 
@@ -164,7 +165,8 @@ def test_hooks_name_what_the_scripts_define():
         assert defined(sac_fudrl, name), name  # the full set: every hook names something of sac_fudrl.py
     furl_lacks = ["DirectionalReplayBuffer.add_frame", "DirectionalReplayBuffer.add_reset",
                   "DirectionalReplayBuffer.emb_k", "DirectionalReplayBuffer.sample",
-                  "directional_input"]  # the directional stream's bookkeeping  # fmt: skip
+                  "DirectionalHeads.forward", "DirectionalHeads.score_changes",
+                  "directional_input"]  # the directional stream and its bookkeeping  # fmt: skip
     assert [n for n, _ in throughput.HOOKS if not defined(sac_furl, n)] == furl_lacks
     baseline_has = {"FrameRenderer.__call__", "FrameRenderer.after_reset", "SAC.act", "SAC.update", "ReplayBuffer.add",
                     "ReplayBuffer.sample"}  # fmt: skip

@@ -17,7 +17,7 @@ import torch
 
 import sac_furl as sf
 from conftest import ROOT, load_script, run_python, run_script, start_process
-from fudrl_utils import records, weights
+from fudrl_utils import hardware, weights
 
 CPU = torch.device("cpu")
 TEXTS = ["open a door with a revolving joint", "closed door with a revolving joint"]
@@ -209,7 +209,7 @@ def test_half_precision_embeddings_agree_with_float32(dtype):
 @pytest.mark.parametrize("native_bf16, want", [(True, torch.bfloat16), (False, torch.float32)])
 def test_auto_dtype_on_the_cpu(native_bf16, want, monkeypatch):
     """auto: float16 on CUDA; on a CPU, bfloat16 where it is native (AVX512-BF16 or AMX), float32 elsewhere."""
-    monkeypatch.setattr(records, "cpu_has_bf16", lambda: native_bf16)
+    monkeypatch.setattr(hardware, "cpu_has_bf16", lambda: native_bf16)
     assert sf.load_vlm("random:tiny", None, 0, CPU).dtype == want  # dtype="auto" is the default
     assert sf.load_vlm("random:tiny", None, 0, CPU, dtype="auto").dtype == want
     assert sf.load_vlm("random:tiny", None, 0, CPU, dtype="float32").dtype == torch.float32  # a choice is kept
@@ -414,7 +414,7 @@ def test_float32_cpu_frame_tower_is_run_fused_by_onednn_graph():
     assert onednn_fusion_groups(vlm, random_frames(1))
 
 
-@pytest.mark.skipif(not records.cpu_has_bf16(), reason="this CPU has no native bfloat16 (or ONEDNN_MAX_CPU_ISA caps "
+@pytest.mark.skipif(not hardware.cpu_has_bf16(), reason="this CPU has no native bfloat16 (or ONEDNN_MAX_CPU_ISA caps "
                     "it): oneDNN builds no bfloat16 fusion groups here; the bfloat16 tower is traced, not fused")
 def test_bfloat16_cpu_frame_tower_is_run_fused_on_a_cpu_with_native_bf16():
     vlm = sf.load_vlm("random:tiny", None, 0, CPU, dtype="bfloat16")
@@ -425,7 +425,7 @@ def test_bfloat16_cpu_frame_tower_is_run_fused_on_a_cpu_with_native_bf16():
 def test_bfloat16_without_native_bf16_is_traced_not_fused_and_said(monkeypatch, capsys):
     """The path a CPU without native bfloat16 takes when bfloat16 is asked for: no fusion attempted, and one line at
     start that it is emulated and slower than float32, pointing at auto."""
-    monkeypatch.setattr(records, "cpu_has_bf16", lambda: False)
+    monkeypatch.setattr(hardware, "cpu_has_bf16", lambda: False)
     vlm = sf.load_vlm("random:tiny", None, 0, CPU, dtype="bfloat16")
     assert not vlm.tower.fused and isinstance(vlm.tower.frame, torch.jit.ScriptModule)
     lines = [line for line in capsys.readouterr().out.splitlines() if "emulated" in line]
@@ -441,13 +441,13 @@ def test_native_bf16_honours_onednns_isa_cap(cap, native, monkeypatch):
     monkeypatch.setenv("ONEDNN_MAX_CPU_ISA", cap)
     flags = next(line for line in open("/proc/cpuinfo") if line.startswith("flags")).split()
     own = "avx512_bf16" in flags or "amx_bf16" in flags
-    assert records.cpu_has_bf16() == (own if native is None else native)
+    assert hardware.cpu_has_bf16() == (own if native is None else native)
 
 
 # RN50 in emulated bfloat16 takes about 1.3 s a frame: where the CPU has no native bfloat16 the tiny tower checks that
 # path (the one such a CPU takes only when bfloat16 is asked for) and RN50's is left to a CPU that has it
 RN50_BF16 = pytest.param("random:RN50", marks=[pytest.mark.slow, pytest.mark.skipif(
-    not records.cpu_has_bf16(), reason="no native bfloat16 here: RN50 emulated takes ~1.3 s a frame; tiny covers it")])
+    not hardware.cpu_has_bf16(), reason="no native bfloat16 here: RN50 emulated takes ~1.3 s a frame; tiny covers it")])
 
 
 @pytest.mark.parametrize("name", ["random:tiny", RN50_BF16])

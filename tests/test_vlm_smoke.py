@@ -254,18 +254,18 @@ def test_start_block_progress_lines_and_end_line(runs):
 
 
 def test_start_block_warns_when_the_load_exceeds_the_cores(monkeypatch, capsys, tmp_path):
-    from fudrl_utils import records
+    from fudrl_utils import run_folder
 
     monkeypatch.setattr(os, "cpu_count", lambda: 2)
     monkeypatch.setattr(os, "getloadavg", lambda: (9.0, 9.0, 9.0))
-    info = records.start_block(tmp_path, torch.device("cpu"), cuda_asked=True)
+    info = run_folder.start_block(tmp_path, torch.device("cpu"), cuda_asked=True)
     out = capsys.readouterr().out
     assert "WARNING: the load average (9.0) exceeds the 2 cores" in out
     assert "CUDA is not available: THIS RUN IS ON THE CPU" in out
     assert info["device"] == "cpu" and info["device_name"].startswith("CPU") and info["load_avg_1min"] == 9.0
 
     monkeypatch.setattr(os, "getloadavg", lambda: (1.0, 1.0, 1.0))
-    records.start_block(tmp_path, torch.device("cpu"), cuda_asked=False)
+    run_folder.start_block(tmp_path, torch.device("cpu"), cuda_asked=False)
     out = capsys.readouterr().out
     assert "WARNING" not in out and "CUDA is not available" not in out
 

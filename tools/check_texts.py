@@ -54,7 +54,7 @@ import tyro
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 import sac_fudrl as fudrl  # noqa: E402  (sets MUJOCO_GL before mujoco is imported)
-from fudrl_utils import PROJECT_VERSION, checks, records, weights  # noqa: E402
+from fudrl_utils import PROJECT_VERSION, checks, hardware, weights  # noqa: E402
 
 
 @dataclass
@@ -319,7 +319,7 @@ def figure(curves: dict, result: dict, path: Path) -> Path:
 def main(args: Args) -> dict:
     start = time.time()
     envs = check(args)
-    device = records.pick_device(args.cuda)
+    device = hardware.pick_device(args.cuda)
     vlm = fudrl.load_vlm(args.vlm, args.vlm_checkpoint, args.seeds[0], device, args.vlm_dtype)
     g = vlm.encode_texts([args.goal_text])[0].cpu().numpy()  # g = phi_L(l_g)
     d = g - vlm.encode_texts([args.baseline_text])[0].cpu().numpy()  # Eq. 1: d = g - b

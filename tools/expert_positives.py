@@ -27,7 +27,7 @@ import tyro
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 import sac_furl as furl  # noqa: E402  (sets MUJOCO_GL before mujoco is imported)
-from fudrl_utils import PROJECT_VERSION, checks, positives_file, records, weights  # noqa: E402
+from fudrl_utils import PROJECT_VERSION, checks, hardware, positives_file, weights  # noqa: E402
 
 
 @dataclass
@@ -72,7 +72,7 @@ def main(args: Args) -> Path:
     checks.check_file(args.vlm_checkpoint, "--vlm-checkpoint")
     weights.check_vlm_name(args.vlm, args.vlm_checkpoint)
     checks.check_new_file(args.out, "--out", args.overwrite)
-    device = records.pick_device(args.cuda)
+    device = hardware.pick_device(args.cuda)
     random.seed(args.seed)
     np.random.seed(args.seed)
     torch.manual_seed(args.seed)
