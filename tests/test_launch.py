@@ -5,7 +5,6 @@ squeue / scontrol), the Stage-2 dependency on a queued or running Stage 1, runs 
 queued, the partition's limits (with stand-in squeue / sbatch / sinfo) and Stage 1's positives report with the
 commands that complete a short pair. The same paths on a real Slurm cluster: tests/test_slurm_cluster.py; the
 completing commands run at toy scale in tests/test_launch_positives.py."""
-import importlib.util
 import json
 import os
 import shlex
@@ -17,7 +16,8 @@ from pathlib import Path
 
 import pytest
 
-ROOT = Path(__file__).resolve().parents[1]
+from conftest import ROOT, load_script
+
 TASKS = ["drawer-open", "door-open", "window-open", "window-close", "push", "button-press-topdown"]
 SEEDS = ["0", "1", "2", "3"]
 # The paper's Section V: (script, exp name, rho, lam) of each row, worked out from its tables
@@ -40,14 +40,7 @@ RUNS = {"stage1": 24, "table1": 24, "table2": 120, "table3": 120, "table4": 24, 
 STAGE2 = ["table2", "table3", "table4", "table5", "table6", "table7"]
 
 
-def load_launch():
-    spec = importlib.util.spec_from_file_location("launch", ROOT / "benchmark" / "launch.py")
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
-
-
-launch_module = load_launch()
+launch_module = load_script("benchmark/launch.py")
 
 
 @pytest.fixture
@@ -112,9 +105,7 @@ def test_runs_of_each_experiment_follow_the_paper(commands, name):
 
 
 def test_exp_names_are_one_setting_each_and_known_to_the_report(commands):
-    spec = importlib.util.spec_from_file_location("report", ROOT / "benchmark" / "report.py")
-    report = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(report)
+    report = load_script("benchmark/report.py")
     known = {e for _, _, rows in report.TABLES.values() for e in rows}
     assert {row[1] for rows in ROWS.values() for row in rows} <= known
     by_name = {}

@@ -3,24 +3,20 @@ run of the launcher's own command at toy scale (--vlm random:tiny, 20 steps, 2 p
 partial positives file there as a run that had saved one would leave it; the printed command continues the run with
 twice its budget from the checkpoint Stage 1 keeps, and, once no checkpoint is left, starts the pair again and
 replaces the file."""
-import importlib.util
 import json
 import shlex
 import sys
 from pathlib import Path
 
 import pytest
-from conftest import ROOT, finish_process, start_process, write_positives
+from conftest import finish_process, load_script, start_process, write_positives
 
 TOY = "--vlm random:tiny --render-quality fast --no-cuda --learning-starts 10 --batch-size 32 --log-every 10"
 
 
 @pytest.fixture(scope="module")
 def launch_module():
-    spec = importlib.util.spec_from_file_location("launch_positives", ROOT / "benchmark" / "launch.py")
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
+    return load_script("benchmark/launch.py")
 
 
 def launcher_lines(module, capfd, *args) -> list:

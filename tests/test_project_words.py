@@ -7,7 +7,8 @@ from pathlib import Path
 
 import pytest
 
-ROOT = Path(__file__).resolve().parents[1]
+from conftest import ROOT
+
 THIS = Path(__file__).relative_to(ROOT).as_posix()
 TEXT = (".py", ".md", ".sh", ".txt", ".toml", ".cfg", ".ini", ".yml", ".yaml", "Makefile", ".gitignore", "run")
 
