@@ -46,12 +46,15 @@ def check_vlm_name(name: str, checkpoint: Optional[str]) -> None:
 
 
 def tiny_clip():
-    """A small CLIP (ResNet image tower, 1-layer text transformer, 64-d embeddings) for tests and smoke runs."""
+    """A small CLIP (ResNet image tower on 64x64 images, 1-layer text transformer, 64-d embeddings) for tests and
+    smoke runs: a frame costs it about a millisecond on a CPU core, against 5 at 224x224."""
     from open_clip.model import CLIP, CLIPTextCfg, CLIPVisionCfg
 
-    vision = CLIPVisionCfg(layers=(1, 1, 1, 1), width=8, image_size=224)
+    vision = CLIPVisionCfg(layers=(1, 1, 1, 1), width=8, image_size=64)
     text = CLIPTextCfg(context_length=77, vocab_size=49408, width=64, heads=1, layers=1)
-    return CLIP(embed_dim=64, vision_cfg=vision, text_cfg=text, quick_gelu=True)
+    model = CLIP(embed_dim=64, vision_cfg=vision, text_cfg=text, quick_gelu=True)
+    model.visual.preprocess_cfg = {"size": (64, 64)}  # what the scripts resize frames to, as open_clip's models say
+    return model
 
 
 def clip_state_dict(checkpoint: dict, path: str = "") -> dict:

@@ -334,9 +334,10 @@ RUN_SPECS = {
     "base_purge": RunSpec("sac_baseline.py", ("--no-cuda",), **LONG, stop="purge", stop_at=580),
     "base_preload": RunSpec("sac_baseline.py", ("--no-cuda", *PRELOAD)),
     # Stage 1 from scratch, relay on. FuRL's asks for CUDA (the loud CPU line) and saves positives over an existing
-    # file (--overwrite) with --stop-after-successes that the budget cannot reach, so Stage 1 comes short.
+    # file (--overwrite) with --stop-after-successes that the budget cannot reach, so Stage 1 comes short. (The VLM
+    # scripts in fresh interpreters, as a user starts them: the kit's runs in test_protocol.py, the Slurm scenario's.)
     "furl_scratch": RunSpec("sac_furl.py", ("--save-positives", "{root}/stage1.npz", "--overwrite",
-                                            "--stop-after-successes", STAGE1_ASKED), fresh=True),
+                                            "--stop-after-successes", STAGE1_ASKED)),
     # ... with MuJoCo's renderer: the one stopped-and-resumed chain whose frames are rendered (its GL context and
     # MuJoCo's state after a resume give the same frames)
     "fudrl_scratch": RunSpec("sac_fudrl.py", ("--no-cuda",), **EARLY, real_frames=True),

@@ -111,14 +111,14 @@ def random_frames(n: int = 2, seed: int = 0) -> np.ndarray:
     return np.random.default_rng(seed).integers(0, 256, (n, 192, 192, 3), dtype=np.uint8)
 
 
-def reference_input(frames: np.ndarray, interpolation) -> torch.Tensor:
+def reference_input(frames: np.ndarray, interpolation, size: int = 224) -> torch.Tensor:
     """The frames as the image tower must get them, through torchvision's own transforms: uint8 RGB -> [0, 1], Resize
-    to 224 on a tensor (antialiased, as LIV's `transforms.Resize(224)`), clipped to [0, 1] (the pixel range that
+    to `size` on a tensor (antialiased, as LIV's `transforms.Resize(224)`), clipped to [0, 1] (the pixel range that
     PIL-based pipelines round to), then CLIP's mean / std."""
     from torchvision import transforms
 
     x = torch.tensor(frames).permute(0, 3, 1, 2).float() / 255
-    x = transforms.Resize(224, interpolation=interpolation, antialias=True)(x).clamp(0, 1)
+    x = transforms.Resize(size, interpolation=interpolation, antialias=True)(x).clamp(0, 1)
     return transforms.Normalize(CLIP_MEAN, CLIP_STD)(x)
 
 
@@ -142,10 +142,11 @@ def test_random_vlms_resize_bilinearly():
 
 
 def fake_open_clip_model(interpolation):
-    """What open_clip.create_model returns, small: a CLIP whose image tower carries open_clip's preprocess config."""
+    """What open_clip.create_model returns, small: a CLIP whose image tower carries open_clip's preprocess config (the
+    tiny tower's 64x64 input)."""
     model = weights.tiny_clip()
     if interpolation is not None:
-        model.visual.preprocess_cfg = {"size": (224, 224), "mode": "RGB", "mean": CLIP_MEAN, "std": CLIP_STD,
+        model.visual.preprocess_cfg = {"size": (64, 64), "mode": "RGB", "mean": CLIP_MEAN, "std": CLIP_STD,
                                        "interpolation": interpolation, "resize_mode": "shortest", "fill_color": 0}  # fmt: skip
     return model
 
@@ -175,7 +176,7 @@ def test_openclip_uses_open_clips_own_interpolation(interpolation, want, monkeyp
     assert vlm.resize == want and vlm.id == "openclip:RN50"
     frames = random_frames()
     with torch.no_grad():
-        expected = source.encode_image(reference_input(frames, InterpolationMode(want)))
+        expected = source.encode_image(reference_input(frames, InterpolationMode(want), size=64))
     assert (vlm.encode_images(frames) - expected).abs().max().item() < 1e-4
 
 
