@@ -1,11 +1,11 @@
 """Checkpoints, resume and preemption: a killed run continues exactly where its checkpoint left it.
 
-`checkpoint.pt` in the run folder holds everything the loop needs to go on as if it had never stopped: the
-networks and optimizers, the filled part of the replay buffer, the ranking buffers, the running episode (down to
-MuJoCo's integration state), the loop counters and the Python / NumPy / torch RNG states. It is written to a
-temporary file and renamed, so a kill during the write leaves the previous checkpoint intact. `agent.pt` (the
-policy, critics and reward heads with the arguments that rebuild them) is written beside it; `tools/evaluate.py`
-reads it.
+`checkpoint.pt` in the run folder holds everything the loop needs to go on as if it had never stopped: the networks
+and optimizers, the filled part of the replay buffer, the ranking buffers, the running episode (down to MuJoCo's
+integration state), the loop's state (the script's LoopState, with the run's step and episode counts) and the Python /
+NumPy / torch RNG states. It is written to a temporary file and renamed, so a kill during the write leaves the
+previous checkpoint intact. `agent.pt` (the policy, critics and reward heads with the arguments that rebuild them) is
+written beside it; `tools/evaluate.py` reads it.
 
 Both files are read with `torch.load(weights_only=True)`, which builds tensors, numbers, strings, lists, tuples
 and dicts and nothing else, so a run folder from elsewhere cannot run code when resumed or evaluated. NumPy
@@ -396,7 +396,7 @@ class Checkpointer:
         self.nets, self.agent, self.dims = nets, agent, dims  # dims: (obs_dim, act_dim, emb_dim or None)
 
     def save(self, global_step: int, loop: dict) -> None:
-        """At a step boundary: every object of the loop, the env, the loop's counters and the RNG states."""
+        """At a step boundary: every object of the loop, the env, the loop's state and the RNG states."""
         state = {"nets": capture(self.nets), "env": env_state(self.env), "loop": {**loop, "global_step": global_step},
                  "rng": rng_state()}
         seconds = save_checkpoint(self.run_dir, self.script.stem, self.args, state)
