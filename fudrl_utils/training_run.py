@@ -1,6 +1,6 @@
 """A run's life around the training loop: its folder, log, progress, checkpoints, preemption and records.
 
-The scripts' `main` holds the algorithm; one `Run` holds the rest, behind four calls:
+The scripts' `main` holds the algorithm; one `Run` holds the rest, behind these calls:
 
     run = Run(args, __file__, device, ckpt, vlm, texts)     # the run folder, the start block, TensorBoard
     state = run.track(env, nets, agent, dims, state=state)   # checkpoints of these objects; on resume, put back
