@@ -128,3 +128,44 @@ def test_preloaded_transitions_are_the_files_with_r_task_and_no_terminal(tmp_pat
     assert rb.dones[:1000].sum().item() == 0
     # the run's own first transition follows, from the env's reset observation
     np.testing.assert_array_equal(rb.obs[1000].numpy(), metaworld_env().reset()[0].astype(np.float32))
+
+
+
+def test_a_resume_before_learning_starts_goes_on_drawing_the_seeded_uniform_actions(tmp_path, monkeypatch):
+    """Stopped by a SIGTERM at step 20, before --learning-starts 100, and resumed: rows 20-119 hold the uniform
+    samples 20-119 of the action space seeded with the seed, as the straight run draws them (a resume that did not
+    put the sampler back would draw samples 0-79 again)."""
+    import os
+    import signal
+
+    make_env = sb.make_env
+
+    def terminated_at_step_20(task, seed):
+        env = make_env(task, seed)
+        step, steps = env.step, []
+
+        def counted_step(action):
+            steps.append(action)
+            if len(steps) == 20:
+                os.kill(os.getpid(), signal.SIGTERM)  # handled at the next step boundary: step 20's checkpoint
+            return step(action)
+
+        env.step = counted_step
+        return env
+
+    handlers = {s: signal.getsignal(s) for s in (signal.SIGTERM, signal.SIGINT)}
+    buffers = Buffers(sb, monkeypatch)
+    try:
+        with monkeypatch.context() as mp:
+            mp.setattr(sb, "make_env", terminated_at_step_20)
+            with pytest.raises(SystemExit) as stopped:
+                sb.main(args(tmp_path, total_timesteps=120, learning_starts=100, batch_size=8))
+    finally:
+        for s, handler in handlers.items():
+            signal.signal(s, handler)
+    assert stopped.value.code == 143 and len(buffers.made[-1]) == 20
+    (run_dir,) = (tmp_path / "runs").iterdir()
+    sb.main(sb.Args(resume=str(run_dir)))
+    rb = buffers.made[-1]
+    assert len(rb) == 120
+    np.testing.assert_array_equal(rb.actions[:100].numpy(), uniform_actions(100))
