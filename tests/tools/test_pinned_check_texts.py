@@ -43,6 +43,9 @@ def test_cosine_is_row_wise_against_one_vector_or_row_by_row():
     square = np.array([[3.0, 4.0], [0.0, 1.0]])
     np.testing.assert_allclose(tool.cosine(square, np.array([3.0, 4.0])), [1.0, 0.8])
     np.testing.assert_allclose(tool.cosine(square, square), [1.0, 1.0])  # each row against itself
+    # a single frame (D,) against (D,): its one cosine, (3, 4) against (6, 8) and against (-4, 3)
+    assert tool.cosine(np.array([3.0, 4.0]), np.array([6.0, 8.0])) == pytest.approx(1.0)
+    assert tool.cosine(np.array([3.0, 4.0]), np.array([-4.0, 3.0])) == pytest.approx(0.0, abs=1e-15)
 
 
 def test_a_perfect_linear_relation_correlates_exactly_one_even_where_rounding_overshoots():
@@ -92,6 +95,20 @@ def test_the_bootstrap_uses_its_fixed_generator():
     v = tool.stream_verdict(expert, controls)
     assert v["expert_interval"] == e_int and v["controls_interval"] == c_int
     assert tool.stream_verdict(expert, controls) == v  # the same inputs, the same verdict
+
+
+def test_the_bootstrap_averages_in_float64_even_for_float16_values():
+    """Six seeds, three at 0.1 and three at 0.3 (here float16, as a float16 VLM's numbers would be): a draw of six
+    seeds all at 0.1 has odds 1/64 (1.6%, below the interval's 2.5%), five at 0.1 and one at 0.3 odds 6/64 (9.4%): the
+    interval's lower end is that draw's mean (5 * 0.1 + 0.3) / 6, its upper end (0.1 + 5 * 0.3) / 6 by symmetry, both
+    of the float16 values v1, v3 averaged in float64 (a float16 mean would round them off by about 1e-5). The
+    controls the same with one rollout at 0.1 and one at 0.3 a seed: every draw picks either, as often."""
+    v1, v3 = float(np.float16(0.1)), float(np.float16(0.3))
+    expected = [(5 * v1 + v3) / 6, (v1 + 5 * v3) / 6]
+    seeds = np.array([0.1, 0.3] * 3, np.float16)
+    assert tool.expert_interval(seeds, np.random.default_rng(0)) == pytest.approx(expected, rel=1e-12)
+    rollouts = np.array([[0.1, 0.3]] * 6, np.float16)
+    assert tool.control_interval(rollouts, np.random.default_rng(0)) == pytest.approx(expected, rel=1e-12)
 
 
 def test_an_expert_interval_ending_on_the_controls_start_is_not_against():
@@ -259,12 +276,13 @@ def test_goal_embedding_is_the_other_configurations_goal_frame_and_closes_its_en
     monkeypatch.setattr(tool.fudrl, "make_env", lambda task, seed: log.append(("make_env", task, seed)) or Env())
     monkeypatch.setattr(tool.fudrl, "FrameRenderer", Renderer)
     monkeypatch.setattr(tool.fudrl, "run_expert", lambda env, task: log.append(("expert", type(env).__name__, task)))
-    monkeypatch.setattr(tool.fudrl, "goal_frame", lambda render: log.append("goal frame") or frame)
+    monkeypatch.setattr(tool.fudrl, "goal_frame",
+                        lambda render: log.append(("goal frame", type(render).__name__)) or frame)
     vlm = SimpleNamespace(encode_images=lambda x: torch.tensor([[float(x.sum()), float(len(x)), 2.0]]))
     s_g = tool.goal_embedding("door-open", 5, tool.Args(render_quality="fast"), vlm)
     assert s_g.tolist() == [36.0, 1.0, 2.0]  # 12 values of 3; one frame a call
     assert log == [("make_env", "door-open", 5), ("renderer", "Env", "fast"), ("expert", "Env", "door-open"),
-                   "goal frame", "renderer closed", "env closed"]
+                   ("goal frame", "Renderer"), "renderer closed", "env closed"]
 
     log.clear()
     nan_vlm = SimpleNamespace(encode_images=lambda x: torch.tensor([[np.nan, 0.0, 0.0]]))
