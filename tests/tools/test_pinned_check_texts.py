@@ -473,7 +473,7 @@ def test_the_figure_names_the_streams_the_verdicts_and_the_texts(tmp_path, monke
     the step axis is labelled under the last panel only. The legend (top panel): one key per seed, then the styles
     in black: the expert thick, the controls thin, the reward dashed. The suptitle names the task, the VLM and both
     texts, and with random weights says the curves mean nothing; with real weights it does not."""
-    fig, _ = draw(figure_result(), tmp_path, monkeypatch)
+    fig, _ = draw(figure_result(seeds=3), tmp_path, monkeypatch)
     axes, twins = fig.axes[:3], fig.axes[3:]
     assert [ax.get_title() for ax in axes] == [
         "positional: clear (expert +0.5000 [+0.4000, +0.6000], controls [-0.2500, +0.0000]); "
@@ -488,7 +488,7 @@ def test_the_figure_names_the_streams_the_verdicts_and_the_texts(tmp_path, monke
         "", "", "step t (the expert: from o_0 to its first success; the controls: as many steps)"]
     legend = axes[0].get_legend()
     assert axes[1].get_legend() is None and axes[2].get_legend() is None
-    assert [t.get_text() for t in legend.get_texts()] == [f"seed {s}" for s in range(11)] + [
+    assert [t.get_text() for t in legend.get_texts()] == [f"seed {s}" for s in range(3)] + [
         "expert", "controls", "reward"]
     expert, controls, reward = legend.legend_handles[-3:]
     assert all(matplotlib_rgba(h.get_color()) == (0, 0, 0, 1) for h in (expert, controls, reward))
