@@ -499,3 +499,83 @@ def test_the_figure_names_the_streams_the_verdicts_and_the_texts(tmp_path, monke
 
     fig, _ = draw(figure_result(seeds=1, random_weights=False), tmp_path, monkeypatch)
     assert fig._suptitle.get_text() == "door-open, --vlm random:tiny: l_g 'open a door', l_b 'closed door'"
+
+
+# The trajectories: the recorder, the expert's action, the encoded rollout
+class StepEnv:
+    """A gymnasium env by hand: reset gives observation (0.5, 0.5, 0.5); each step returns reward 0.25 + the step
+    count, never terminated, info["success"] 1.0 from the second step on; evaluate_state(obs, action) gives 7.5 and
+    success 1.0 (a reset state already counted a success), logging what it was given."""
+
+    def __new__(cls):
+        import gymnasium as gym
+
+        class Env(gym.Env):
+            observation_space = gym.spaces.Box(-10, 10, (3,))
+            action_space = gym.spaces.Box(-1, 1, (4,))
+
+            def __init__(self):
+                self.evaluated, self.steps = [], 0
+
+            def reset(self, **kwargs):
+                self.steps = 0
+                return np.full(3, 0.5), {}
+
+            def step(self, action):
+                self.steps += 1
+                return np.full(3, float(self.steps)), 0.25 + self.steps, False, False, {
+                    "success": 1.0 if self.steps >= 2 else 0.0}
+
+            def evaluate_state(self, obs, action):
+                self.evaluated.append((obs, action))
+                return 7.5, {"success": 1.0}
+
+        return Env()
+
+
+def test_the_recorder_keeps_each_frame_its_reward_and_success():
+    """FrameRecorder: no observation before the first reset; after it o_0's frame with MetaWorld's reward of the
+    reset state under a zero action (float32, of the action space's shape), then per step the frame, the step's
+    reward (not its `terminated`) and info["success"] as a bool; with record=False it only steps."""
+    env = StepEnv()
+    frames = iter(range(100))
+
+    class Renderer:  # frame i is the number i
+        def after_reset(self):
+            pass
+
+        def __call__(self):
+            return next(frames)
+
+    recorder = tool.FrameRecorder(env, Renderer())
+    assert recorder.obs is None
+    recorder.reset()
+    (obs, action), = env.evaluated
+    assert obs.tolist() == [0.5, 0.5, 0.5] and action.dtype == np.float32 and action.tolist() == [0.0] * 4
+    recorder.step(np.zeros(4))
+    recorder.step(np.zeros(4))
+    assert recorder.frames == [0, 1, 2] and recorder.rewards == [7.5, 1.25, 2.25]
+    assert recorder.success == [True, False, True] and all(type(s) is bool for s in recorder.success)
+    assert recorder.obs.tolist() == [2.0, 2.0, 2.0]
+    recorder.record = False
+    recorder.step(np.zeros(4))
+    assert len(recorder.frames) == 3 and recorder.obs.tolist() == [3.0, 3.0, 3.0]
+
+    vlm = SimpleNamespace(encode_images=lambda x: torch.tensor([[float(x[0]), 1.0]]))
+    recorder.frames = [np.array(3.0), np.array(4.0)]
+    recorder.rewards, recorder.success = [0.5, 1.5], [False, True]
+    r = tool.recorded(recorder, vlm, "seed 0's control 1", "held")
+    assert r.s.tolist() == [[3.0, 1.0], [4.0, 1.0]] and r.policy == "held"
+    assert r.reward.tolist() == [0.5, 1.5] and r.success.tolist() == [False, True]
+
+
+def test_the_expert_acts_on_the_observation_with_its_goal_put_back_clipped_to_the_action_box():
+    """expert_action: the observation's last 3 entries replaced by the env's goal (MetaWorld hides it), the
+    caller's observation untouched, the expert's action clipped to [-1, 1]: (2, -3, 0.5, -0.25) -> (1, -1, 0.5,
+    -0.25)."""
+    seen = []
+    env = SimpleNamespace(unwrapped=SimpleNamespace(_get_pos_goal=lambda: np.array([7.0, 8.0, 9.0])))
+    policy = SimpleNamespace(get_action=lambda o: seen.append(o.copy()) or np.array([2.0, -3.0, 0.5, -0.25]))
+    obs = np.zeros(5)
+    assert tool.expert_action(env, policy, obs).tolist() == [1.0, -1.0, 0.5, -0.25]
+    assert seen[0].tolist() == [0.0, 0.0, 7.0, 8.0, 9.0] and obs.tolist() == [0.0] * 5
