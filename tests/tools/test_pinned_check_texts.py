@@ -515,13 +515,17 @@ class StepEnv:
             action_space = gym.spaces.Box(-1, 1, (4,))
 
             def __init__(self):
-                self.evaluated, self.steps = [], 0
+                self.evaluated, self.steps, self.actions = [], 0, []
+
+            def _get_pos_goal(self):
+                return np.zeros(3)
 
             def reset(self, **kwargs):
                 self.steps = 0
                 return np.full(3, 0.5), {}
 
             def step(self, action):
+                self.actions.append(np.array(action, float))
                 self.steps += 1
                 return np.full(3, float(self.steps)), 0.25 + self.steps, False, False, {
                     "success": 1.0 if self.steps >= 2 else 0.0}
@@ -579,3 +583,36 @@ def test_the_expert_acts_on_the_observation_with_its_goal_put_back_clipped_to_th
     obs = np.zeros(5)
     assert tool.expert_action(env, policy, obs).tolist() == [1.0, -1.0, 0.5, -0.25]
     assert seen[0].tolist() == [0.0, 0.0, 7.0, 8.0, 9.0] and obs.tolist() == [0.0] * 5
+
+
+def test_rollouts_of_one_seed_the_expert_its_hold_the_controls_and_the_near_success(monkeypatch):
+    """rollouts: an expert that succeeds after 3 steps (T = 3: o_0..o_3) then holds 2 steps (6 frames); 2 controls of
+    T = 3 steps from the reset (4 frames each), `uniform` then `held` (one action throughout); the near-success
+    rollouts follow the expert unrecorded for round(0.5 * 3) = 2 steps, then 2 recorded steps each, `stopped` with
+    zero actions."""
+    env = StepEnv()
+
+    def run_expert(recorder, task):
+        recorder.reset()
+        for _ in range(3):
+            recorder.step(np.zeros(4))
+
+    monkeypatch.setattr(tool.fudrl, "expert_policy", lambda task: SimpleNamespace(get_action=lambda o: np.zeros(4)))
+    monkeypatch.setattr(tool.fudrl, "run_expert", run_expert)
+    frames = iter(range(1000))
+
+    class Renderer:
+        def after_reset(self):
+            pass
+
+        def __call__(self):
+            return np.array([float(next(frames))])
+
+    vlm = SimpleNamespace(encode_images=lambda x: torch.tensor([[float(x[0][0]), 1.0]]))
+    out = tool.rollouts(env, "door-open", Renderer(), vlm, tool.Args(hold=2, controls=2, near_at=0.5), seed=0)
+    assert out.steps == 3 and len(out.expert.s) == 6 and out.expert.policy == "expert"
+    assert [len(c.s) for c in out.controls] == [4, 4] and [c.policy for c in out.controls] == ["uniform", "held"]
+    held = env.actions[-(2 + 2 + 2 + 2 + 3):-(2 + 2 + 2 + 2)]  # the held control's 3 steps, before the near-success
+    assert all((a == held[0]).all() for a in held)
+    assert {k: len(n.s) for k, n in out.near_success.items()} == {"stopped": 2, "perturbed": 2}
+    assert all((a == 0).all() for a in env.actions[-6:-4])  # stopped: zero actions after its 2 expert steps
