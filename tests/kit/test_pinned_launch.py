@@ -1,0 +1,329 @@
+"""Behaviours of benchmark/launch.py that mutation testing (`make mutants`, setup.cfg) found unpinned, each worked out
+by hand from the launcher's docstrings and benchmark/README.md: the local runs' environment, logs, printed lines and
+failures, --skip-done's resume lines, the flags of --extra the launcher keeps for itself, Stage 1's positives report
+and the command that completes a short pair, and the command line's exit status. No Slurm cluster and no training:
+the runs here are `echo`, `sh -c` and `true`, or a stand-in for subprocess.call."""
+import json
+import os
+import shlex
+import stat
+import sys
+from pathlib import Path
+
+import pytest
+
+from conftest import ROOT, load_script
+
+launch_module = load_script("benchmark/launch.py")
+PlannedRun, Options = launch_module.PlannedRun, launch_module.Options
+
+
+@pytest.fixture
+def launch(monkeypatch, capfd):
+    """launch(*args) -> (exit status, stdout, stderr) of the launcher's main in this process, typed at the repository
+    root (its working directory comes back after)."""
+    monkeypatch.chdir(ROOT)
+
+    def call(*args):
+        capfd.readouterr()
+        try:
+            status = launch_module.main([str(a) for a in args])
+        except SystemExit as e:
+            status = e.code
+        out, err = capfd.readouterr()
+        return status, out, err
+
+    return call
+
+
+def run_of(key: str, argv: list, **fields) -> PlannedRun:
+    task, _, seed = key.split("__")
+    return PlannedRun(key, task, int(seed), list(argv), fields.pop("resumable", False), **fields)
+
+
+def run_folder(root: Path, key: str, unix_time: int, *files: str) -> Path:
+    folder = root / f"{key}__{unix_time}"
+    folder.mkdir(parents=True)
+    for name in files:
+        (folder / name).write_text("x")
+    return folder
+
+
+# Local runs (run_here)
+def test_parallel_runs_get_cores_over_workers_threads_each_unless_set(monkeypatch, capfd, tmp_path):
+    """--workers N > 1 gives each run OMP_NUM_THREADS = cores // N, at least 1, and says so once; a value set in the
+    environment is kept; a single worker leaves the environment alone. By hand: 8 cores / 2 workers = 4; 2 cores /
+    3 workers = 0, raised to 1; the user's 3 stays 3. Each run's stdout and stderr both go to its log
+    OUTPUT_DIR/logs/{key}.log (here `sh -c` prints its OMP_NUM_THREADS and a line on stderr)."""
+    argv = ["sh", "-c", "echo threads=$OMP_NUM_THREADS; echo oops >&2"]
+    monkeypatch.delenv("OMP_NUM_THREADS", raising=False)
+
+    def local(workers: int, cores, name: str):
+        monkeypatch.setattr(launch_module.os, "cpu_count", lambda: cores)
+        out_dir = tmp_path / name
+        runs = [run_of(f"push__sac__{seed}", argv) for seed in range(workers)]
+        capfd.readouterr()
+        assert launch_module.run_here(Options("table3", workers=workers, output_dir=str(out_dir)), runs) == 0
+        out, _ = capfd.readouterr()
+        logs = [(out_dir / "logs" / f"{run.key}.log") for run in runs]
+        return out, [log.read_text() if log.exists() else None for log in logs]
+
+    out, logs = local(2, 8, "two")
+    assert "OMP_NUM_THREADS=4 for each of 2 parallel runs\n" in out
+    assert logs == ["threads=4\noops\n"] * 2
+    out, logs = local(3, 2, "three")
+    assert "OMP_NUM_THREADS=1 for each of 3 parallel runs\n" in out and logs == ["threads=1\noops\n"] * 3
+    out, logs = local(1, 8, "one")  # one worker: the run prints here, with the environment as it is
+    assert "threads=\n" in out and "OMP_NUM_THREADS=" not in out and logs == [None]
+
+    monkeypatch.setenv("OMP_NUM_THREADS", "3")
+    out, logs = local(2, 8, "set")
+    assert "OMP_NUM_THREADS=" not in out and logs == ["threads=3\noops\n"] * 2
+
+
+def test_parallel_runs_print_their_place_and_log_and_a_resumed_run_appends_to_its_log(launch, capfd, tmp_path):
+    """With --workers 2, each run's line is `[i/N] COMMAND  (log: LOG)` with i counted from 1; a run started with
+    --resume appends to its log (the interrupted run's lines stay above), a fresh run replaces an old log."""
+    out_dir = tmp_path / "runs"
+    logs = out_dir / "logs"
+    logs.mkdir(parents=True)
+    resumed = run_of("push__sac__0", ["echo", "again", "--resume", "runs/push__sac__0__1700000000"], resumable=True)
+    fresh = run_of("push__sac__1", ["echo", "fresh"], resumable=True)
+    (logs / "push__sac__0.log").write_text("the interrupted run's lines\n")
+    (logs / "push__sac__1.log").write_text("an older run's lines\n")
+    capfd.readouterr()
+    assert launch_module.run_here(Options("table3", workers=2, output_dir=str(out_dir)), [resumed, fresh]) == 0
+    out, _ = capfd.readouterr()
+    lines = out.splitlines()
+    assert lines[-1] == "all 2 runs done"
+    assert sorted(line for line in lines if line.startswith("[")) == [
+        f"[1/2] echo again --resume runs/push__sac__0__1700000000  (log: {logs / 'push__sac__0.log'})",
+        f"[2/2] echo fresh  (log: {logs / 'push__sac__1.log'})"]
+    assert (logs / "push__sac__0.log").read_text() == ("the interrupted run's lines\n"
+                                                      "again --resume runs/push__sac__0__1700000000\n")
+    assert (logs / "push__sac__1.log").read_text() == "fresh\n"
+
+
+@pytest.mark.parametrize("workers", [1, 2])
+def test_each_runs_line_is_written_out_before_the_run_starts(monkeypatch, tmp_path, workers):
+    """The launcher's lines (the OMP_NUM_THREADS note, `[i/N] COMMAND`) are flushed before each run starts, so that
+    in `launch.py ... > out.txt` (a buffered stdout) a run's own output comes after its command, not before. The
+    stand-in for subprocess.call reads what the file holds when the run starts."""
+    monkeypatch.delenv("OMP_NUM_THREADS", raising=False)
+    path = tmp_path / "out.txt"
+    stdout = open(path, "w")  # a file: block-buffered, as a redirected stdout
+    seen = {}
+
+    def call(argv, **kwargs):
+        seen[shlex.join(argv)] = path.read_text()
+        return 0
+
+    monkeypatch.setattr(launch_module.subprocess, "call", call)
+    monkeypatch.setattr(sys, "stdout", stdout)
+    runs = [run_of(f"push__sac__{seed}", ["echo", f"seed{seed}"]) for seed in range(2)]
+    try:
+        status = launch_module.run_here(Options("table3", workers=workers, output_dir=str(tmp_path)), runs)
+    finally:
+        stdout.close()
+    assert status == 0 and sorted(seen) == ["echo seed0", "echo seed1"]
+    for line, written in seen.items():
+        assert f"/2] {line}" in written
+        if workers > 1:
+            assert f"for each of {workers} parallel runs\n" in written
+
+
+def test_the_threads_note_is_written_out_before_failures_that_come_before_any_run(monkeypatch, tmp_path):
+    """The OMP_NUM_THREADS note is flushed as it is printed: with `> out.txt 2>&1` it comes first even when every
+    run fails before its line is printed (an OUTPUT_DIR that is a file: its logs/ cannot be made). The stand-in
+    stderr reads what stdout's file holds when the failures are written."""
+    monkeypatch.delenv("OMP_NUM_THREADS", raising=False)
+    monkeypatch.setattr(launch_module.os, "cpu_count", lambda: 4)
+    path = tmp_path / "out.txt"
+    stdout = open(path, "w")  # a file: block-buffered, as a redirected stdout
+    seen = []
+
+    class Stderr:
+        def write(self, text):
+            seen.append(path.read_text())
+
+        def flush(self):
+            pass
+
+    not_a_folder = tmp_path / "runs"
+    not_a_folder.write_text("")
+    monkeypatch.setattr(sys, "stdout", stdout)
+    monkeypatch.setattr(sys, "stderr", Stderr())
+    runs = [run_of(f"push__sac__{seed}", ["true"]) for seed in range(2)]
+    try:
+        status = launch_module.run_here(Options("table3", workers=2, output_dir=str(not_a_folder)), runs)
+    finally:
+        stdout.close()
+    assert status == 1 and seen
+    assert all(written == "OMP_NUM_THREADS=2 for each of 2 parallel runs\n" for written in seen)
+
+
+def test_a_run_that_cannot_start_is_reported_with_the_error_that_stopped_it(launch, capfd, tmp_path):
+    """A run whose program is missing is a failed run, listed at the end as `failed (ERROR TYPE: message): COMMAND`
+    (FileNotFoundError, from starting a program that does not exist), then the count; exit status 1."""
+    missing = tmp_path / "nope"
+    capfd.readouterr()
+    status = launch_module.run_here(Options("table3", output_dir=str(tmp_path)),
+                                    [run_of("push__sac__0", [str(missing), "x"])])
+    _, err = capfd.readouterr()
+    assert status == 1
+    failed, count = err.splitlines()[-2:]
+    assert failed.startswith("failed (FileNotFoundError: ") and str(missing) in failed[:-len(f"{missing} x")]
+    assert failed.endswith(f"): {missing} x") and count == "1 of 1 runs failed"
+
+
+def test_missing_positives_files_are_named_three_at_most_then_counted(capfd, tmp_path, monkeypatch):
+    """Stage-2 runs without their positives files stop before any runs: the message names the first three files
+    (sorted, separated by ", ") and says how many more there are. By hand: 3 missing: all three, no count; 4
+    missing: three, " and 1 more"."""
+    ran = []
+    monkeypatch.setattr(launch_module.subprocess, "call", lambda argv, **kw: ran.append(argv) or 0)
+    tasks = ["button-press-topdown", "door-open", "drawer-open", "push"]  # sorted, as their files are
+    files = [str(tmp_path / f"{task}__0.npz") for task in tasks]
+    runs = [run_of(f"{task}__sac__0", ["true"], reads=file) for task, file in zip(tasks, files)]
+    opts = Options("table3", output_dir=str(tmp_path), positives=str(tmp_path))
+    after = (": run `benchmark/launch.py stage1` first, or point --positives at the folder that holds them "
+             "(`benchmark/launch.py positives`: ")
+
+    for n, named in ((3, ", ".join(files[:3])), (4, ", ".join(files[:3]) + " and 1 more")):
+        capfd.readouterr()
+        with pytest.raises(SystemExit) as stop:
+            launch_module.run_here(opts, runs[:n][::-1])  # named in sorted order, whatever the runs' order
+        _, err = capfd.readouterr()
+        assert stop.value.code == 1 and err.startswith(f"error: missing positives file(s) {named}{after}")
+    assert ran == []
+
+
+def test_stage1_runs_here_make_the_positives_folder_with_its_parents(capfd, tmp_path, monkeypatch):
+    """Stage 1 writes POSITIVES/{task}__{seed}.npz: a --positives folder that does not exist yet, parents included,
+    is made before the runs start."""
+    monkeypatch.setattr(launch_module.subprocess, "call", lambda argv, **kw: 0)
+    positives = tmp_path / "new" / "nested" / "positives"
+    run = run_of("push__furl_stage1_rho0.05__0", ["true"], resumable=True, writes=str(positives / "push__0.npz"))
+    assert launch_module.run_here(Options("stage1", output_dir=str(tmp_path), positives=str(positives)), [run]) == 0
+    assert positives.is_dir()
+
+
+# --skip-done
+def test_skip_done_for_slurm_says_where_a_run_would_resume_and_leaves_its_command_alone(capfd, tmp_path):
+    """With --slurm, an interrupted run is resumed by its array task, which looks for the newest folder when it
+    starts: the launcher says so on stderr (`resume: TASK EXP SEED from FOLDER (or a newer one when its array task
+    starts)`) and adds no --resume to the command."""
+    key = "push__furl_scratch_rho0.05__1"
+    folder = run_folder(tmp_path, key, 1700000000, "checkpoint.pt")
+    run = run_of(key, ["py", "sac_furl.py"], resumable=True)
+    capfd.readouterr()
+    left = launch_module.skip_done(Options("table1", output_dir=str(tmp_path), slurm=True), [run])
+    out, err = capfd.readouterr()
+    assert left == [run] and run.argv == ["py", "sac_furl.py"]
+    assert (out, err) == ("", f"resume: push furl_scratch_rho0.05 seed 1 from {folder} (or a newer one when its "
+                              "array task starts)\n")
+
+
+def test_skip_done_never_resumes_a_script_that_takes_no_resume(capfd, tmp_path):
+    """tools/expert_positives.py (stage1-expert) writes no run folders and takes no --resume: a folder of its key
+    with a checkpoint.pt in OUTPUT_DIR does not make it a resumed run; its positives file not written yet, it runs
+    as it is."""
+    key = "push__expert__0"
+    run_folder(tmp_path, key, 1700000000, "checkpoint.pt")
+    run = run_of(key, ["py", "tools/expert_positives.py"], resumable=False, writes=str(tmp_path / "push__0.npz"))
+    capfd.readouterr()
+    left = launch_module.skip_done(Options("stage1-expert", output_dir=str(tmp_path)), [run])
+    assert left == [run] and run.argv == ["py", "tools/expert_positives.py"]
+    assert capfd.readouterr() == ("", "")
+
+
+# --extra
+def test_an_own_flag_in_extra_is_refused_whatever_its_value_holds(launch):
+    """--extra "--output-dir=runs/lr=3e-4": the flag is --output-dir (the name ends at the first "="), which the
+    launcher sets itself, so the launcher stops; a value holding "=" does not hide it."""
+    status, out, err = launch("table1", "--dry-run", "--extra", "--output-dir=runs/lr=3e-4")
+    assert (status, out) == (2, "")
+    assert err == ("error: --extra --output-dir=runs/lr=3e-4: the launcher sets it for each run (finished runs, "
+                   "--skip-done and requeues look where it points): give --output-dir instead\n")
+
+
+# Stage 1's positives report
+def stage1_summary(root: Path, task: str, seed: int, unix_time: int, saved, **args) -> Path:
+    run_dir = run_folder(root, f"{task}__furl_stage1_rho0.05__{seed}", unix_time)
+    (run_dir / "summary.json").write_text(json.dumps({"args": {"task": task, "seed": seed, **args},
+                                                      "positives_asked": 50, "positives_saved": saved}))
+    return run_dir
+
+
+def test_positives_report_counts_every_pair_and_says_how_to_finish_the_others(launch, tmp_path):
+    """Four pairs (push, door-open x seeds 0, 1): push 0 and door-open 0 have no run, push 1 saved 12 of 50,
+    door-open 1 saved 50. Each pair is looked at (an unfinished seed does not hide the task's next one): by hand,
+    1 of 4 have 50, 1 short, 2 not finished. The report opens with what it reads and ends with what to run."""
+    runs = tmp_path / "runs"
+    short = stage1_summary(runs, "push", 1, 1700000000, 12)
+    (short / "checkpoint.pt").write_bytes(b"kept")
+    stage1_summary(runs, "door-open", 1, 1700000000, 50)
+    status, out, _ = launch("positives", "--tasks", "push", "door-open", "--seeds", 0, 1, "--output-dir", runs,
+                            "--positives", tmp_path / "pos")
+    lines = out.splitlines()
+    assert status == 0
+    assert lines[0] == (f"positive episodes saved per task/seed (wanted 50; from "
+                        f"{runs}/*__furl_stage1_rho0.05__*/summary.json):")
+    assert [line.strip() for line in lines if line.startswith("  ") and not line.startswith("    ")] == [
+        "not finished: push seed 0 (no summary.json)",
+        f"short: push seed 1: 12 of 50 saved (asked 50; {short}, {tmp_path}/pos/push__1.npz)",
+        "not finished: door-open seed 0 (no summary.json)"]
+    assert "positives: 1 of 4 task/seed pairs have 50, 1 short, 2 not finished" in lines
+    how = [line for line in lines if line.startswith("Tables II-VII preload 50 per task and seed.")]
+    assert len(how) == 1 and how[0].endswith(
+        "(each continues its run with twice the budget from the checkpoint.pt Stage 1 keeps; without one, it starts "
+        "the pair again and replaces its positives file):")
+    assert lines[-2].strip() == f"{sys.executable} sac_furl.py --resume {short} --total-timesteps 1000000"
+    advice = lines[-1]  # the unfinished pairs: started again, or resumed, by stage1 --skip-done
+    assert advice.startswith("The pairs not finished: `benchmark/launch.py stage1 --skip-done` with the options")
+    assert advice.endswith("resumes the interrupted ones and starts the others.")
+
+
+def test_a_short_pair_started_again_drops_the_resume_its_last_run_was_given(launch, tmp_path):
+    """A short Stage-1 run that had itself been resumed records `resume` in its summary's args; with its checkpoint
+    gone, the completing command starts the pair again (twice its 100k budget: --total-timesteps 200000, and
+    --overwrite to replace the positives file), so it must not carry that --resume (a folder with no checkpoint
+    left)."""
+    runs = tmp_path / "runs"
+    earlier = runs / "push__furl_stage1_rho0.05__1__1690000000"
+    stage1_summary(runs, "push", 1, 1700000000, 12, total_timesteps=100000, resume=str(earlier),
+                   save_positives="positives/push__1.npz", stop_after_successes=50)
+    status, out, _ = launch("positives", "--tasks", "push", "--seeds", 1, "--output-dir", runs)
+    (command,) = [line.strip() for line in out.splitlines() if line.startswith("    ")]
+    words = shlex.split(command)
+    assert status == 0 and words[:2] == [sys.executable, "sac_furl.py"]
+    assert "--resume" not in words and str(earlier) not in words
+    assert words[words.index("--total-timesteps") + 1] == "200000" and words[-1] == "--overwrite"
+
+
+# The command line
+def test_the_command_lines_exit_status_is_the_runs(launch, monkeypatch, tmp_path):
+    """cli() returns main's status: a local run that fails (`false`) gives 1."""
+    monkeypatch.setattr(sys, "argv", ["launch.py", "table1", "--tasks", "push", "--seeds", "0", "--python", "false",
+                                      "--output-dir", str(tmp_path)])
+    monkeypatch.chdir(ROOT)
+    assert launch_module.cli() == 1
+
+
+def test_a_closed_stdout_gives_141_and_points_stdout_at_devnull(monkeypatch, tmp_path):
+    """`launch.py table1 --dry-run | head -0`: the reader gone, the dry run's lines cannot be written (a broken
+    pipe); cli() returns 141 (128 + SIGPIPE's 13, as a process that SIGPIPE ends) and points stdout's descriptor at
+    /dev/null, so that nothing is left to fail at exit."""
+    read_end, write_end = os.pipe()
+    os.close(read_end)
+    stdout = open(write_end, "w")
+    monkeypatch.setattr(sys, "argv", ["launch.py", "table1", "--dry-run", "--tasks", "push", "--seeds", "0"])
+    monkeypatch.setattr(sys, "stdout", stdout)
+    monkeypatch.chdir(ROOT)
+    try:
+        status = launch_module.cli()
+        now = os.fstat(write_end)
+        assert status == 141
+        assert stat.S_ISCHR(now.st_mode) and now.st_rdev == os.stat(os.devnull).st_rdev
+    finally:
+        stdout.close()
