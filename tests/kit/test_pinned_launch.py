@@ -327,3 +327,28 @@ def test_a_closed_stdout_gives_141_and_points_stdout_at_devnull(monkeypatch, tmp
         assert stat.S_ISCHR(now.st_mode) and now.st_rdev == os.stat(os.devnull).st_rdev
     finally:
         stdout.close()
+
+
+def test_array_task_is_the_two_word_command_array_task_job(launch, monkeypatch):
+    """`launch.py array-task JOB` (exactly those two words) is one Slurm array task: outside Slurm it stops on the
+    missing SLURM_ARRAY_TASK_ID. Any other two words are an experiment's options (table1 --dry-run: its 24
+    commands), and array-task with more words is not an array task (tyro's usage error, not that message)."""
+    monkeypatch.delenv("SLURM_ARRAY_TASK_ID", raising=False)
+    status, out, err = launch("array-task", "/nowhere/job.json")
+    assert status == 2 and err.startswith("error: array-task runs one task of a job array") and (
+        "SLURM_ARRAY_TASK_ID is not set" in err)
+    status, out, err = launch("table1", "--dry-run")
+    assert status == 0 and len(out.splitlines()) == 24
+    status, out, err = launch("array-task", "/nowhere/job.json", "extra")
+    assert status == 2 and "SLURM_ARRAY_TASK_ID" not in err
+
+
+def test_the_positives_report_follows_local_stage1_runs_only(launch, tmp_path):
+    """After local runs, the Stage-1 positives report (`positives: ...`) follows stage1 only: stage1-expert also
+    writes positives files, but with MetaWorld's expert, not in Stage-1 run folders, so no report follows it."""
+    args = ("--python", "echo", "--tasks", "push", "--seeds", 0, "--output-dir", tmp_path / "runs", "--positives",
+            tmp_path / "pos")
+    status, out, _ = launch("stage1-expert", *args)
+    assert status == 0 and out.splitlines()[-1] == "all 1 runs done" and "positives:" not in out
+    status, out, _ = launch("stage1", *args)
+    assert status == 0 and "positives: 0 of 1 task/seed pairs have 50, 0 short, 1 not finished" in out
