@@ -352,3 +352,10 @@ def test_the_positives_report_follows_local_stage1_runs_only(launch, tmp_path):
     assert status == 0 and out.splitlines()[-1] == "all 1 runs done" and "positives:" not in out
     status, out, _ = launch("stage1", *args)
     assert status == 0 and "positives: 0 of 1 task/seed pairs have 50, 0 short, 1 not finished" in out
+
+
+def test_extra_with_no_value_is_a_usage_error(launch):
+    """`launch.py table1 --extra` (nothing after it): tyro's usage error naming --extra (exit status 2), as for any
+    option given without its value, and nothing printed on stdout."""
+    status, out, err = launch("table1", "--dry-run", "--extra")
+    assert (status, out) == (2, "") and "--extra" in err
