@@ -200,7 +200,7 @@ def test_read_run_from_the_folder_name(tmp_path):
     os.utime(folder, (1234, 1234))
     run = report.read_run(folder)
     assert (run.task, run.exp_name, run.seed, run.start_time) == ("push", "sac", 2, 1234)
-    for name in ("push__sac__2", "push__sac__x__5"):
+    for name in ("push__sac__2", "push__sac__x__5", "push__2__5"):
         folder = tmp_path / name
         folder.mkdir()
         (folder / "episodes.csv").write_text("global_step,success\n500,1\n")
@@ -304,9 +304,9 @@ def test_ras_table_columns_bold_labels_and_tasks_outside_the_paper():
 
 
 def test_ras_table_best_is_compared_at_one_decimal():
-    """a: 2 of 3 seeds at 100% -> 66.667, b: a summary's RAS 0.667 -> 66.7: both print 66.7, both are the best, in
-    the column and in Avg (both rows have door-open alone, at 2,000 steps)."""
-    summary = {"args": {"total_timesteps": 2000}, "ras_at_budget": 0.667, "ras_window": 2}
+    """a: 2 of 3 seeds at 100% -> 66.667, b: a summary's RAS 0.6674 -> 66.74: both print 66.7, both are the best,
+    in the column and in Avg (both rows have door-open alone, at 2,000 steps), though 66.74 > 66.667."""
+    summary = {"args": {"total_timesteps": 2000}, "ras_at_budget": 0.6674, "ras_window": 2}
     settings = settings_of(rec("a", "door-open", 0, [0, 0, 1, 1]), rec("a", "door-open", 1, [0, 0, 1, 1]),
                            rec("a", "door-open", 2, [0, 0, 0, 0]), rec("b", "door-open", 0, [0, 0, 0, 0], summary=summary),
                            rec("c", "door-open", 0, [0, 0, 0, 1]))
@@ -353,6 +353,10 @@ def test_ras_table_with_the_papers_numbers():
     assert cells_of(text, "SAC") == ["**50.0** vs 35.2 (+14.8)", "**100.0** (short: 100k of 497.5k) (paper 28.0)", "",
                                      "75.0 (2/6 tasks) (short runs) (paper 40.9, 6 tasks)", "1"]
     assert cells_of(text, "X") == ["0.0", "", "**100.0**", "50.0 (2 tasks, 1 not in the paper)", "1"]
+    # an Avg of fewer than the six tasks, all at the paper's budgets: still the paper's number without a difference
+    text = report.ras_table("T", {"sac": "SAC"}, settings_of(rec("sac", "door-open", 0, [0, 1], steps=[100_000, 200_000])),
+                            "paper", 2, (paper, "t3"))
+    assert cells_of(text, "SAC") == ["50.0 vs 35.2 (+14.8)", "50.0 (1/6 tasks) (paper 40.9, 6 tasks)", "1"]
     # at another step than the paper's budget: the paper's number, no difference
     text = report.ras_table("T", {"sac": "SAC"}, settings, 100_000, 2, (paper, "t3"))
     assert cells_of(text, "SAC")[:2] == ["0.0 (paper 35.2)", "100.0 (paper 28.0)"]
@@ -478,7 +482,11 @@ def test_build_report_texts(tmp_path):
     assert text.startswith(
         "# FuD-RL reproduction: Section V\n\nRuns: 3. RAS at the episode ending closest to the task's budget of the "
         "paper (drawer-open 150k, door-open 200k, window-open 100k, window-close 100k, push 497.5k, "
-        "button-press-topdown 200k steps; 500k for other tasks), w = 2 episodes; mean over seeds.")
+        "button-press-topdown 200k steps; 500k for other tasks), w = 2 episodes; mean over seeds. Best entry of each "
+        "column in **bold**, where the column's runs are scored at one step. `(short: 2k of 200k)`: the runs ended "
+        "before the budget (at 2k steps, the budget 200k) and are scored at their last episode; `(at 2k)`: the step "
+        "the runs are scored at, where the column's cells, the cell's seeds or the row's runs differ. Skipped: 1 "
+        "folder that could not be read as runs (the report's warnings name them).\n\n### ")
     assert "Skipped: 1 folder that could not be read as runs (the report's warnings name them)." in text
     assert "ours vs paper" not in text
     others = text.split("### Other settings, RAS (%)\n\n")[1]
@@ -496,7 +504,9 @@ def test_build_report_texts(tmp_path):
                                    figures=False, skipped=2)
         assert said in text, budget
         assert "Skipped: 2 folders that could not" in text
-        assert " Cells read `ours vs paper (ours - paper)` where ours is the paper's metric" in text
+        assert ("differ. Cells read `ours vs paper (ours - paper)` where ours is the paper's metric (RAS at the paper's "
+                "budget for the task, and Avg over its six tasks), else `(paper P)`, without a difference. Skipped: 2 "
+                "folders") in text
     text = report.build_report(runs, tmp_path / "out", 3000, 2, 0.5, False, {}, ("x", "door-open", None),
                                figures=False)
     assert "Skipped" not in text
@@ -623,3 +633,104 @@ def test_help_shows_each_default_once(capsys):
         "--fig6-seed FIG6_SEED": "seed of the Fig. 6 traces (default: lowest)",
     }
     assert helps == {option: "".join(text.split()) for option, text in want.items()}
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# Fig. 6's zoomed inset
+
+
+def zoomed(values: list, tmp_path):
+    """The r_P axis of Fig. 6 for one positive trace with these r_P values (r_D spans [-0.9, 0.9]: never zoomed)."""
+    run = report.RunRecord(tmp_path, "fudrl_rho0.05_lam80", "door-open", 0, 0, [], [], None)
+    steps = np.arange(1, len(values) + 1, dtype=float)
+    traces = {"positive": {"step": steps, "r_P": np.array(values), "r_D": np.linspace(-0.9, 0.9, len(values))}}
+    import matplotlib.pyplot as plt
+
+    fig = report.traces_figure(run, traces, 0.5)
+    plt.close(fig)  # read, not shown
+    return fig.axes[0]
+
+
+def test_fig6_zooms_only_below_a_range_of_0_2(tmp_path):
+    """r_P from 0.0 to 0.2 spans exactly ZOOM_BELOW = 0.2: no inset; from 0.0 to 0.19: an inset. The r_P and r_D
+    panels share their step axis."""
+    assert report.ZOOM_BELOW == 0.2
+    ax_p = zoomed([0.0, 0.5], tmp_path)
+    ax_d = ax_p.figure.axes[1]
+    assert ax_p.get_shared_x_axes().joined(ax_p, ax_d) and ax_d.get_xlabel() == "step in episode"
+    assert zoomed([0.0, 0.1, 0.2], tmp_path).child_axes == []
+    assert len(zoomed([0.0, 0.1, 0.19], tmp_path).child_axes) == 1
+
+
+def test_fig6_inset_shows_the_trace_on_its_range_in_plain_numbers(tmp_path):
+    """The inset draws the trace (steps 1-3 against r_P 0.3, 0.3005, 0.301) in the trace's colour, on its range with
+    a tenth of the range either side (0.001 -> 0.0001: 0.2999 to 0.3011), its tick labels without an offset; a flat
+    trace gets 1e-6 either side. It sits in the lower half of the axis where the trace is above 0 (drawn in the
+    upper half of [-1, 1]), in the upper half where it reaches 0 or below, so that it does not hide the trace."""
+    ax = zoomed([0.3, 0.3005, 0.301], tmp_path)
+    (inset,) = ax.child_axes
+    (line,) = inset.get_lines()
+    np.testing.assert_array_equal(line.get_xdata(), [1, 2, 3])
+    np.testing.assert_array_equal(line.get_ydata(), [0.3, 0.3005, 0.301])
+    assert line.get_color() == ax.get_lines()[0].get_color()
+    np.testing.assert_allclose(inset.get_ylim(), (0.2999, 0.3011))
+    assert inset.yaxis.get_major_formatter().get_useOffset() is False
+    np.testing.assert_allclose(zoomed([0.5, 0.5], tmp_path).child_axes[0].get_ylim(), (0.5 - 1e-6, 0.5 + 1e-6))
+
+    def vertical(values):  # (bottom, top) of the inset in the axis's fractions
+        bounds = zoomed(values, tmp_path).child_axes[0].get_axes_locator()._bounds
+        return bounds[1], bounds[1] + bounds[3]
+
+    bottom, top = vertical([0.3, 0.31])
+    assert 0 <= bottom and top <= 0.5
+    bottom, top = vertical([0.0, 0.05])  # reaching 0
+    assert 0.5 <= bottom and top <= 1
+
+
+def test_ras_table_avg_is_the_papers_metric_only_with_all_six_tasks_at_their_budgets():
+    """w=1, budget "paper": each of the six tasks has one run whose first episode ends at the task's budget and
+    succeeds (100.0), its second a failure at 500k. Avg 100.0 vs the paper's SAC 40.9: +59.1. With door-open's run
+    ending at 150k and 250k instead (closest to 200k: a tie, the earlier, 150k; not short), door-open and Avg get
+    the paper's numbers without a difference."""
+    from benchmark.experiments import PAPER_TASKS
+
+    paper = {"t3": {"SAC": {"drawer-open": 53.5, "door-open": 35.2, "window-open": 39.7, "window-close": 32.8,
+                            "push": 28.0, "button-press-topdown": 56.2, "avg": 40.9}}}
+    budgets = {"drawer-open": 150_000, "door-open": 200_000, "window-open": 100_000, "window-close": 100_000,
+               "push": 497_500, "button-press-topdown": 200_000}
+    assert list(budgets) == list(PAPER_TASKS)
+    runs = {t: rec("sac", t, 0, [1, 0], steps=[b, 500_000]) for t, b in budgets.items()}
+    text = report.ras_table("T", {"sac": "SAC"}, settings_of(*runs.values()), "paper", 1, (paper, "t3"))
+    assert cells_of(text, "SAC") == ["100.0 vs 53.5 (+46.5)", "100.0 vs 35.2 (+64.8)", "100.0 vs 39.7 (+60.3)",
+                                     "100.0 vs 32.8 (+67.2)", "100.0 vs 28.0 (+72.0)", "100.0 vs 56.2 (+43.8)",
+                                     "100.0 vs 40.9 (+59.1)", "1"]
+    runs["door-open"] = rec("sac", "door-open", 0, [1, 0], steps=[150_000, 250_000])
+    text = report.ras_table("T", {"sac": "SAC"}, settings_of(*runs.values()), "paper", 1, (paper, "t3"))
+    assert cells_of(text, "SAC")[1] == "100.0 (paper 35.2)"
+    assert cells_of(text, "SAC")[6] == "100.0 (paper 40.9, 6 tasks)"
+
+
+def test_build_report_lists_renamed_and_unfinished_runs_in_order_and_makes_its_folder(tmp_path):
+    """Renamed runs by (exp name, task, seed), unfinished runs by folder name, whatever the order of the runs given;
+    the output folder is made with its parents. With figures, a run of an exp name of no table is drawn in
+    curves_other.png, the one figure here, and the report shows it."""
+    stage2 = {"preload_positives": "p.npz"}
+    late = rec("sac", "push", 1, [0, 1], path=tmp_path / "b1", summary={"args": stage2})
+    early = rec("sac", "door-open", 0, [0, 1], path=tmp_path / "b0", summary={"args": stage2})
+    late.named_as = early.named_as = "sac_baseline"
+    unfinished_z = rec("mine", "push", 0, [0, 1], path=tmp_path / "z__mine__0__1")
+    unfinished_a = rec("mine", "push", 1, [1], path=tmp_path / "a__mine__1__1")
+    runs = {("sac", "push", 1): late, ("sac", "door-open", 0): early, ("mine", "push", 0): unfinished_z,
+            ("mine", "push", 1): unfinished_a}
+    out = tmp_path / "deep" / "er" / "out"
+    text = report.build_report(runs, out, 2000, 2, 0.5, False, {}, ("x", "door-open", None), figures=False)
+    assert ("make:\n\n- `sac_baseline` as `sac`: door-open seed 0 (`b0`)\n- `sac_baseline` as `sac`: push seed 1 (`b1`)"
+            "\n\n") in text
+    assert ("### Unfinished runs (no summary.json; read from episodes.csv)\n\n- `a__mine__1__1`: 1 episodes, last step 500"
+            "\n- `z__mine__0__1`: 2 episodes, last step 1000\n") in text
+    assert [p.name for p in out.iterdir()] == ["report.md"]
+    del runs[("sac", "push", 1)], runs[("sac", "door-open", 0)]
+    text = report.build_report(runs, out, 2000, 2, 0.5, False, {}, ("x", "door-open", None), figures=True)
+    assert "### Figures\n\n![curves_other](curves_other.png)\n\n### Unfinished" in text
+    assert (out / "curves_other.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    assert sorted(p.name for p in out.iterdir()) == ["curves_other.png", "report.md"]
