@@ -200,7 +200,7 @@ def test_read_run_from_the_folder_name(tmp_path):
     os.utime(folder, (1234, 1234))
     run = report.read_run(folder)
     assert (run.task, run.exp_name, run.seed, run.start_time) == ("push", "sac", 2, 1234)
-    for name in ("push__sac__2", "push__sac__x__5", "push__2__5"):
+    for name in ("push__sac__2", "push__sac__x__5", "push__2__5", "push__sac__X1__5"):
         folder = tmp_path / name
         folder.mkdir()
         (folder / "episodes.csv").write_text("global_step,success\n500,1\n")
@@ -320,6 +320,26 @@ def test_ras_table_a_single_row_has_no_bold():
     settings = settings_of(rec("a", "door-open", 0, [0, 0, 1, 1]), rec("a", "push", 0, [0, 0, 0, 1]))
     assert cells_of(report.ras_table("T", {"a": "A"}, settings, 2000, 2), "A") == ["100.0", "50.0", "75.0 (2/6 tasks)",
                                                                                    "1"]
+    # two rows: the best cell and the best Avg in bold
+    settings = settings_of(rec("a", "door-open", 0, [0, 0, 1, 1]), rec("b", "door-open", 0, [0, 0, 0, 1]))
+    text = report.ras_table("T", {"a": "A", "b": "B"}, settings, 2000, 2)
+    assert cells_of(text, "A") == ["**100.0**", "**100.0** (1/6 tasks)", "1"]
+    assert cells_of(text, "B") == ["50.0", "50.0 (1/6 tasks)", "1"]
+
+
+def test_ras_table_budget_run_marks_a_row_of_runs_of_different_lengths():
+    """--budget run, one row: door-open's run of 2,000 steps (w=2: [0,0,1,1] -> 100.0) and push's of 4,000
+    ([0]*7 + [1]: episodes 7-8 -> 50.0) are scored at different steps: each cell says its step and Avg says so. A row
+    whose runs have one length gets no mark."""
+    def run(task, z):
+        return rec("a", task, 0, z, summary={"args": {"total_timesteps": 500 * len(z)}})
+
+    settings = settings_of(run("door-open", [0, 0, 1, 1]), run("push", [0] * 7 + [1]))
+    assert cells_of(report.ras_table("T", {"a": "A"}, settings, "run", 2), "A") == [
+        "100.0 (at 2k)", "50.0 (at 4k)", "75.0 (2/6 tasks) (runs of different lengths)", "1"]
+    settings = settings_of(run("door-open", [0, 0, 1, 1]), run("push", [0, 0, 0, 1]))
+    assert cells_of(report.ras_table("T", {"a": "A"}, settings, "run", 2), "A") == [
+        "100.0", "50.0", "75.0 (2/6 tasks)", "1"]
 
 
 def test_ras_table_marks_short_cells_and_cells_scored_at_several_steps():
@@ -513,10 +533,12 @@ def test_build_report_texts(tmp_path):
 
 
 def fig6_runs(root: Path) -> Path:
-    """Fig. 6's run: r_D of the positive episode 0.9 x 3 and 0.2 x 2, of the negative 0.7 and 0.1; a short sac run
+    """Fig. 6's run (seed 0): r_D of the positive episode 0.9 x 3 and 0.2 x 2, of the negative 0.7 and 0.1; a short sac run
     of 2 episodes and one of 3 at a budget of 4,000 steps."""
     write_run_folder(root, "door-open", "fudrl_rho0.05_lam80", 0, [0, 1, 1, 1, 1, 1, 1, 1], budget=4000,
                      traces={"last_success": [0.9, 0.9, 0.9, 0.2, 0.2], "last_failure": [0.7, 0.1]})
+    write_run_folder(root, "door-open", "fudrl_rho0.05_lam80", 1, [0, 1, 1, 1, 1, 1, 1, 1], budget=4000,
+                     traces={"last_success": [0.9, 0.1], "last_failure": [0.1]})  # seed 1: 1 and 0 high steps
     write_run_folder(root, "push", "sac", 0, [0, 1], budget=4000)
     write_run_folder(root, "push", "sac", 1, [0, 1, 1], budget=4000)
     return root
@@ -544,11 +566,21 @@ def test_main_compare_fig6_and_the_console(tmp_path, capsys):
     assert err[i + 1:i + 3] == [f"  push `sac` seed 0: 1k of 4k steps (push__sac__0__1700000000)",
                                 f"  push `sac` seed 1: 1.5k of 4k steps (push__sac__1__1700000000)"]
     assert err[i + 3] == f"wrote {tmp_path / 'out' / 'report.md'}"
-    assert err[-1] == "skipped 1 of 4 folders: not readable runs (see the warnings above)"
+    assert err[-1] == "skipped 1 of 5 folders: not readable runs (see the warnings above)"
+    assert "Skipped: 1 folder that could not be read as runs" in text
     # the threshold and Fig. 6's task and seed are the ones asked for
     text = report.main(["--runs", str(root), "--out", str(tmp_path / "out"), "--threshold", "0.15", "--no-figures",
                         "--fig6-task", "door-open", "--fig6-seed", "0", "--fig6-exp", "fudrl_rho0.05_lam80"])
     assert "(r_D > 0.15), door-open `fudrl_rho0.05_lam80` seed 0\n\npositive episode: 5, negative episode: 1\n" in text
+    text = report.main(["--runs", str(root), "--out", str(tmp_path / "out"), "--no-figures", "--fig6-seed", "1"])
+    assert "(r_D > 0.5), door-open `fudrl_rho0.05_lam80` seed 1\n\npositive episode: 1, negative episode: 0\n" in text
+    # --paper: another file of the paper's numbers (SAC's push made 11.1)
+    paper = json.loads((ROOT / "benchmark" / "paper_tables.json").read_text())
+    paper["table3_ras"]["SAC"]["push"] = 11.1
+    (tmp_path / "paper.json").write_text(json.dumps(paper))
+    text = report.main(["--runs", str(root), "--out", str(tmp_path / "out"), "--no-figures", "--compare", "--paper",
+                        str(tmp_path / "paper.json")])
+    assert cells_of(text, "SAC (`sac`)")[1].endswith(" (paper 11.1)")
 
 
 def test_main_one_short_run_is_said_in_the_singular(tmp_path, capsys):
@@ -562,7 +594,7 @@ def test_main_one_short_run_is_said_in_the_singular(tmp_path, capsys):
     assert "skipped" not in err
 
 
-def test_main_defaults_window_150_and_the_papers_budget_and_file(tmp_path, monkeypatch):
+def test_main_defaults_window_150_and_the_papers_budget_and_file(tmp_path, monkeypatch, capsys):
     """Without options: runs/ of the current folder, w = 150, each task's paper budget, the project's
     paper_tables.json for --compare (SAC door-open 35.2). A 1-episode window is allowed."""
     fig6_runs(tmp_path / "runs")
@@ -572,6 +604,13 @@ def test_main_defaults_window_150_and_the_papers_budget_and_file(tmp_path, monke
     assert "door-open `fudrl_rho0.05_lam80` seed 0\n\npositive episode: 3 (paper: 443)" in text  # threshold 0.5
     # push's sac runs: w=150 over all their episodes, [0, 1] -> 0.5 and [0, 1, 1] -> 2/3: 58.3; the paper's 28.0
     assert cells_of(text, "SAC (`sac`)")[1] == "58.3 (short: 1k-1.5k of 497.5k) (paper 28.0)"
+    err = capsys.readouterr().err.splitlines()  # every run is short of its task's budget, each listed
+    i = err.index("warning: 4 runs ended before the budget and are scored at the last episode (cells marked `short`):")
+    assert err[i + 1:i + 5] == [
+        "  door-open `fudrl_rho0.05_lam80` seed 0: 4k of 200k steps (door-open__fudrl_rho0.05_lam80__0__1700000000)",
+        "  door-open `fudrl_rho0.05_lam80` seed 1: 4k of 200k steps (door-open__fudrl_rho0.05_lam80__1__1700000000)",
+        "  push `sac` seed 0: 1k of 497.5k steps (push__sac__0__1700000000)",
+        "  push `sac` seed 1: 1.5k of 497.5k steps (push__sac__1__1700000000)"]
     text = report.main(["--out", str(tmp_path / "out"), "--no-figures", "--window", "1"])
     assert "w = 1 episodes" in text
 
@@ -580,13 +619,13 @@ def test_main_refuses_bad_numbers_and_no_runs(tmp_path, capsys):
     root = fig6_runs(tmp_path / "runs")
     for argv, message in ((["--window", "0"], "--window must be positive"),
                           (["--window", "-3"], "--window must be positive"),
-                          (["--budget", "0"], "the budget must be positive, got 0"),
-                          (["--budget", "-1"], "the budget must be positive, got -1"),
-                          (["--budget", "2k"], "expected paper, run or a number of steps, got '2k'")):
+                          (["--budget", "0"], "argument --budget: the budget must be positive, got 0"),
+                          (["--budget", "-1"], "argument --budget: the budget must be positive, got -1"),
+                          (["--budget", "2k"], "argument --budget: expected paper, run or a number of steps, got '2k'")):
         with pytest.raises(SystemExit) as e:
             report.main(["--runs", str(root), "--out", str(tmp_path / "out"), "--no-figures", *argv])
         assert e.value.code == 2
-        assert message in capsys.readouterr().err, argv
+        assert capsys.readouterr().err.rstrip("\n").endswith(f": error: {message}"), argv
     assert report.budget_arg("paper") == "paper" and report.budget_arg("run") == "run"
     assert report.budget_arg("1") == 1
     (tmp_path / "bad" / "x").mkdir(parents=True)
@@ -730,7 +769,46 @@ def test_build_report_lists_renamed_and_unfinished_runs_in_order_and_makes_its_f
             "\n- `z__mine__0__1`: 2 episodes, last step 1000\n") in text
     assert [p.name for p in out.iterdir()] == ["report.md"]
     del runs[("sac", "push", 1)], runs[("sac", "door-open", 0)]
-    text = report.build_report(runs, out, 2000, 2, 0.5, False, {}, ("x", "door-open", None), figures=True)
+    text = report.build_report(runs, out, 2000, 2, 0.5, False, {}, ("x", "door-open", None))  # figures by default
     assert "### Figures\n\n![curves_other](curves_other.png)\n\n### Unfinished" in text
     assert (out / "curves_other.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     assert sorted(p.name for p in out.iterdir()) == ["curves_other.png", "report.md"]
+
+
+def test_ttfs_table_rows_of_other_tasks_and_cells_the_paper_lacks():
+    """Rows in the given order, a setting without runs (g, first) left out. f: door-open TTFS 2 and three seeds
+    never in 5, 7 and 8 episodes; reach (no paper number) TTFS 1. h: push TTFS 4 only. With the paper's Table I:
+    2 - 420 = -418, 4 - 349 = -345; reach gets none, nor do the cells without runs ("none")."""
+    settings = settings_of(
+        rec("f", "door-open", 0, [0, 1]), rec("f", "door-open", 1, [0] * 7), rec("f", "door-open", 2, [0] * 5),
+        rec("f", "door-open", 3, [0] * 8), rec("f", "reach", 0, [1]), rec("h", "push", 0, [0, 0, 0, 1]))
+    rows = {"g": "G", "h": "H", "f": "F"}
+    paper = {"t1": {"door-open": [420, 335], "push": [349, 172]}}
+    text = report.ttfs_table("T", rows, settings, (paper, "t1"))
+    assert text.splitlines()[2:] == [
+        "| Setting | door-open | push | reach |", "|---|---|---|---|",
+        "| H (`h`) | none | 4 ± 0 vs 349 ± 172 (-345) | none |",
+        "| F (`f`) | 2 ± 0 (3/4 never, 5-8 of the paper's 1,000 episodes) vs 420 ± 335 (-418) | none | 1 ± 0 |"]
+
+
+def test_build_report_tables_notes_and_fig6_without_a_negative_episode(tmp_path):
+    """With --compare: Table I's cell against the paper's 420 ± 335 (TTFS 2: -418), Table III under its title; two
+    script default names outside the rows named in one note; Fig. 6 of a run whose negative trace is missing (r_D
+    0.9, 0.6, 0.2 of the positive: 2 above 0.5). No skipped folder: the opening ends with its marks."""
+    fud = rec("fudrl_rho0.05_lam80", "door-open", 0, [0, 1], path=tmp_path / "fud")
+    write_trace(fud.path, "last_success", rows=("1,0.1,0.9,0", "2,0.2,0.6,0", "3,0.3,0.2,1"))
+    runs = {(r.exp_name, r.task, r.seed): r for r in (
+        rec("furl_scratch_rho0.05", "door-open", 0, [0, 1]), rec("sac", "door-open", 0, [0, 1]),
+        rec("sac_furl", "push", 0, [1]), rec("sac_fudrl", "push", 0, [1]), fud)}
+    paper = json.loads((ROOT / "benchmark" / "paper_tables.json").read_text())
+    text = report.build_report(runs, tmp_path / "out", 1000, 2, 0.5, True, paper, ("fudrl_rho0.05_lam80", "door-open",
+                               None), figures=False)
+    assert ("without a difference.\n\n### Table I. TTFS (episodes), FuRL rho=0.05 from scratch\n\n| Setting | door-open "
+            "|\n|---|---|\n| FuRL rho=0.05 (`furl_scratch_rho0.05`) | 2 ± 0 vs 420 ± 335 (-418) |\n\n### Table III. FuD-RL "
+            "lambda sweep at rho=0.05, SAC and FuRL rho=1.0, RAS (%)\n\n| Setting | door-open | Avg | seeds |") in text
+    assert ("\n\n`sac_fudrl`, `sac_furl`: runs under a script's default exp name that are no row of the kit (without "
+            "--preload-positives, with other flag values, or unfinished): the paper's rows of those scripts are Stage-2 "
+            "runs (50 preloaded positive trajectories).") in text
+    assert ("### Fig. 6. High-r_D steps (r_D > 0.5), door-open `fudrl_rho0.05_lam80` seed 0\n\npositive episode: 2 "
+            "(paper: 443), negative episode: none (paper: 58); the paper's counts are of door-open, rho=0.05, lam=80, "
+            "500-step episodes") in text
