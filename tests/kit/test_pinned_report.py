@@ -812,3 +812,20 @@ def test_build_report_tables_notes_and_fig6_without_a_negative_episode(tmp_path)
     assert ("### Fig. 6. High-r_D steps (r_D > 0.5), door-open `fudrl_rho0.05_lam80` seed 0\n\npositive episode: 2 "
             "(paper: 443), negative episode: none (paper: 58); the paper's counts are of door-open, rho=0.05, lam=80, "
             "500-step episodes") in text
+    # the same run with its negative trace alone: no positive episode, as the run had no success
+    (fud.path / "traces" / "last_success.csv").rename(fud.path / "traces" / "last_failure.csv")
+    text = report.build_report(runs, tmp_path / "out", 1000, 2, 0.5, False, paper, ("fudrl_rho0.05_lam80", "door-open",
+                               None), figures=False)
+    assert "\n\npositive episode: none (the run had no success), negative episode: 2\n" in text
+
+
+def test_read_summary_quotes_the_first_100_characters_of_the_error(tmp_path):
+    """A summary.json that cannot be read (here a folder of that name under a long path): the OS's message,
+    "[Errno 21] Is a directory: '<path>'", cut at its 100th character."""
+    path = tmp_path / ("d" * 120) / "summary.json"
+    path.mkdir(parents=True)
+    with pytest.raises(report.NotARun) as e:
+        report.read_summary(path)
+    message = f"[Errno 21] Is a directory: '{path}'"
+    assert len(message) > 100
+    assert str(e.value) == f"summary.json is not valid JSON (IsADirectoryError: {message[:100]})"
