@@ -829,3 +829,33 @@ def test_read_summary_quotes_the_first_100_characters_of_the_error(tmp_path):
     message = f"[Errno 21] Is a directory: '{path}'"
     assert len(message) > 100
     assert str(e.value) == f"summary.json is not valid JSON (IsADirectoryError: {message[:100]})"
+
+
+def test_fig6_panels_plot_each_trace_with_its_label_and_the_threshold_line(tmp_path):
+    """Positive episode: r_P 0.1, 0.5, 0.9 and r_D 0.9, 0.6, -0.2 at steps 1-3; negative: r_P -0.5, 0.2 and r_D 0.7,
+    0.1 at steps 1-2; threshold 0.5: 2 and 1 high-r_D steps. Each panel plots both traces against the step, each
+    episode in one colour on both panels (the two episodes apart), labelled; r_D's panel has a line at the
+    threshold; the title names the run and the counts."""
+    import matplotlib.pyplot as plt
+
+    run = report.RunRecord(tmp_path, "fudrl_rho0.05_lam80", "door-open", 0, 0, [], [], None)
+    traces = {"positive": {"step": np.array([1.0, 2, 3]), "r_P": np.array([0.1, 0.5, 0.9]),
+                           "r_D": np.array([0.9, 0.6, -0.2])},
+              "negative": {"step": np.array([1.0, 2]), "r_P": np.array([-0.5, 0.2]), "r_D": np.array([0.7, 0.1])}}
+    fig = report.traces_figure(run, traces, 0.5)
+    plt.close(fig)
+    ax_p, ax_d = fig.axes[:2]
+    assert [t.get_text() for t in ax_p.get_legend().get_texts()] == ["positive episode", "negative episode"]
+    assert [t.get_text() for t in ax_d.get_legend().get_texts()] == [
+        "positive episode: 2 steps with r_D > 0.5", "negative episode: 1 steps with r_D > 0.5"]
+    p_lines, d_lines = ax_p.get_lines(), ax_d.get_lines()
+    for lines, name in ((p_lines, "r_P"), (d_lines, "r_D")):
+        for line, kind in zip(lines, ("positive", "negative")):
+            np.testing.assert_array_equal(line.get_xdata(), traces[kind]["step"])
+            np.testing.assert_array_equal(line.get_ydata(), traces[kind][name])
+    assert [line.get_color() for line in p_lines] == [line.get_color() for line in d_lines[:2]]
+    assert p_lines[0].get_color() != p_lines[1].get_color()
+    (threshold,) = d_lines[2:]
+    np.testing.assert_array_equal(threshold.get_ydata(), [0.5, 0.5])
+    assert ax_p.get_title() == ("Fig. 6: door-open, fudrl_rho0.05_lam80, seed 0\n"
+                                "high-r_D steps: positive episode 2, negative episode 1")
