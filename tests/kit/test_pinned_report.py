@@ -853,8 +853,10 @@ def test_fig6_panels_plot_each_trace_with_its_label_and_the_threshold_line(tmp_p
         for line, kind in zip(lines, ("positive", "negative")):
             np.testing.assert_array_equal(line.get_xdata(), traces[kind]["step"])
             np.testing.assert_array_equal(line.get_ydata(), traces[kind][name])
-    assert [line.get_color() for line in p_lines] == [line.get_color() for line in d_lines[:2]]
-    assert p_lines[0].get_color() != p_lines[1].get_color()
+    from matplotlib.colors import to_rgba
+
+    assert [to_rgba(line.get_color()) for line in p_lines] == [to_rgba(line.get_color()) for line in d_lines[:2]]
+    assert to_rgba(p_lines[0].get_color()) != to_rgba(p_lines[1].get_color())
     (threshold,) = d_lines[2:]
     np.testing.assert_array_equal(threshold.get_ydata(), [0.5, 0.5])
     assert ax_p.get_title() == ("Fig. 6: door-open, fudrl_rho0.05_lam80, seed 0\n"
