@@ -861,3 +861,37 @@ def test_fig6_panels_plot_each_trace_with_its_label_and_the_threshold_line(tmp_p
     np.testing.assert_array_equal(threshold.get_ydata(), [0.5, 0.5])
     assert ax_p.get_title() == ("Fig. 6: door-open, fudrl_rho0.05_lam80, seed 0\n"
                                 "high-r_D steps: positive episode 2, negative episode 1")
+
+
+def test_fig6_title_says_a_missing_negative_episode(tmp_path):
+    """A run with its positive trace alone: the title counts it and says there is no negative episode, without the
+    "no success" of a missing positive one."""
+    import matplotlib.pyplot as plt
+
+    run = report.RunRecord(tmp_path, "fudrl_rho0.05_lam80", "door-open", 0, 0, [], [], None)
+    fig = report.traces_figure(run, {"positive": {"step": np.array([1.0, 2]), "r_P": np.array([0.1, 0.9]),
+                                                  "r_D": np.array([0.9, 0.1])}}, 0.5)
+    plt.close(fig)
+    assert fig.axes[0].get_title().endswith("high-r_D steps: positive episode 1; no negative episode")
+
+
+def test_fig3_plots_each_seeds_running_average_in_percent_and_its_ttfs(tmp_path):
+    """Fig. 3, w=2: seed 0 [0, 1, 0, 0] ends at 500-2,000 with RAS 0, 50, 50, 0 %, first success at episode 2 (step
+    1,000); seed 1 [0, 0, 1]: 0, 0, 50 %, first success at step 1,500. A grey vertical line at each TTFS step."""
+    import matplotlib.pyplot as plt
+
+    root = tmp_path / "runs"
+    write_run_folder(root, "door-open", "furl_scratch_rho0.05", 0, [0, 1, 0, 0])
+    write_run_folder(root, "door-open", "furl_scratch_rho0.05", 1, [0, 0, 1])
+    settings = report.by_setting(report.load_runs(root)[0])
+    fig = report.curves_figure(settings, report.FIG3_EXPS, ["door-open"], 2, "Fig. 3", per_seed=True)
+    plt.close(fig)
+    lines = fig.axes[0].get_lines()
+    curves = [line for line in lines if line.get_marker() not in ("None", "", None)]
+    assert len(curves) == 2
+    np.testing.assert_array_equal(curves[0].get_xdata(), [500, 1000, 1500, 2000])
+    np.testing.assert_allclose(curves[0].get_ydata(), [0, 50, 50, 0])
+    np.testing.assert_array_equal(curves[1].get_xdata(), [500, 1000, 1500])
+    np.testing.assert_allclose(curves[1].get_ydata(), [0, 0, 50])
+    verticals = sorted(line.get_xdata()[0] for line in lines if line not in curves)
+    assert verticals == [1000, 1500]
