@@ -895,3 +895,40 @@ def test_fig3_plots_each_seeds_running_average_in_percent_and_its_ttfs(tmp_path)
     np.testing.assert_allclose(curves[1].get_ydata(), [0, 0, 50])
     verticals = sorted(line.get_xdata()[0] for line in lines if line not in curves)
     assert verticals == [1000, 1500]
+
+
+def test_fig3_per_seed_names_every_seed_without_a_success_and_plots_every_setting(tmp_path):
+    """per_seed: seeds 1 and 2 of furl_scratch_rho0.05 never succeed: "no success: seed 1, seed 2"; a second
+    setting asked for in the same panel gets its seeds' lines too (2 + 1 curves)."""
+    import matplotlib.pyplot as plt
+
+    root = tmp_path / "runs"
+    write_run_folder(root, "door-open", "furl_scratch_rho0.05", 0, [0, 1])
+    write_run_folder(root, "door-open", "furl_scratch_rho0.05", 1, [0, 0])
+    write_run_folder(root, "door-open", "furl_scratch_rho0.05", 2, [0, 0])
+    write_run_folder(root, "door-open", "furl_stage1_rho0.05", 0, [1, 1])
+    settings = report.by_setting(report.load_runs(root)[0])
+    fig = report.curves_figure(settings, ["furl_scratch_rho0.05", "furl_stage1_rho0.05"], ["door-open"], 2, "Fig. 3",
+                               per_seed=True)
+    plt.close(fig)
+    ax = fig.axes[0]
+    assert [t.get_text() for t in ax.texts] == ["no success: seed 1, seed 2"]
+    assert len([line for line in ax.get_lines() if line.get_marker() not in ("None", "", None)]) == 4
+
+
+def test_fig4_colours_follow_the_title_reds_blues_and_green(tmp_path):
+    """Fig. 4's title says "FuD-RL in reds, FuRL in blues, SAC in green": the FuD-RL curve is red-dominant, the FuRL
+    curve blue-dominant, SAC's tab:green."""
+    import matplotlib.pyplot as plt
+    from matplotlib.colors import to_rgba
+
+    root = tmp_path / "runs"
+    for exp_name in ("fudrl_rho0.05_lam80", "furl_rho1.0", "sac"):
+        write_run_folder(root, "door-open", exp_name, 0, [0, 1, 1])
+    settings = report.by_setting(report.load_runs(root)[0])
+    fig = report.curves_figure(settings, report.FIG4_EXPS, ["door-open"], 2, "Fig. 4", max_cols=1)
+    plt.close(fig)
+    assert "FuD-RL in reds, FuRL in blues, SAC in green" in " ".join(fig._suptitle.get_text().split())
+    curves = [line for line in fig.axes[0].get_lines() if line.get_marker() not in ("None", "", None)]
+    (r1, g1, b1, _), (r2, g2, b2, _), sac = (to_rgba(line.get_color()) for line in curves)
+    assert r1 > max(g1, b1) and b2 > max(r2, g2) and sac == to_rgba("tab:green")
