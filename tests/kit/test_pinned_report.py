@@ -932,3 +932,36 @@ def test_fig4_colours_follow_the_title_reds_blues_and_green(tmp_path):
     curves = [line for line in fig.axes[0].get_lines() if line.get_marker() not in ("None", "", None)]
     (r1, g1, b1, _), (r2, g2, b2, _), sac = (to_rgba(line.get_color()) for line in curves)
     assert r1 > max(g1, b1) and b2 > max(r2, g2) and sac == to_rgba("tab:green")
+
+
+def test_fig4_mean_curve_band_and_ttfs_line(tmp_path):
+    """Fig. 4, w=2, sac: seed 0 [0, 1, 1] (RAS 0, 50, 100 %), seed 1 [0, 0] (0, 0 %): the mean curve at steps 500,
+    1,000, 1,500 is 0, 25, 100 %; the band from the lowest to the highest seed only where both seeds have the
+    episode (steps 500-1,000, up to 50 %); the dashed mean-TTFS line at step 1,000 (seed 0's episode 2; seed 1 has
+    none) in the setting's colour. Three settings with the same curve are named pair by pair."""
+    import matplotlib.pyplot as plt
+    from matplotlib.colors import to_rgba
+
+    root = tmp_path / "runs"
+    write_run_folder(root, "door-open", "sac", 0, [0, 1, 1])
+    write_run_folder(root, "door-open", "sac", 1, [0, 0])
+    fig = report.curves_figure(report.by_setting(report.load_runs(root)[0]), ["sac"], ["door-open"], 2, "Fig. 4")
+    plt.close(fig)
+    ax = fig.axes[0]
+    (curve,) = [line for line in ax.get_lines() if line.get_marker() not in ("None", "", None)]
+    np.testing.assert_allclose(curve.get_xdata(), [500, 1000, 1500])
+    np.testing.assert_allclose(curve.get_ydata(), [0, 25, 100])
+    (band,) = [c for c in ax.collections if len(c.get_paths())]
+    xy = np.concatenate([p.vertices for p in band.get_paths()])
+    assert (xy[:, 0].min(), xy[:, 0].max(), xy[:, 1].min(), xy[:, 1].max()) == (500, 1000, 0, 50)
+    (ttfs,) = [line for line in ax.get_lines() if line.get_linestyle() == "--"]
+    assert list(ttfs.get_xdata()) == [1000, 1000] and to_rgba(ttfs.get_color()) == to_rgba(curve.get_color())
+
+    root = tmp_path / "same"
+    for exp_name in ("fudrl_rho0.05_lam30", "fudrl_rho0.05_lam80", "furl_rho1.0"):
+        write_run_folder(root, "door-open", exp_name, 0, [0, 1])
+    fig = report.curves_figure(report.by_setting(report.load_runs(root)[0]), report.FIG4_EXPS, ["door-open"], 2, "F")
+    plt.close(fig)
+    assert [t.get_text() for t in fig.axes[0].texts] == [
+        "same curve: fudrl_rho0.05_lam30 = fudrl_rho0.05_lam80; fudrl_rho0.05_lam30 = furl_rho1.0; "
+        "fudrl_rho0.05_lam80 = furl_rho1.0"]
