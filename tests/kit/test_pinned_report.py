@@ -965,3 +965,33 @@ def test_fig4_mean_curve_band_and_ttfs_line(tmp_path):
     assert [t.get_text() for t in fig.axes[0].texts] == [
         "same curve: fudrl_rho0.05_lam30 = fudrl_rho0.05_lam80; fudrl_rho0.05_lam30 = furl_rho1.0; "
         "fudrl_rho0.05_lam80 = furl_rho1.0"]
+
+
+def test_curves_panels_are_titled_and_labelled_and_the_spare_ones_hidden(tmp_path):
+    """Four tasks on three columns: two rows, each panel titled with its task, its axes "env steps" and "RAS (%),
+    w=2"; the two spare panels are switched off. The legend's TTFS line is dashed in Fig. 4 (the mean-TTFS lines are
+    dashed), solid in Fig. 3 (one solid line per seed)."""
+    import matplotlib.pyplot as plt
+
+    root = tmp_path / "runs"
+    tasks = ["door-open", "drawer-open", "push", "window-open"]
+    for task in tasks:
+        write_run_folder(root, task, "sac", 0, [0, 1])
+        write_run_folder(root, task, "furl_scratch_rho0.05", 0, [0, 1])
+    settings = report.by_setting(report.load_runs(root)[0])
+    fig = report.curves_figure(settings, ["sac"], tasks, 2, "F")
+    plt.close(fig)
+    assert len(fig.axes) == 6
+    assert [ax.get_title() for ax in fig.axes[:4]] == tasks
+    assert all(ax.get_xlabel() == "env steps" and ax.get_ylabel() == "RAS (%), w=2" for ax in fig.axes[:4])
+    assert [ax.axison for ax in fig.axes] == [True] * 4 + [False] * 2
+
+    def ttfs_handle(fig, label):
+        legend = fig.axes[0].get_legend()
+        texts = [t.get_text() for t in legend.get_texts()]
+        return legend.legend_handles[texts.index(label)]
+
+    assert ttfs_handle(fig, "mean TTFS step").get_linestyle() == "--"
+    fig = report.curves_figure(settings, report.FIG3_EXPS, ["door-open"], 2, "Fig. 3", per_seed=True)
+    plt.close(fig)
+    assert ttfs_handle(fig, "TTFS (first success)").get_linestyle() == "-"
