@@ -913,6 +913,8 @@ def test_fig3_per_seed_names_every_seed_without_a_success_and_plots_every_settin
     plt.close(fig)
     ax = fig.axes[0]
     assert [t.get_text() for t in ax.texts] == ["no success: seed 1, seed 2"]
+    assert " ".join(fig._suptitle.get_text().split()) == \
+        "Fig. 3: running-average success (w = 2), one line per seed, 1-3 seeds"
     assert len([line for line in ax.get_lines() if line.get_marker() not in ("None", "", None)]) == 4
 
 
@@ -965,6 +967,10 @@ def test_fig4_mean_curve_band_and_ttfs_line(tmp_path):
     assert [t.get_text() for t in fig.axes[0].texts] == [
         "same curve: fudrl_rho0.05_lam30 = fudrl_rho0.05_lam80; fudrl_rho0.05_lam30 = furl_rho1.0; "
         "fudrl_rho0.05_lam80 = furl_rho1.0"]
+    # one seed each: no band, so the title says none; then the seeds (the title wrapped to the figure's width)
+    assert " ".join(fig._suptitle.get_text().split()) == (
+        "F: running-average success (w = 2), mean over seeds, FuD-RL in reds, FuRL in blues "
+        "fudrl_rho0.05_lam30: 1 seed; fudrl_rho0.05_lam80: 1 seed; furl_rho1.0: 1 seed")
 
 
 def test_curves_panels_are_titled_and_labelled_and_the_spare_ones_hidden(tmp_path):
