@@ -711,7 +711,9 @@ def test_fig6_inset_shows_the_trace_on_its_range_in_plain_numbers(tmp_path):
     (line,) = inset.get_lines()
     np.testing.assert_array_equal(line.get_xdata(), [1, 2, 3])
     np.testing.assert_array_equal(line.get_ydata(), [0.3, 0.3005, 0.301])
-    assert line.get_color() == ax.get_lines()[0].get_color()
+    from matplotlib.colors import to_rgba
+
+    assert to_rgba(line.get_color()) == to_rgba(ax.get_lines()[0].get_color())
     np.testing.assert_allclose(inset.get_ylim(), (0.2999, 0.3011))
     assert inset.yaxis.get_major_formatter().get_useOffset() is False
     np.testing.assert_allclose(zoomed([0.5, 0.5], tmp_path).child_axes[0].get_ylim(), (0.5 - 1e-6, 0.5 + 1e-6))
