@@ -1,0 +1,330 @@
+"""Behaviours of the storage modules (safe_storage, weights' download path, checkpoint's agent.pt, the positives
+file's writer) that mutation testing (`make mutants`, setup.cfg) found unpinned, each worked out by hand: a mutant of
+the line named in each test's comment survived every other fast test."""
+import io
+import pickle
+import socket
+from dataclasses import asdict, dataclass
+
+import numpy as np
+import pytest
+import torch
+
+from fudrl_utils import checkpoint, positives_file, safe_storage, weights
+from fudrl_utils.errors import UsageError
+
+# ---------------------------------------------------------------------------------------------------------------
+# safe_storage.safe_load_refusal
+
+# The words torch.load(weights_only=True) wraps a refusal in (torch/serialization.py): a preamble, then
+# "WeightsUnpickler error:", the unpickler's own message, and a closing pointer to the documentation.
+PREAMBLE = "Weights only load failed. Re-running `torch.load` with `weights_only` set to `False` will likely succeed."
+DOCS = "Check the documentation of torch.load to learn more about types accepted by default with weights_only."
+
+
+def refusal_of(raw: bytes) -> Exception:
+    """The error torch.load(weights_only=True) raises for the pickle stream `raw`."""
+    with pytest.raises(Exception) as caught:
+        torch.load(io.BytesIO(raw), weights_only=True)
+    return caught.value
+
+
+def wrapped(message: str) -> pickle.UnpicklingError:
+    """An UnpicklingError worded as torch wraps the unpickler's `message`."""
+    return pickle.UnpicklingError(f"{PREAMBLE}\nWeightsUnpickler error: \n\n{message}\n\n{DOCS}")
+
+
+def test_a_refused_global_is_named():
+    """A file naming a class outside torch's allowlist (fractions.Fraction, pickled by torch.save) is refused at its
+    GLOBAL opcode: the refusal says "it names fractions.Fraction", the module and class the file names."""
+    import fractions
+
+    buffer = io.BytesIO()
+    torch.save(fractions.Fraction(1, 3), buffer)
+    error = refusal_of(buffer.getvalue())
+    assert safe_storage.safe_load_refusal(error) == "it names fractions.Fraction"
+
+
+@pytest.mark.parametrize(
+    "raw, words",
+    [
+        # EMPTY_DICT EMPTY_TUPLE REDUCE: a call of the dict {} with no arguments
+        (b"\x80\x02})R.", "Trying to call reduce for unrecognized function {}"),
+        # EMPTY_DICT BININT1(1) APPEND: an append to a dict
+        (b"\x80\x02}K\x01a.", "Can only append to lists, but got <class 'dict'>"),
+        # EMPTY_LIST EMPTY_DICT BUILD: a __setstate__ of a list
+        (b"\x80\x02]}b.", "Can only build Tensor, Parameter, OrderedDict or types allowlisted via `add_safe_globals`, "
+                          "but got <class 'list'>"),
+    ],
+)  # fmt: skip
+def test_a_refused_operation_is_the_unpicklers_own_first_line(raw, words):
+    """A refusal of an operation (a reduce of an unknown function, an append to a dict, a build of a list: the
+    unpickler's "unrecognized function" and "Can only" messages) is the unpickler's own message, the first line after
+    "WeightsUnpickler error:", without torch's preamble or its closing pointer to the documentation. The expected words
+    are torch's messages for these opcodes (torch/_weights_only_unpickler.py)."""
+    error = refusal_of(raw)
+    assert isinstance(error, pickle.UnpicklingError)
+    assert safe_storage.safe_load_refusal(error) == words
+
+
+def test_a_pickle_the_weights_only_unpickler_cannot_parse_is_not_a_refusal():
+    """An opcode the weights-only unpickler does not know (SHORT_BINUNICODE, 140) is wrapped as "Weights only load
+    failed" too, but names no global, function or "Can only": the file is not one of ours, and the answer is None.
+    So are a truncated stream (struct.error), another kind of error with the same words, and an UnpicklingError that
+    names a GLOBAL without torch's "Weights only load failed"."""
+    operand = refusal_of(b"\x80\x02}\x8c\x011K\x01s.")
+    assert isinstance(operand, pickle.UnpicklingError) and "Weights only load failed" in str(operand)
+    assert safe_storage.safe_load_refusal(operand) is None
+    assert safe_storage.safe_load_refusal(refusal_of(b"\x80\x02X")) is None
+    assert safe_storage.safe_load_refusal(RuntimeError(f"{PREAMBLE} GLOBAL os.system")) is None
+    assert safe_storage.safe_load_refusal(pickle.UnpicklingError("Unsupported global: GLOBAL os.system")) is None
+
+
+def test_refusal_words_come_without_terminal_colours_from_the_last_marker_and_at_most_160_characters():
+    """The words after "WeightsUnpickler error:" lose terminal colour codes (ESC [ ... m), come from after its last
+    occurrence (a message quoting another refusal ends with the innermost one), and are cut to 160 characters."""
+    coloured = wrapped("\x1b[1mCan only build <class 'list'>\x1b[0m")
+    assert safe_storage.safe_load_refusal(coloured) == "Can only build <class 'list'>"
+    nested = pickle.UnpicklingError(f"{PREAMBLE} WeightsUnpickler error: while reading\nWeightsUnpickler error: "
+                                    "Can only append to lists")
+    assert safe_storage.safe_load_refusal(nested) == "Can only append to lists"
+    long = wrapped("Can only build " + "x" * 300)
+    assert safe_storage.safe_load_refusal(long) == ("Can only build " + "x" * 300)[:160]
+    assert len(safe_storage.safe_load_refusal(long)) == 160
+
+
+def test_a_refusal_without_the_unpicklers_words_says_objects_of_types_it_does_not_build():
+    """A refusal with no "WeightsUnpickler error:" marker, or with nothing after it, is said as "objects of types it
+    does not build" (not the preamble's first line)."""
+    unmarked = pickle.UnpicklingError(f"{PREAMBLE} Can only build <class 'list'>")
+    assert safe_storage.safe_load_refusal(unmarked) == "objects of types it does not build"
+    empty = pickle.UnpicklingError(f"{PREAMBLE} Can only\nWeightsUnpickler error: \n \n")
+    assert safe_storage.safe_load_refusal(empty) == "objects of types it does not build"
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# weights.hub_reachable
+
+
+class Connections:
+    """Stands in for socket.create_connection: records (address, timeout), fails when `refuse`."""
+
+    def __init__(self, refuse: bool = False):
+        self.calls, self.closed, self.refuse = [], 0, refuse
+
+    def __call__(self, address, timeout=None):
+        self.calls.append((address, timeout))
+        if self.refuse:
+            raise ConnectionRefusedError("refused")
+        outer = self
+
+        class Socket:
+            def close(self):
+                outer.closed += 1
+
+        return Socket()
+
+
+@pytest.fixture
+def connections(monkeypatch):
+    fake = Connections()
+    monkeypatch.setattr(socket, "create_connection", fake)
+    monkeypatch.delenv("HF_HUB_OFFLINE", raising=False)
+    monkeypatch.delenv("HF_ENDPOINT", raising=False)
+    return fake
+
+
+def test_the_hub_is_huggingface_co_on_port_443_tried_for_three_seconds(connections):
+    """With neither HF_HUB_OFFLINE nor HF_ENDPOINT set, one TCP connect to huggingface.co:443 (https's port) with the
+    default timeout of 3 s, closed at once; it succeeding means reachable. A timeout passed in is the connect's."""
+    assert weights.hub_reachable() is True
+    assert connections.calls == [(("huggingface.co", 443), 3.0)] and connections.closed == 1
+    assert weights.hub_reachable(0.5) is True
+    assert connections.calls[-1] == (("huggingface.co", 443), 0.5)
+
+
+def test_hf_endpoint_names_the_host_and_port_tried(connections, monkeypatch):
+    """HF_ENDPOINT (a mirror) replaces the hub: its host, and its port when the URL has one (443 when not)."""
+    monkeypatch.setenv("HF_ENDPOINT", "http://mirror.example:8080/hf")
+    assert weights.hub_reachable() is True
+    monkeypatch.setenv("HF_ENDPOINT", "https://hf.mirror.example")
+    assert weights.hub_reachable() is True
+    assert [address for address, _ in connections.calls] == [("mirror.example", 8080), ("hf.mirror.example", 443)]
+
+
+def test_a_refused_connect_is_not_reachable(monkeypatch):
+    """An OSError from the connect (refused, no route, timed out) means not reachable: False, not an error."""
+    fake = Connections(refuse=True)
+    monkeypatch.setattr(socket, "create_connection", fake)
+    monkeypatch.delenv("HF_HUB_OFFLINE", raising=False)
+    assert weights.hub_reachable() is False and len(fake.calls) == 1
+
+
+@pytest.mark.parametrize("value", ["0", "", "false", "False"])
+def test_hf_hub_offline_off_values_still_try_the_hub(connections, monkeypatch, value):
+    """HF_HUB_OFFLINE set to "0", "", "false" or "False" (huggingface_hub's off values) is not offline: the hub is
+    tried."""
+    monkeypatch.setenv("HF_HUB_OFFLINE", value)
+    assert weights.hub_reachable() is True and len(connections.calls) == 1
+
+
+@pytest.mark.parametrize("value", ["1", "true", "FALSE"])
+def test_hf_hub_offline_means_unreachable_without_a_connect(connections, monkeypatch, value):
+    """Any other HF_HUB_OFFLINE value ("1", "true", even "FALSE", which is not one of the four off values) is
+    offline: False at once, with no connect tried."""
+    monkeypatch.setenv("HF_HUB_OFFLINE", value)
+    assert weights.hub_reachable() is False and connections.calls == []
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# weights.download_liv
+
+
+class HubDownloads:
+    """Stands in for huggingface_hub.hf_hub_download: records each call; the cache holds LIV's file when `cached`;
+    a network download returns its path, or raises `error`."""
+
+    def __init__(self, cached: bool, error: Exception = None):
+        self.calls, self.cached, self.error = [], cached, error
+
+    def __call__(self, *args, **kwargs):
+        self.calls.append((args, kwargs))
+        if (args, kwargs) == (("jasonyma/LIV", "model.pt"), {"local_files_only": True}):
+            if self.cached:
+                return "/cache/liv/model.pt"
+            raise FileNotFoundError("not in the cache")
+        if (args, kwargs) == (("jasonyma/LIV", "model.pt"), {}):
+            if self.error is not None:
+                raise self.error
+            return "/downloaded/liv/model.pt"
+        raise AssertionError(f"an unexpected download {args} {kwargs}")
+
+
+@pytest.fixture
+def hub(monkeypatch):
+    import huggingface_hub
+
+    def install(cached: bool, reachable: bool, error: Exception = None) -> HubDownloads:
+        fake = HubDownloads(cached, error)
+        monkeypatch.setattr(huggingface_hub, "hf_hub_download", fake)
+        monkeypatch.setattr(weights, "hub_reachable", lambda *a, **k: reachable)
+        return fake
+
+    return install
+
+
+def test_liv_weights_in_the_cache_are_used_without_the_network(hub):
+    """LIV's model.pt already in huggingface_hub's cache: one cache-only look-up of (jasonyma/LIV, model.pt), its path
+    returned, no download."""
+    fake = hub(cached=True, reachable=False)
+    assert weights.download_liv() == "/cache/liv/model.pt"
+    assert fake.calls == [(("jasonyma/LIV", "model.pt"), {"local_files_only": True})]
+
+
+def test_liv_weights_are_downloaded_when_not_cached_and_the_hub_is_reachable(hub):
+    """Not in the cache, the hub reachable: the cache-only look-up, then a download of (jasonyma/LIV, model.pt)."""
+    fake = hub(cached=False, reachable=True)
+    assert weights.download_liv() == "/downloaded/liv/model.pt"
+    assert fake.calls == [(("jasonyma/LIV", "model.pt"), {"local_files_only": True}), (("jasonyma/LIV", "model.pt"), {})]
+
+
+LIV_ADVICE = ("cannot get the LIV weights (jasonyma/LIV, model.pt) from Hugging Face{}. Either download them on a "
+              "machine with internet (`hf download jasonyma/LIV model.pt --local-dir .`), copy model.pt here and pass "
+              "--vlm-checkpoint model.pt, or run an offline demo with --vlm random:tiny (random weights: meaningless "
+              "reward)")
+
+
+def test_an_unreachable_hub_says_so_and_what_to_do(hub, capsys):
+    """Not in the cache, the hub unreachable: no download is tried; one error line says the hub is not reachable and
+    the three ways on (the `hf download` command, --vlm-checkpoint, --vlm random:tiny), exit status 2."""
+    fake = hub(cached=False, reachable=False)
+    with pytest.raises(UsageError) as caught:
+        weights.download_liv()
+    assert str(caught.value) == LIV_ADVICE.format(": the hub is not reachable from this machine")
+    assert caught.value.code == 2 and len(fake.calls) == 1
+    assert capsys.readouterr().err == f"error: {caught.value}\n"
+
+
+def test_a_failed_download_names_its_error_kind(hub):
+    """Not in the cache, the hub reachable, the download failing (here a ConnectionError): the same advice, with the
+    error's kind in parentheses where the unreachable case says why."""
+    hub(cached=False, reachable=True, error=ConnectionError("reset by peer"))
+    with pytest.raises(UsageError) as caught:
+        weights.download_liv()
+    assert str(caught.value) == LIV_ADVICE.format(" (ConnectionError)")
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# checkpoint.save_agent
+
+
+@dataclass
+class AgentArgs:
+    seed: int = 3
+    exp_name: str = "pinned"
+
+
+class Holding:
+    """An object of the loop whose state dict holds `value` under "w"."""
+
+    def __init__(self, value):
+        self.value = value
+
+    def state_dict(self):
+        return {"w": self.value}
+
+
+def test_agent_pt_holds_what_rebuilds_the_nets_under_their_names(tmp_path):
+    """agent.pt (read weights-only, as tools/evaluate.py reads it): format "fudrl-agent/1", the script, the args as a
+    dict, obs_dim, act_dim, emb_dim, global_step, and each net's state dict under its name; a net given as None (no
+    reward head) is left out."""
+    actor = torch.nn.Linear(39, 4)
+    path = checkpoint.save_agent(tmp_path, "sac_fudrl.py", AgentArgs(), 39, 4, 120, 8, {"actor": actor, "head": None})
+    assert path == tmp_path / "agent.pt"
+    agent = torch.load(path, weights_only=True)
+    assert set(agent) == {"format", "script", "args", "obs_dim", "act_dim", "emb_dim", "global_step", "actor"}
+    assert agent["format"] == "fudrl-agent/1" and agent["script"] == "sac_fudrl.py"
+    assert agent["args"] == {"seed": 3, "exp_name": "pinned"} == asdict(AgentArgs())
+    assert (agent["obs_dim"], agent["act_dim"], agent["emb_dim"], agent["global_step"]) == (39, 4, 8, 120)
+    assert torch.equal(agent["actor"]["weight"], actor.weight)
+
+
+def test_agent_pt_refuses_numpy_values_and_unstorable_objects_before_writing(tmp_path):
+    """agent.pt is written as it is (no NumPy encoding): a NumPy value in the args is a TypeError that says "agent.pt
+    would hold NumPy values"; an object a weights-only load would refuse is a TypeError naming where it is, from
+    agent.pt down ("agent.pt['actor']['w']"). Nothing is written in either case."""
+    with pytest.raises(TypeError, match=r"^agent\.pt would hold NumPy values$"):
+        checkpoint.save_agent(tmp_path, "s.py", AgentArgs(seed=np.int64(3)), 39, 4, 0, None, {})
+    with pytest.raises(TypeError, match=r"^agent\.pt\['actor'\]\['w'\]: a \S*Holding cannot be stored safely$"):
+        checkpoint.save_agent(tmp_path, "s.py", AgentArgs(), 39, 4, 0, None, {"actor": Holding(Holding(1))})
+    assert list(tmp_path.iterdir()) == []
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# positives_file.Writer.write
+
+
+def episode(steps: int, obs_dim: int = 39, emb_dim: int = 4):
+    """One episode as Writer keeps it: (obs, actions, next_obs, success, frame embeddings, reset embedding)."""
+    return (np.zeros((steps, obs_dim), np.float32), np.zeros((steps, 4), np.float32),
+            np.zeros((steps, obs_dim), np.float32), np.ones(steps, bool), np.zeros((steps, emb_dim), np.float16),
+            np.zeros(emb_dim, np.float16))  # fmt: skip
+
+
+def test_a_failed_rewrite_leaves_the_file_and_its_partial_next_to_it_as_name_tmp(tmp_path):
+    """Writer.write writes NAME.tmp and renames it onto NAME: a write that fails part way (here episodes of 39- and
+    38-dimensional observations, which do not concatenate) leaves the file as it was, and the partial as
+    "pos.npz.tmp" beside it; the next write goes through the same name and leaves no temporary file."""
+    path = tmp_path / "pos.npz"
+    writer = positives_file.Writer(str(path), {"task": "door-open"}, [episode(3)])
+    writer.write()
+    before = path.read_bytes()
+    writer.episodes.append(episode(2, obs_dim=38))
+    with pytest.raises(ValueError):
+        writer.write()
+    assert path.read_bytes() == before
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["pos.npz", "pos.npz.tmp"]
+    writer.episodes[-1] = episode(2)
+    writer.write()
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["pos.npz"]
+    assert np.load(path)["episode_ends"].tolist() == [3, 5]
