@@ -102,6 +102,32 @@ def test_a_refusal_without_the_unpicklers_words_says_objects_of_types_it_does_no
     assert safe_storage.safe_load_refusal(empty) == "objects of types it does not build"
 
 
+def test_atomic_save_writes_through_name_tmp_and_returns_the_seconds_it_took(tmp_path, monkeypatch):
+    """atomic_save writes PATH.tmp, then renames it onto PATH: a write that fails part way (a lambda, which pickle
+    refuses) leaves PATH as it was and the partial as "c.pt.tmp". It returns the seconds from its start to the rename:
+    with the clock at 100 s and the save taking 2.5 s, 2.5."""
+    from conftest import Clock
+
+    path = tmp_path / "c.pt"
+    safe_storage.atomic_save({"step": 1}, path)
+    with pytest.raises(Exception):
+        safe_storage.atomic_save({"step": 2, "code": lambda: None}, path)
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["c.pt", "c.pt.tmp"]
+    assert torch.load(path, weights_only=True) == {"step": 1}
+
+    clock, save = Clock(100.0), torch.save
+
+    def slow_save(obj, target):
+        save(obj, target)
+        clock.now += 2.5
+
+    monkeypatch.setattr(safe_storage, "time", clock)
+    monkeypatch.setattr(torch, "save", slow_save)
+    assert safe_storage.atomic_save({"step": 3}, path) == 2.5
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["c.pt"]  # the same temporary name, renamed
+    assert torch.load(path, weights_only=True) == {"step": 3}
+
+
 # ---------------------------------------------------------------------------------------------------------------
 # weights.hub_reachable
 
