@@ -3,6 +3,7 @@ file's writer) that mutation testing (`make mutants`, setup.cfg) found unpinned,
 the line named in each test's comment survived every other fast test."""
 import io
 import pickle
+import re
 import socket
 from dataclasses import asdict, dataclass
 
@@ -100,6 +101,53 @@ def test_a_refusal_without_the_unpicklers_words_says_objects_of_types_it_does_no
     assert safe_storage.safe_load_refusal(unmarked) == "objects of types it does not build"
     empty = pickle.UnpicklingError(f"{PREAMBLE} Can only\nWeightsUnpickler error: \n \n")
     assert safe_storage.safe_load_refusal(empty) == "objects of types it does not build"
+
+
+def float32_entry(**changes) -> dict:
+    """The tagged entry of np.array([1.0, 2.0], np.float32) as encode writes it, with `changes`: little-endian
+    float32 "<f4", 8 bytes (0x3f800000 and 0x40000000 stored low byte first)."""
+    entry = {"__numpy__": "array", "dtype": "<f4", "shape": [2],
+             "bytes": torch.tensor([0, 0, 0x80, 0x3F, 0, 0, 0, 0x40], dtype=torch.uint8)}
+    entry.update(changes)
+    return entry
+
+
+def test_a_tagged_entry_decodes_to_its_array_or_scalar():
+    """A well-formed entry: "array" gives the array (a copy: changing the file's bytes later does not change it),
+    "scalar" the NumPy scalar of its 0-d shape; a shape with a 0 and no bytes is an empty array of that shape."""
+    entry = float32_entry()
+    array = safe_storage.decode(entry)
+    assert array.dtype == np.float32 and array.tolist() == [1.0, 2.0]
+    entry["bytes"][3] = 0  # the first value's high byte
+    assert array.tolist() == [1.0, 2.0]
+    scalar = safe_storage.decode(float32_entry(__numpy__="scalar", shape=[], bytes=torch.tensor(
+        [0, 0, 0x20, 0x40], dtype=torch.uint8)))  # 0x40200000 = 2.5
+    assert type(scalar) is np.float32 and scalar == 2.5
+    empty = safe_storage.decode(float32_entry(shape=[0, 3], bytes=torch.zeros(0, dtype=torch.uint8)))
+    assert empty.shape == (0, 3) and empty.dtype == np.float32
+
+
+@pytest.mark.parametrize(
+    "changes, kind",
+    [({"__numpy__": "matrix"}, "'matrix'"), ({"__numpy__": None}, "None"),
+     ({"bytes": [0] * 8}, "'array'"), ({"bytes": torch.zeros(8, dtype=torch.int8)}, "'array'"),
+     ({"shape": (2,)}, "'array'"), ({"shape": [-2]}, "'array'"), ({"shape": [2.0]}, "'array'"),
+     ({"shape": [True, 2]}, "'array'")],
+)  # fmt: skip
+def test_a_malformed_numpy_entry_is_a_value_error_naming_its_kind(changes, kind):
+    """An entry whose kind is not "array" or "scalar", whose bytes are not a uint8 tensor, or whose shape is not a
+    list of non-negative ints (a bool is not an int here) is "a malformed NumPy entry (KIND)", KIND as repr shows it."""
+    with pytest.raises(ValueError, match=rf"^a malformed NumPy entry \({re.escape(kind)}\)$"):
+        safe_storage.decode({"state": [float32_entry(**changes)]})
+
+
+def test_a_numpy_entry_of_the_wrong_size_says_its_bytes_shape_and_dtype():
+    """The bytes must be itemsize x the product of the shape: 7 bytes for shape [2] of float32 (8 needed), or 8 for
+    shape [2, 2] (16 needed), are refused with the count, the shape and the dtype."""
+    with pytest.raises(ValueError, match=r"^a NumPy entry of 7 bytes for shape \[2\] of float32$"):
+        safe_storage.decode(float32_entry(bytes=torch.zeros(7, dtype=torch.uint8)))
+    with pytest.raises(ValueError, match=r"^a NumPy entry of 8 bytes for shape \[2, 2\] of float32$"):
+        safe_storage.decode(float32_entry(shape=[2, 2]))
 
 
 def test_atomic_save_writes_through_name_tmp_and_returns_the_seconds_it_took(tmp_path, monkeypatch):
