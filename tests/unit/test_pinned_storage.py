@@ -402,3 +402,78 @@ def test_a_failed_rewrite_leaves_the_file_and_its_partial_next_to_it_as_name_tmp
     writer.write()
     assert sorted(p.name for p in tmp_path.iterdir()) == ["pos.npz"]
     assert np.load(path)["episode_ends"].tolist() == [3, 5]
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# hardware
+
+
+def cpuinfo(monkeypatch, text):
+    """hardware reads `text` as /proc/cpuinfo (None: the file cannot be opened)."""
+    from fudrl_utils import hardware
+
+    def fake_open(path, *args, **kwargs):
+        assert path == "/proc/cpuinfo"
+        if text is None:
+            raise FileNotFoundError(path)
+        return io.StringIO(text)
+
+    monkeypatch.setattr(hardware, "open", fake_open, raising=False)
+    monkeypatch.delenv("ONEDNN_MAX_CPU_ISA", raising=False)
+    return hardware
+
+
+XEON = "processor\t: 0\nmodel name\t: Intel(R) Xeon(R) Platinum 8480+\nflags\t\t: fpu sse2 avx512f {} avx2\n\n"
+
+
+@pytest.mark.parametrize("flag, native", [("avx512_bf16", True), ("amx_bf16", True), ("avx512_vnni", False),
+                                          ("avx512_bf16x", False)])
+def test_native_bf16_is_an_avx512_bf16_or_amx_bf16_flag(monkeypatch, flag, native):
+    """Native bfloat16: the cpuinfo flags line holds avx512_bf16 or amx_bf16 as a whole word (not as part of
+    another)."""
+    hardware = cpuinfo(monkeypatch, XEON.format(flag))
+    assert hardware.cpu_has_bf16() is native
+
+
+def test_native_bf16_is_no_without_cpuinfo_or_under_an_isa_cap_in_any_case(monkeypatch):
+    """No /proc/cpuinfo (or no flags line) means no native bfloat16; so does ONEDNN_MAX_CPU_ISA set to a cap below
+    AVX512_CORE_BF16, whatever its case and surrounding spaces (" avx2 "), even on a CPU with the flag."""
+    hardware = cpuinfo(monkeypatch, None)
+    assert hardware.cpu_has_bf16() is False
+    hardware = cpuinfo(monkeypatch, "processor\t: 0\n")
+    assert hardware.cpu_has_bf16() is False
+    hardware = cpuinfo(monkeypatch, XEON.format("amx_bf16"))
+    for cap in (" avx2 ", "Avx512_Core_Vnni", "SSE41"):
+        monkeypatch.setenv("ONEDNN_MAX_CPU_ISA", cap)
+        assert hardware.cpu_has_bf16() is False, cap
+    monkeypatch.setenv("ONEDNN_MAX_CPU_ISA", "avx512_core_amx")  # above the bfloat16 cap: the CPU's own answer
+    assert hardware.cpu_has_bf16() is True
+
+
+def test_device_name_is_the_cpus_model_name_or_the_gpus_name(monkeypatch):
+    """A CPU is "CPU: " and its cpuinfo model name (everything after the first colon, stripped: a name may hold a
+    colon); without cpuinfo, the platform's processor, or its machine when that is empty. A CUDA device is the name
+    torch gives it."""
+    import platform
+
+    hardware = cpuinfo(monkeypatch, "processor\t: 0\nmodel name\t:  AMD EPYC: 7B13 \nflags\t: fpu\n")
+    assert hardware.device_name(torch.device("cpu")) == "CPU: AMD EPYC: 7B13"
+    hardware = cpuinfo(monkeypatch, None)
+    monkeypatch.setattr(platform, "processor", lambda: "")
+    monkeypatch.setattr(platform, "machine", lambda: "x86_64")
+    assert hardware.device_name(torch.device("cpu")) == "CPU: x86_64"
+    monkeypatch.setattr(platform, "processor", lambda: "i386")
+    assert hardware.device_name(torch.device("cpu")) == "CPU: i386"
+    monkeypatch.setattr(torch.cuda, "get_device_name", lambda device: f"NVIDIA H100 ({device})")
+    assert hardware.device_name(torch.device("cuda")) == "NVIDIA H100 (cuda)"
+
+
+def test_cuda_is_picked_only_when_asked_for_and_usable(monkeypatch):
+    """pick_device: CUDA when --cuda and torch sees a GPU; the CPU when either is missing."""
+    from fudrl_utils import hardware
+
+    monkeypatch.setattr(torch.cuda, "is_available", lambda: True)
+    assert hardware.pick_device(True) == torch.device("cuda")
+    assert hardware.pick_device(False) == torch.device("cpu")
+    monkeypatch.setattr(torch.cuda, "is_available", lambda: False)
+    assert hardware.pick_device(True) == torch.device("cpu")
