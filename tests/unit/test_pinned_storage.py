@@ -477,3 +477,33 @@ def test_cuda_is_picked_only_when_asked_for_and_usable(monkeypatch):
     assert hardware.pick_device(False) == torch.device("cpu")
     monkeypatch.setattr(torch.cuda, "is_available", lambda: False)
     assert hardware.pick_device(True) == torch.device("cpu")
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# tasks
+
+
+def test_a_text_of_77_tokens_fits_and_one_of_78_is_refused_with_its_count():
+    """CLIP's context is 77 tokens, start and end included: 75 words "a" (one BPE token each) make 77 and pass; 76
+    make 78 and are refused, the message quoting the text's first 40 characters (20 times "a ")."""
+    from fudrl_utils import tasks
+
+    tasks.check_text_length(" ".join(["a"] * 75), "--goal-text")
+    with pytest.raises(UsageError) as caught:
+        tasks.check_text_length(" ".join(["a"] * 76), "--baseline-text")
+    assert str(caught.value) == ("--baseline-text: " + repr("a " * 20) + "... is 78 tokens long, over the VLM's context "
+                                 "of 77 (start and end included); the tokenizer would cut it: shorten it")
+
+
+def test_a_task_name_close_to_none_lists_all_the_tasks():
+    """An unknown task with no name near it (difflib ratio under 0.6) lists MetaWorld's 50 v3 tasks in alphabetical
+    order, from assembly to window-open; a whitespace-only text is as empty as an empty one."""
+    from fudrl_utils import tasks
+
+    with pytest.raises(UsageError) as caught:
+        tasks.resolve_task("qqqq")
+    message = str(caught.value)
+    assert message.startswith("unknown task 'qqqq': not a MetaWorld v3 task (the 50: assembly, basketball, ")
+    assert message.endswith(", window-close, window-open)")
+    with pytest.raises(UsageError, match=r"^--goal-text must not be empty$"):
+        tasks.task_text(" \t", "open a drawer", "drawer-open", "--goal-text")
