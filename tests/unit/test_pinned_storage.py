@@ -507,3 +507,46 @@ def test_a_task_name_close_to_none_lists_all_the_tasks():
     assert message.endswith(", window-close, window-open)")
     with pytest.raises(UsageError, match=r"^--goal-text must not be empty$"):
         tasks.task_text(" \t", "open a drawer", "drawer-open", "--goal-text")
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# scripts.load_script
+
+
+def test_load_script_names_registers_and_unregisters_a_failed_module(tmp_path, monkeypatch):
+    """A script is loaded under its file's stem, or the name given; `register` puts it in sys.modules under that name
+    (only then); a script whose top level raises is taken out of sys.modules again and the error comes through. The
+    repository root is put first on sys.path when missing."""
+    import sys
+
+    from fudrl_utils import scripts
+
+    good = tmp_path / "pinned_good_script.py"
+    good.write_text("import sys\nVALUE = 7\nSEEN = __name__ in sys.modules\n")
+    bad = tmp_path / "pinned_bad_script.py"
+    bad.write_text("import sys\nSEEN = __name__ in sys.modules\nraise RuntimeError('top level')\n")
+    monkeypatch.setattr(sys, "path", [p for p in sys.path if p != str(scripts.ROOT)])
+
+    module = scripts.load_script(good)
+    assert module.__name__ == "pinned_good_script" and module.VALUE == 7 and module.SEEN is False
+    assert "pinned_good_script" not in sys.modules
+    assert sys.path[0] == str(scripts.ROOT)
+
+    module = scripts.load_script(str(good), name="pinned_other", register=True)
+    try:
+        assert module.__name__ == "pinned_other" and module.SEEN is True and sys.modules["pinned_other"] is module
+    finally:
+        sys.modules.pop("pinned_other", None)
+
+    with pytest.raises(RuntimeError, match="top level"):
+        scripts.load_script(bad, register=True)
+    assert "pinned_bad_script" not in sys.modules
+
+
+def test_load_script_reads_a_relative_path_from_the_repository_root(monkeypatch, tmp_path):
+    """A relative path is the repository root's, not the working directory's."""
+    from fudrl_utils import scripts
+
+    monkeypatch.chdir(tmp_path)
+    module = scripts.load_script("fudrl_utils/errors.py", name="pinned_errors")
+    assert module.__file__ == str(scripts.ROOT / "fudrl_utils" / "errors.py")
