@@ -550,3 +550,45 @@ def test_load_script_reads_a_relative_path_from_the_repository_root(monkeypatch,
     monkeypatch.chdir(tmp_path)
     module = scripts.load_script("fudrl_utils/errors.py", name="pinned_errors")
     assert module.__file__ == str(scripts.ROOT / "fudrl_utils" / "errors.py")
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# tower
+
+
+@pytest.mark.parametrize(
+    "tower_type, dtype, native, fuses",
+    [("ModifiedResNet", torch.float32, False, True), ("ModifiedResNet", torch.bfloat16, True, True),
+     ("ModifiedResNet", torch.bfloat16, False, False), ("ModifiedResNet", torch.float16, True, False),
+     ("VisionTransformer", torch.float32, True, False), ("VisionTransformer", torch.bfloat16, True, False)],
+)  # fmt: skip
+def test_onednn_graph_fuses_resnet_towers_in_float32_and_in_native_bfloat16(monkeypatch, tower_type, dtype, native,
+                                                                            fuses):
+    """fuses_on_cpu: open_clip's ResNet towers (class ModifiedResNet) fuse in float32 on any CPU and in bfloat16 only
+    where the CPU has native bfloat16; float16 and ViT towers never."""
+    from fudrl_utils import hardware, tower
+
+    monkeypatch.setattr(hardware, "cpu_has_bf16", lambda: native)
+    visual = type(tower_type, (), {})()
+    assert tower.fuses_on_cpu(visual, dtype) is fuses
+
+
+@pytest.mark.parametrize(
+    "device, dtype, native, warned",
+    [("cpu", torch.bfloat16, False, True), ("cpu", torch.bfloat16, True, False), ("cpu", torch.float32, False, False),
+     ("cpu", torch.float16, False, False), ("cuda", torch.bfloat16, False, False)],
+)  # fmt: skip
+def test_emulated_bfloat16_is_warned_only_on_a_cpu_without_it(monkeypatch, capsys, device, dtype, native, warned):
+    """emulated_bf16_warning: one WARNING line, naming the emulation, the slowdown and `--vlm-dtype auto`, exactly
+    for bfloat16 on a CPU without native bfloat16; nothing otherwise (another dtype, a CPU with it, a GPU)."""
+    from fudrl_utils import hardware, tower
+
+    monkeypatch.setattr(hardware, "cpu_has_bf16", lambda: native)
+    tower.emulated_bf16_warning(torch.device(device), dtype)
+    out = capsys.readouterr().out
+    if warned:
+        assert out.startswith("WARNING: --vlm-dtype bfloat16 on a CPU without native bfloat16 is emulated")
+        assert "many times slower than in float32" in out and "--vlm-dtype auto picks float32" in out
+        assert out.count("\n") == 1
+    else:
+        assert out == ""
