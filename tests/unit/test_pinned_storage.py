@@ -1,6 +1,6 @@
-"""Behaviours of the storage modules (safe_storage, weights' download path, checkpoint's agent.pt, the positives
-file's writer) that mutation testing (`make mutants`, setup.cfg) found unpinned, each worked out by hand: a mutant of
-the line named in each test's comment survived every other fast test."""
+"""Behaviours of the storage and machine modules (safe_storage, weights' download path, checkpoint's agent.pt, the
+positives file's writer, hardware, tasks, scripts, tower) that mutation testing (`make mutants`, setup.cfg) found
+unpinned, or that no fast test pinned, each worked out by hand in its docstring or the comments next to it."""
 import io
 import pickle
 import re
