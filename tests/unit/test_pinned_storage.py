@@ -299,7 +299,8 @@ def test_liv_weights_are_downloaded_when_not_cached_and_the_hub_is_reachable(hub
     """Not in the cache, the hub reachable: the cache-only look-up, then a download of (jasonyma/LIV, model.pt)."""
     fake = hub(cached=False, reachable=True)
     assert weights.download_liv() == "/downloaded/liv/model.pt"
-    assert fake.calls == [(("jasonyma/LIV", "model.pt"), {"local_files_only": True}), (("jasonyma/LIV", "model.pt"), {})]
+    liv = ("jasonyma/LIV", "model.pt")
+    assert fake.calls == [(liv, {"local_files_only": True}), (liv, {})]
 
 
 LIV_ADVICE = ("cannot get the LIV weights (jasonyma/LIV, model.pt) from Hugging Face{}. Either download them on a "
@@ -491,8 +492,8 @@ def test_a_text_of_77_tokens_fits_and_one_of_78_is_refused_with_its_count():
     tasks.check_text_length(" ".join(["a"] * 75), "--goal-text")
     with pytest.raises(UsageError) as caught:
         tasks.check_text_length(" ".join(["a"] * 76), "--baseline-text")
-    assert str(caught.value) == ("--baseline-text: " + repr("a " * 20) + "... is 78 tokens long, over the VLM's context "
-                                 "of 77 (start and end included); the tokenizer would cut it: shorten it")
+    assert str(caught.value) == ("--baseline-text: " + repr("a " * 20) + "... is 78 tokens long, over the VLM's "
+                                 "context of 77 (start and end included); the tokenizer would cut it: shorten it")
 
 
 def test_a_task_name_close_to_none_lists_all_the_tasks():
