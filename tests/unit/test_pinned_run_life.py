@@ -355,17 +355,20 @@ def test_egl_is_chosen_first_and_said_nowhere(fresh_choice, capsys):
     assert capsys.readouterr().out == ""
 
 
-def test_osmesa_where_egl_fails_in_one_line(fresh_choice, capsys):
-    """EGL fails, OSMesa works: OSMesa, with one line naming EGL's error and OSMesa's renderer; triton is imported
-    first (it is loaded before libOSMesa)."""
+def test_osmesa_where_egl_fails_in_one_line(fresh_choice):
+    """EGL fails, OSMesa works: OSMesa, with one line (flushed: it comes before the run's own output) naming EGL's
+    error and OSMesa's renderer; triton is imported first (it is loaded before libOSMesa)."""
     try_backend, asked = probe({"egl": (False, "EGLError: no display"), "osmesa": (True, "llvmpipe")})
     fresh_choice.setattr(rendering, "try_backend", try_backend)
     loaded = []
     fresh_choice.setattr(rendering, "load_triton_first", lambda: loaded.append(1))
+    stream = Stream()
+    fresh_choice.setattr(sys, "stdout", stream)
     assert rendering.choose_backend() == "osmesa"
     assert rendering.os.environ["MUJOCO_GL"] == "osmesa" and asked == ["egl", "osmesa"] and loaded == [1]
-    assert capsys.readouterr().out == ("rendering: EGL failed (EGLError: no display); using OSMesa (software, "
-                                       "llvmpipe); set MUJOCO_GL=osmesa to skip the EGL try\n")
+    line = "rendering: EGL failed (EGLError: no display); using OSMesa (software, llvmpipe); set MUJOCO_GL=osmesa to " \
+           "skip the EGL try\n"
+    assert stream.text == line and stream.flushed == [line]
 
 
 def test_neither_backend_is_one_error_line_naming_both(fresh_choice, capsys):
@@ -684,3 +687,31 @@ def test_a_stage_1_that_came_short_keeps_its_checkpoint(tmp_path, handlers, monk
     assert (f"warning: Stage 1 came short: 1 of the 3 successful episodes asked for are in {pos} (the budget ran out "
             f"first); its checkpoint is kept: continue with --resume {run.dir} --total-timesteps N") in out
     assert "VLM           random:tiny (8-d, image tower in float32)" in out  # the start block
+
+
+def test_a_resumed_run_puts_back_the_loop_state_and_the_saved_episodes(tmp_path, handlers, monkeypatch):
+    """Run on --resume: the run folder is the resumed one, the checkpoint's loop state goes back into the script's
+    LoopState field by field, the positives file keeps its episodes (the checkpoint's list; the file is not removed),
+    episodes.csv keeps the checkpoint's 2 rows of 3, and the step count starts at the checkpoint's 1,000."""
+    first = make_run(tmp_path, handlers)
+    first.preemption.release()
+    for e in range(3):
+        first.episode_end(500 * (e + 1), [e % 2], 0.0, [])
+    first.records.close()
+    pos = tmp_path / "pos.npz"
+    pos.write_text("kept")
+    loop = {"global_step": 1000, "log_rows": 2, "elapsed": 60.0, "saved_episodes": ["e1"], "episode": 2}
+    monkeypatch.setattr(training_run.checkpoint.Checkpointer, "restore", lambda self, ckpt: ckpt["loop"])
+    vlm = SimpleNamespace(dim=8, dtype_name="float32", fingerprint="fp")
+    args = Args(output_dir=str(tmp_path / "elsewhere"), resume=str(first.dir), save_positives=str(pos))
+    state = LoopState()
+    run = training_run.Run(args, "sac_fudrl.py", torch.device("cpu"), {"loop": loop}, None, nets={}, agent={},
+                           dims=(39, 4, 8), fields=RUN_FIELDS, state=state, vlm=vlm, texts={"goal_text": "g"})
+    run.preemption.release()
+    assert run.dir == first.dir and not (tmp_path / "elsewhere").exists()
+    assert pos.read_text() == "kept" and run.positives_writer.episodes == ["e1"]
+    assert state.episode == 2 and run.loop_state is state
+    assert (run.start_step, run.steps_done, len(run.records.episodes)) == (1000, 1000, 2)
+    assert run.checkpoint_state() == {"episode": 2, "elapsed": pytest.approx(60.0, abs=5), "log_rows": 2,
+                                      "saved_episodes": ["e1"]}
+    run.records.close()
