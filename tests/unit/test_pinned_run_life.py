@@ -431,7 +431,7 @@ def test_try_backend_runs_the_probe_with_that_backend(monkeypatch):
     calls = []
     results = iter([
         subprocess.CompletedProcess([], 0, stdout="  llvmpipe (LLVM 15)\n", stderr=""),
-        subprocess.CompletedProcess([], 1, stdout="", stderr="warning: x\n  RuntimeError: " + "y" * 300 + "  \n\n"),
+        subprocess.CompletedProcess([], 1, stdout="", stderr="warning: x\nwarning: z\n  RuntimeError: " + "y" * 300 + "  \n\n"),
         subprocess.CompletedProcess([], 139, stdout="", stderr=" \n"),
     ])
 
@@ -701,13 +701,17 @@ def test_a_resumed_run_puts_back_the_loop_state_and_the_saved_episodes(tmp_path,
     pos = tmp_path / "pos.npz"
     pos.write_text("kept")
     loop = {"global_step": 1000, "log_rows": 2, "elapsed": 60.0, "saved_episodes": ["e1"], "episode": 2}
-    monkeypatch.setattr(training_run.checkpoint.Checkpointer, "restore", lambda self, ckpt: ckpt["loop"])
+    envs = []
+    monkeypatch.setattr(training_run.checkpoint, "set_env_state", lambda env, state: envs.append((env, state)))
+    ckpt = {"loop": loop, "objects": {"net": {"w": torch.tensor([7.0])}}, "rows": {}, "serial": 3,
+            "env": {"mj": "the env's state"}, "rng": training_run.checkpoint.rng_state()}
     vlm = SimpleNamespace(dim=8, dtype_name="float32", fingerprint="fp")
     args = Args(output_dir=str(tmp_path / "elsewhere"), resume=str(first.dir), save_positives=str(pos))
-    state = LoopState()
-    run = training_run.Run(args, "sac_fudrl.py", torch.device("cpu"), {"loop": loop}, None, nets={}, agent={},
+    state, net, env = LoopState(), Net(), SimpleNamespace(name="env")
+    run = training_run.Run(args, "sac_fudrl.py", torch.device("cpu"), ckpt, env, nets={"net": net}, agent={},
                            dims=(39, 4, 8), fields=RUN_FIELDS, state=state, vlm=vlm, texts={"goal_text": "g"})
     run.preemption.release()
+    assert net.w.tolist() == [7.0] and envs == [(env, {"mj": "the env's state"})]  # the checkpoint's, put back
     assert run.dir == first.dir and not (tmp_path / "elsewhere").exists()
     assert pos.read_text() == "kept" and run.positives_writer.episodes == ["e1"]
     assert state.episode == 2 and run.loop_state is state
@@ -715,3 +719,30 @@ def test_a_resumed_run_puts_back_the_loop_state_and_the_saved_episodes(tmp_path,
     assert run.checkpoint_state() == {"episode": 2, "elapsed": pytest.approx(60.0, abs=5), "log_rows": 2,
                                       "saved_episodes": ["e1"]}
     run.records.close()
+
+
+def test_run_episode_end_saves_the_gif_of_its_frames(tmp_path, handlers):
+    """Run.episode_end with frames: the episode's GIF, videos/episode_1.gif, with each frame."""
+    from PIL import Image
+
+    run = make_run(tmp_path, handlers)
+    run.preemption.release()
+    run.episode_end(500, [0], 0.0, [np.full((8, 8, 3), 80 * i, np.uint8) for i in range(3)])
+    run.records.close()
+    with Image.open(run.dir / "videos" / "episode_1.gif") as gif:
+        assert gif.n_frames == 3
+
+
+def test_run_finish_saves_the_agent_with_its_dims(tmp_path, handlers, capsys):
+    """Run.finish of a fresh run that took no step (--save-model): agent.pt holds the agent's state dicts, the dims
+    given (obs 39, action 4, no embedding), the script and step 0; no step in the process: 0 steps/s."""
+    args = Args(output_dir=str(tmp_path), save_model=True)
+    run = training_run.Run(args, "sac_fudrl.py", torch.device("cpu"), None, None, nets={"net": Net()},
+                           agent={"policy": Net(2.5)}, dims=(39, 4, None), fields=RUN_FIELDS, state=LoopState())
+    summary = run.finish()
+    assert summary["sps"] == 0.0 and run.start_step == 0
+    agent = torch.load(run.dir / "agent.pt", weights_only=True)
+    assert (agent["obs_dim"], agent["act_dim"], agent["emb_dim"], agent["global_step"]) == (39, 4, None, 0)
+    assert agent["policy"]["w"].tolist() == [2.5] and agent["script"] == "sac_fudrl.py"
+    assert agent["args"]["seed"] == 3
+    assert not (run.dir / "checkpoint.pt").exists()
