@@ -746,3 +746,50 @@ def test_run_finish_saves_the_agent_with_its_dims(tmp_path, handlers, capsys):
     assert agent["policy"]["w"].tolist() == [2.5] and agent["script"] == "sac_fudrl.py"
     assert agent["args"]["seed"] == 3
     assert not (run.dir / "checkpoint.pt").exists()
+
+
+def vlm_run(tmp_path, **changes) -> training_run.Run:
+    """A VLM script's Run (stand-in VLM) with its checkpointer's finish recorded in run.finished."""
+    vlm = SimpleNamespace(dim=8, dtype_name="float32", fingerprint="fp")
+    args = Args(output_dir=str(tmp_path), **changes)
+    run = training_run.Run(args, "sac_fudrl.py", torch.device("cpu"), None, None, nets={}, agent={},
+                           dims=(39, 4, 8), fields=RUN_FIELDS, state=LoopState(), vlm=vlm,
+                           texts={"goal_text": "g", "baseline_text": "b"})
+    run.finished = []
+    run.checkpointer.finish = lambda step, loop, keep=False: run.finished.append(keep)
+    return run
+
+
+def test_a_stage_1_that_reached_its_count_stops_and_keeps_no_checkpoint(tmp_path, handlers, capsys):
+    """--save-positives with --stop-after-successes 2, and 2 successes saved (of 3 episodes): the closing lines say
+    it stopped on 2 successful episodes; 2 of 2 is not short: no warning, the checkpoint not kept."""
+    run = vlm_run(tmp_path, save_positives=str(tmp_path / "pos.npz"), stop_after_successes=2)
+    run.positives_writer = Writer()
+    for step, z in ((500, 1), (1000, 0), (1500, 1)):
+        run.episode_end(step, [z], 0.0, [], transitions=(step, z))
+    assert run.positives_writer.episodes == [(500, 1), (1500, 1)]
+    summary = run.finish()
+    out = capsys.readouterr().out
+    assert "stopping: 2 successful episodes (--stop-after-successes)\n" in out and "warning" not in out
+    assert run.finished == [False] and (summary["positives_saved"], summary["positives_asked"]) == (2, 2)
+
+
+def test_a_vlm_run_that_saves_nothing_is_never_short(tmp_path, handlers, capsys):
+    """--stop-after-successes 2 without --save-positives: it still stops on its count, but there is no Stage 1 to
+    come short: no positives in the summary, no warning, no checkpoint kept."""
+    run = vlm_run(tmp_path, stop_after_successes=2)
+    run.episode_end(500, [0], 0.0, [])
+    summary = run.finish()
+    assert "positives_saved" not in summary and "positives_asked" not in summary
+    assert run.finished == [False] and "warning" not in capsys.readouterr().out
+
+
+def test_a_stage_1_that_saved_nothing_says_no_file_was_written(tmp_path, handlers, capsys):
+    """A Stage 1 short by all it asked for (0 of 2): the warning says none were saved and no positives file was
+    written (rather than naming a file that is not there)."""
+    pos = tmp_path / "pos.npz"
+    run = vlm_run(tmp_path, save_positives=str(pos), stop_after_successes=2)
+    run.finish()
+    assert ("warning: Stage 1 came short: 0 of the 2 successful episodes asked for were saved: no positives file was "
+            "written (the budget ran out first)") in capsys.readouterr().out
+    assert run.finished == [True] and not pos.exists()
