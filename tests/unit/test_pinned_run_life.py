@@ -624,7 +624,11 @@ def test_run_step_end_on_a_signal_checkpoints_and_exits(tmp_path, handlers, monk
     """Run.step_end after a SIGTERM: a checkpoint at this step boundary (not at an episode's end), then the exit
     with 143 closing the records."""
     monkeypatch.setattr(sys, "stdout", Stream())
-    run = make_run(tmp_path, handlers, checkpoint_every=0)
+    closed = []
+    args = Args(output_dir=str(tmp_path), checkpoint_every=0)
+    run = training_run.Run(args, "sac_fudrl.py", torch.device("cpu"), None, None, nets={}, agent={},
+                           dims=(39, 4, None), fields=RUN_FIELDS, state=LoopState(),
+                           close=(SimpleNamespace(close=lambda: closed.append("renderer")),))
     saved = []
     monkeypatch.setattr(run.checkpointer, "save", lambda step, loop: saved.append(step))
     run.step_end(0, True)
@@ -633,7 +637,21 @@ def test_run_step_end_on_a_signal_checkpoints_and_exits(tmp_path, handlers, monk
     with pytest.raises(SystemExit) as exited:
         run.step_end(6, False)
     assert exited.value.code == 143 and saved == [7]
-    assert run.records.episodes.file.closed
+    assert run.records.episodes.file.closed and closed == ["renderer"]
+    assert sys.stdout.text.endswith(f"continue with --resume {run.dir}\n")
+
+
+def test_checkpoint_every_episode(tmp_path, handlers, monkeypatch):
+    """--checkpoint-every 1: a checkpoint at the end of each episode."""
+    run = make_run(tmp_path, handlers, checkpoint_every=1)
+    run.preemption.release()
+    saved = []
+    monkeypatch.setattr(run.checkpointer, "save", lambda step, loop: saved.append(step))
+    for step in (9, 19):
+        run.episode_end(step + 1, [0], 0.0, [])
+        run.step_end(step, True)
+    run.records.close()
+    assert saved == [10, 20]
 
 
 def test_run_finish_writes_the_summary(tmp_path, handlers, monkeypatch, capsys):
