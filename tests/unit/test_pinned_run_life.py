@@ -206,6 +206,7 @@ def test_a_resumed_runlog_goes_on_from_the_checkpoint(tmp_path, monkeypatch):
     log = records.RunLog(tmp_path, log_args(), FIELDS[:4])
     for e in range(3):
         log.episode({"global_step": 500 * (e + 1), "episode": e + 1, "success": e % 2, "episodic_return": 0.0})
+    log.scalars("losses", {"qf": 1.0}, 1001)  # the step right after the checkpoint's: dropped too
     log.close()
     log = records.RunLog(tmp_path, log_args(learning_starts=500), FIELDS[:4],
                          loop={"global_step": 1000, "log_rows": 2, "elapsed": 60.0})
@@ -218,6 +219,26 @@ def test_a_resumed_runlog_goes_on_from_the_checkpoint(tmp_path, monkeypatch):
     assert [r["global_step"] for r in rows_of(tmp_path / "episodes.csv")] == ["500", "1000", "1500"]
     # the first run's 1,500 point is purged; the resumed run's 1,500 is there, once: success 1, not 0
     assert read_scalars(tmp_path, "charts/episodic_success") == [(500, 0.0), (1000, 1.0), (1500, 1.0)]
+    assert read_scalars(tmp_path, "losses/qf") == []
+
+
+def test_runlog_progress_knows_the_random_phase(tmp_path):
+    """RunLog's progress line covers the random phase before --learning-starts (1,000): at step 500 its ETA is the
+    random phase's, 500 steps at 100 steps/s = 5 s."""
+    log = records.RunLog(tmp_path, log_args(learning_starts=1000), FIELDS)
+    assert "| ETA random phase 0:00:05 (training speed not yet known)" in log.progress.line(500, 100.0)
+    log.close()
+
+
+def test_runlog_starts_wandb_synced_to_tensorboard(tmp_path, monkeypatch):
+    """--track: wandb is started before TensorBoard's writer, on the run's project and entity, synced to TensorBoard,
+    with the run's arguments as its config, the run folder's name and the code saved."""
+    calls = []
+    monkeypatch.setitem(sys.modules, "wandb", SimpleNamespace(init=lambda **kwargs: calls.append(kwargs)))
+    args = log_args(track=True, wandb_project_name="fudrl", wandb_entity="lab")
+    records.RunLog(tmp_path / "door-open__x__1__2", args, FIELDS).close()
+    assert calls == [{"project": "fudrl", "entity": "lab", "sync_tensorboard": True, "config": vars(args),
+                      "name": "door-open__x__1__2", "save_code": True}]
 
 
 # ---------------------------------------------------------------------------------------------------------------
