@@ -75,10 +75,11 @@ demo: setup
 
 # Mutation testing of the modules with fast tests (setup.cfg's [mutmut]); not part of `make test`. Installs mutmut
 # (requirements-dev.txt). MUTANTS: which mutants, by module glob (MUTANTS="fudrl_utils.metrics*"; default: all);
-# JOBS: parallel test processes. Then `$(PY) -m mutmut browse` or `$(PY) -m mutmut show NAME` for the survivors.
+# JOBS: parallel test processes. It ends with the score of each module (tests/mutation_scores.py, which leaves out the
+# mutants of tests/mutants_left_out.txt); `$(PY) -m mutmut show NAME` prints a survivor.
 MUTANTS ?=
 JOBS ?= 2
 mutants: setup
 	$(PY) -m pip install -q -r requirements-dev.txt
 	MUJOCO_GL=egl OMP_NUM_THREADS=1 $(PY) -m mutmut run --max-children $(JOBS) $(MUTANTS)
-	$(PY) -m mutmut results
+	$(PY) tests/mutation_scores.py
