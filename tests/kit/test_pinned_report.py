@@ -1003,3 +1003,45 @@ def test_curves_panels_are_titled_and_labelled_and_the_spare_ones_hidden(tmp_pat
     fig = report.curves_figure(settings, report.FIG3_EXPS, ["door-open"], 2, "Fig. 3", per_seed=True)
     plt.close(fig)
     assert ttfs_handle(fig, "TTFS (first success)").get_linestyle() == "-"
+
+
+def test_write_figures_lays_out_each_figure_and_saves_it_at_120_dpi(tmp_path, monkeypatch):
+    """Runs of `sac` and `furl_scratch_rho0.05` on four tasks (door-open and button-press-topdown among them, Fig. 4's
+    tasks): Fig. 3 is one line per seed on three columns (two rows for four tasks), Fig. 4 one column of its two
+    tasks with mean curves, a table's curves mean curves on three columns; each figure is titled with its name, and
+    each PNG is its size in inches times 120 dots."""
+    import struct
+
+    made = []
+    curves_figure = report.curves_figure
+
+    def recorded(settings, exp_names, tasks, w, name, per_seed=False, max_cols=3):
+        fig = curves_figure(settings, exp_names, tasks, w, name, per_seed, max_cols)
+        if fig is None:  # a table none of whose settings ran
+            return fig
+        made.append({"name": name, "per_seed": per_seed, "fig": fig, "size": tuple(fig.get_size_inches()),
+                     "shape": fig.axes[0].get_subplotspec().get_gridspec().get_geometry()})
+        return fig
+
+    monkeypatch.setattr(report, "curves_figure", recorded)
+    root = tmp_path / "runs"
+    tasks = ["door-open", "button-press-topdown", "push", "window-open"]
+    for task in tasks:
+        write_run_folder(root, task, "sac", 0, [0, 1])
+        write_run_folder(root, task, "furl_scratch_rho0.05", 0, [0, 1])
+    settings = report.by_setting(report.load_runs(root)[0])
+    out = tmp_path / "report"
+    out.mkdir()
+    report.write_figures(settings, {}, None, out, 2, 0.5)
+    by_name = {m["name"]: m for m in made}
+    fig3 = by_name["Fig. 3: FuRL rho=0.05 from scratch"]
+    assert fig3["per_seed"] is True and fig3["shape"] == (2, 3)
+    fig4 = by_name["Fig. 4"]
+    assert fig4["per_seed"] is False and fig4["shape"] == (2, 1)
+    tables = [m for name, m in by_name.items() if not name.startswith("Fig.")]
+    assert tables and all(m["per_seed"] is False and m["shape"] == (2, 3) for m in tables)
+    for m in made:
+        assert m["name"] in m["fig"]._suptitle.get_text()
+    for png, m in ((out / "fig3.png", fig3), (out / "fig4.png", fig4)):
+        width, height = struct.unpack(">II", png.read_bytes()[16:24])  # the PNG's IHDR
+        assert (width, height) == (round(m["size"][0] * 120), round(m["size"][1] * 120))

@@ -616,3 +616,66 @@ def test_rollouts_of_one_seed_the_expert_its_hold_the_controls_and_the_near_succ
     assert all((a == held[0]).all() for a in held)
     assert {k: len(n.s) for k, n in out.near_success.items()} == {"stopped": 2, "perturbed": 2}
     assert all((a == 0).all() for a in env.actions[-6:-4])  # stopped: zero actions after its 2 expert steps
+
+
+def test_rollouts_take_the_seeded_samples_in_turn_uniform_held_and_perturbed(monkeypatch):
+    """One seed's rollouts on door-open (seed 0), each step's action logged: the expert's own actions to its first
+    success T and through --hold 3 steps; then --controls 3, in turn uniform, held, uniform, each T steps from the
+    reset; then the stopped near-success rollout holding a zero action and the perturbed one taking samples. The
+    action space, seeded by make_env, is drawn only by the controls and the perturbed rollout, in that order: control 0
+    takes samples 0..T-1, control 1 repeats sample T, control 2 takes T+1..2T, `perturbed` the next 3. Each rollout is
+    recorded under its name and policy."""
+    from conftest import metaworld_env
+
+    env = tool.fudrl.make_env("door-open", 0)
+    actions = []
+    step = env.step
+
+    def logged_step(action):
+        actions.append(np.array(action, copy=True))
+        return step(action)
+
+    env.step = logged_step
+    class Render:  # a frame of zeros: what is drawn does not matter here
+        def __call__(self):
+            return np.zeros((4, 4, 3), np.uint8)
+
+        def after_reset(self):
+            pass
+
+    recorded = []
+
+    def record(recorder, vlm, what, policy):
+        recorded.append((what, policy, len(actions)))
+        return tool.Rollout(np.zeros((len(recorder.frames), 2)), np.zeros(0), np.zeros(0), policy)
+
+    monkeypatch.setattr(tool, "recorded", record)
+    seed = tool.rollouts(env, "door-open", Render(), None, tool.Args(controls=3, hold=3), 0)
+    T = seed.steps
+    samples = metaworld_env(seed=0).action_space
+    want = [samples.sample() for _ in range(2 * T + 1 + 3)]
+    near = tool.near_steps(T, 0.8)
+    assert [(what, policy) for what, policy, _ in recorded] == [
+        ("seed 0's expert", "expert"), ("seed 0's control 0", "uniform"), ("seed 0's control 1", "held"),
+        ("seed 0's control 2", "uniform"), ("seed 0's stopped expert", "stopped"),
+        ("seed 0's perturbed expert", "perturbed")]
+    ends = [n for _, _, n in recorded]
+    assert ends[0] == T + 3 and all(a is not None and np.abs(a).max() <= 1.0 for a in actions[:ends[0]])
+    np.testing.assert_array_equal(actions[ends[0]:ends[1]], want[:T])  # control 0: uniform
+    np.testing.assert_array_equal(actions[ends[1]:ends[2]], [want[T]] * T)  # control 1: one sample held
+    np.testing.assert_array_equal(actions[ends[2]:ends[3]], want[T + 1:2 * T + 1])  # control 2: uniform
+    stopped = actions[ends[3]:ends[4]]
+    assert len(stopped) == near + 3 and not np.any(stopped[near:])  # the expert's way, then a zero action
+    perturbed = actions[ends[4]:ends[5]]
+    assert len(perturbed) == near + 3
+    np.testing.assert_array_equal(perturbed[near:], want[2 * T + 1:])  # the next samples
+    np.testing.assert_array_equal(perturbed[:near], stopped[:near])  # the same expert way
+
+
+def test_a_non_finite_embedding_says_to_try_float32():
+    """finite: the message names the embedding and the way out for a half-precision overflow."""
+    with pytest.raises(tool.errors.UsageError) as refused:
+        tool.finite(np.array([1.0, np.inf]), "frame 3 of seed 0's expert")
+    assert str(refused.value) == ("the VLM's embedding of frame 3 of seed 0's expert is not finite (NaN or inf): no "
+                                  "measure can be trusted; with --vlm-dtype float16 or bfloat16 try --vlm-dtype float32")
+    np.testing.assert_array_equal(tool.finite([1.0, 2.0], "x"), [1.0, 2.0])
