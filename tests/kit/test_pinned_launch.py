@@ -359,3 +359,211 @@ def test_extra_with_no_value_is_a_usage_error(launch):
     option given without its value, and nothing printed on stdout."""
     status, out, err = launch("table1", "--dry-run", "--extra")
     assert (status, out) == (2, "") and "--extra" in err
+
+
+# The options' checks (build_runs)
+def refusal(capfd, call) -> str:
+    """The one error line that stops `call()` (status 2, before anything is planned)."""
+    capfd.readouterr()
+    with pytest.raises(SystemExit) as stop:
+        call()
+    _, err = capfd.readouterr()
+    assert stop.value.code == 2
+    return err
+
+
+@pytest.mark.parametrize("field, flag, value", [("budget", "--budget", 0), ("num_positives", "--num-positives", 0),
+                                                ("max_running", "--max-running", -1), ("cpus", "--cpus", -2)])
+def test_a_count_below_one_is_refused_with_the_options_own_name(capfd, field, flag, value):
+    """--budget, --num-positives, --max-running and --cpus each take a positive integer: a value below 1 stops the
+    launcher with `error: FLAG must be a positive integer, got VALUE`, the flag spelled as it is typed (dashes,
+    lower case)."""
+    opts = Options("table1", tasks=("push",), seeds=(0,), **{field: value})
+    err = refusal(capfd, lambda: launch_module.build_runs(opts))
+    assert err == f"error: {flag} must be a positive integer, got {value}\n"
+
+
+def test_no_seeds_or_no_tasks_is_refused(capfd):
+    """An empty --seeds or an empty --tasks (either one: no runs at all) stops the launcher with one message that
+    names both options."""
+    for given in ({"seeds": ()}, {"tasks": ()}):
+        opts = Options("table1", **{"tasks": ("push",), "seeds": (0,), **given})
+        err = refusal(capfd, lambda: launch_module.build_runs(opts))
+        assert err == "error: --seeds and --tasks need at least one value each\n"
+
+
+def test_unknown_exp_names_are_listed_as_typed_then_the_experiments_rows(capfd):
+    """--exp-names naming two rows table1 lacks: the message lists both, sorted and separated by a space as they
+    would be typed, then table1's only row (furl_scratch_rho0.05, benchmark/experiments.py)."""
+    opts = Options("table1", tasks=("push",), seeds=(0,), exp_names=("zeta", "alpha"))
+    err = refusal(capfd, lambda: launch_module.build_runs(opts))
+    assert err == "error: --exp-names alpha zeta: not a row of table1 (furl_scratch_rho0.05)\n"
+
+
+def test_extra_that_opens_with_a_value_is_refused_naming_it(capfd):
+    """--extra "fast --vlm random:tiny": its first word is not a flag, so it belongs to none; the launcher stops and
+    quotes that word."""
+    err = refusal(capfd, lambda: launch_module.flag_groups(["fast", "--vlm", "random:tiny"]))
+    assert err == "error: --extra must start with a flag, not 'fast'\n"
+
+
+def test_a_flag_of_extra_that_two_scripts_lack_names_both_in_its_note(capfd):
+    """table3 runs sac_baseline.py, sac_furl.py and sac_fudrl.py; only sac_fudrl.py takes --baseline-text (l_b of
+    Eq. 1), so the note names it as the one receiving the flag and the two others, sorted and separated by ", ", as
+    those that do not take it; only the FuD-RL runs get the flag."""
+    opts = Options("table3", tasks=("push",), seeds=(0,), extra="--baseline-text 'a closed drawer'")
+    capfd.readouterr()
+    runs = launch_module.build_runs(opts)
+    _, err = capfd.readouterr()
+    assert ("note: --baseline-text goes to the runs of sac_fudrl.py, not to those of sac_baseline.py, sac_furl.py, "
+            "which do not take it\n") in err
+    given = {run.key.split("__")[1]: "--baseline-text" in run.argv for run in runs}
+    assert given == {"sac": False, "furl_rho1.0": False, "fudrl_rho0.05_lam30": True, "fudrl_rho0.05_lam80": True,
+                     "fudrl_rho0.05_lam150": True}
+
+
+def test_each_planned_run_records_its_task_and_seed(capfd):
+    """A planned run carries its task and seed besides its key (the Slurm job file records them): table1 on push
+    and door-open with seeds 3 and 1 plans 4 runs, by hand (push, 3), (push, 1), (door-open, 3), (door-open, 1),
+    each with the same task and seed in its key and its command."""
+    opts = Options("table1", tasks=("push", "door-open"), seeds=(3, 1))
+    runs = launch_module.build_runs(opts)
+    assert [(run.task, run.seed) for run in runs] == [("push", 3), ("push", 1), ("door-open", 3), ("door-open", 1)]
+    for run in runs:
+        assert run.key == f"{run.task}__furl_scratch_rho0.05__{run.seed}"
+        assert run.argv[run.argv.index("--task") + 1] == run.task
+        assert run.argv[run.argv.index("--seed") + 1] == str(run.seed)
+
+
+# The texts of tasks outside the paper (check_texts)
+def test_a_task_without_texts_is_named_with_the_missing_text_and_its_option(capfd, tmp_path):
+    """door-close is not one of the paper's six tasks, so sac_fudrl.py has no TASK_TEXTS entry for it: without
+    texts the first missing one is the goal text l_g (--goal-texts); with the goal text given, the baseline text l_b
+    (--baseline-texts)."""
+    from benchmark.experiments import Experiment, Row
+
+    fudrl = Experiment("FuD-RL", (Row("sac_fudrl.py", "fudrl"),))
+    err = refusal(capfd, lambda: launch_module.check_texts(fudrl, ["door-close"], {}))
+    assert err.startswith("error: task 'door-close' has no goal text l_g for sac_fudrl.py: give it with --goal-texts "
+                          "door-close='...' or in --texts-file")
+    given = {"door-close": {"goal_text": "close a door"}}
+    err = refusal(capfd, lambda: launch_module.check_texts(fudrl, ["door-close"], given))
+    assert err.startswith("error: task 'door-close' has no baseline text l_b for sac_fudrl.py: give it with "
+                          "--baseline-texts door-close='...' or in --texts-file")
+
+
+def test_a_script_that_takes_only_a_baseline_text_still_needs_one(capfd, tmp_path, monkeypatch):
+    """A script with TASK_TEXTS whose Args take baseline_text but no goal_text: the goal text is skipped (it does
+    not take it) and the baseline text is still checked, so a task outside its TASK_TEXTS stops the launcher."""
+    from benchmark.experiments import Experiment, Row
+
+    monkeypatch.setattr(launch_module, "_SCRIPTS", {})
+    script = tmp_path / "baseline_only.py"
+    script.write_text("from dataclasses import dataclass\nfrom typing import Optional\n\nTASK_TEXTS = {}\n\n\n"
+                      "@dataclass\nclass Args:\n    task: str = 'push'\n    baseline_text: Optional[str] = None\n")
+    experiment = Experiment("baseline only", (Row(str(script), "b"),))
+    err = refusal(capfd, lambda: launch_module.check_texts(experiment, ["door-close"], {}))
+    assert err.startswith(f"error: task 'door-close' has no baseline text l_b for {script}: give it with "
+                          "--baseline-texts")
+
+
+# What a script takes (script_module, script_fields, takes)
+ANNOTATED_SCRIPT = '''
+from dataclasses import dataclass
+from typing import Annotated
+
+import tyro
+
+
+@dataclass
+class Base:
+    seed: int = 0
+
+
+@dataclass
+class Args(Base):
+    fixed: tyro.conf.Fixed[str] = "x"
+    hidden: tyro.conf.Suppress[int] = 0
+    fast: Annotated[bool, tyro.conf.arg(help="go fast")] = False
+    lr: float = 3e-4
+'''
+
+
+def test_a_scripts_flags_are_its_fields_less_the_fixed_and_suppressed_ones(tmp_path, monkeypatch):
+    """Args(Base) with seed (inherited), a Fixed and a Suppressed field, an Annotated bool with its help and a float:
+    by hand the script takes seed, fast (as bool, so --no-fast too) and lr, and neither fixed nor hidden; the fields
+    after a fixed one still count. A --no-X whose X is not a bool field, or no field at all, is not taken."""
+    monkeypatch.setattr(launch_module, "_SCRIPTS", {})
+    script = tmp_path / "annotated.py"
+    script.write_text(ANNOTATED_SCRIPT)
+    assert launch_module.script_fields(str(script)) == {"seed": int, "fast": bool, "lr": float}
+    taken = {flag: launch_module.takes(str(script), flag)
+             for flag in ("--seed", "--fast", "--no-fast", "--lr=1e-3", "--no-lr", "--fixed", "--hidden",
+                          "--no-such-flag", "--so-fast")}
+    assert taken == {"--seed": True, "--fast": True, "--no-fast": True, "--lr=1e-3": True, "--no-lr": False,
+                     "--fixed": False, "--hidden": False, "--no-such-flag": False, "--so-fast": False}
+
+
+def test_the_generic_ablation_takes_the_flags_after_its_fixed_baseline_text():
+    """ablations/sac_fudrl_generic_baseline.py fixes baseline_text (tyro.conf.Fixed: Tables IV-VI's generic l_b):
+    it does not take --baseline-text, and still takes the fields declared after it (--vlm, and --goal-text before
+    it)."""
+    script = "ablations/sac_fudrl_generic_baseline.py"
+    assert not launch_module.takes(script, "--baseline-text")
+    assert launch_module.takes(script, "--vlm") and launch_module.takes(script, "--goal-text")
+
+
+def test_a_script_is_loaded_once_as_a_module_of_its_own(monkeypatch):
+    """The launcher imports each script from its file under a name of its own, fudrl_bench_{stem} (never the
+    `sac_furl` or `tools.expert_positives` that a program may import), once: a second call gives the same module."""
+    monkeypatch.setattr(launch_module, "_SCRIPTS", {})
+    furl = launch_module.script_module("sac_furl.py")
+    assert furl.__name__ == "fudrl_bench_sac_furl" and Path(furl.__file__) == ROOT / "sac_furl.py"
+    assert hasattr(furl.Args, "goal_text") and launch_module.script_module("sac_furl.py") is furl
+    expert = launch_module.script_module("tools/expert_positives.py")
+    assert expert.__name__ == "fudrl_bench_expert_positives"
+
+
+# The command line (main)
+def test_help_opens_with_the_launchers_own_description(launch):
+    """`launch.py --help` describes the launcher first: the module's docstring ("Run an experiment of the paper's
+    Section V ..."), then the options; exit status 0."""
+    status, out, _ = launch("--help")
+    assert status == 0 and "Run an experiment of the paper's Section V" in out and "--skip-done" in out
+
+
+def test_array_task_reads_the_job_file_it_is_given(launch, monkeypatch, tmp_path):
+    """Inside an array task (SLURM_ARRAY_TASK_ID set), `launch.py array-task JOB` reads JOB: a file that is not
+    there stops it with a message naming that very path."""
+    monkeypatch.setenv("SLURM_ARRAY_TASK_ID", "0")
+    job = tmp_path / "missing.json"
+    status, _, err = launch("array-task", job)
+    assert status == 2 and err.startswith(f"error: array-task {job}: not a job file of benchmark/launch.py")
+
+
+def test_skip_done_here_without_a_slurm_queue_runs_what_is_not_finished(launch, monkeypatch, tmp_path):
+    """A local --skip-done on a machine without squeue (the queue: None) leaves out only the finished runs: table1 on
+    push with seeds 0 and 1, seed 0 with a summary.json, prints seed 1's command alone."""
+    monkeypatch.setattr(launch_module.slurm, "queued_runs", lambda dry_run, local=False: None)
+    runs = tmp_path / "runs"
+    run_folder(runs, "push__furl_scratch_rho0.05__0", 1700000000, "summary.json")
+    status, out, err = launch("table1", "--skip-done", "--dry-run", "--tasks", "push", "--seeds", 0, 1,
+                              "--output-dir", runs)
+    assert status == 0 and "skip (done): push furl_scratch_rho0.05 seed 0" in err
+    (line,) = out.splitlines()
+    assert "--seed 1" in line and "--seed 0" not in line
+
+
+def test_nothing_left_says_whether_queued_runs_are_among_the_left_out(launch, monkeypatch, tmp_path):
+    """--skip-done with every run left out: `nothing to run: every run is done` when all are finished, `... done or
+    queued` when a task of yours in the Slurm queue runs one of them (seed 1 here, queued in the same OUTPUT_DIR)."""
+    runs = tmp_path / "runs"
+    run_folder(runs, "push__furl_scratch_rho0.05__0", 1700000000, "summary.json")
+    queued = [launch_module.slurm.Queued("7_1", "7", "PENDING", {"key": "push__furl_scratch_rho0.05__1",
+                                                                 "writes": None}, runs.resolve())]
+    monkeypatch.setattr(launch_module.slurm, "queued_runs", lambda dry_run, local=False: queued)
+    args = ("table1", "--skip-done", "--dry-run", "--tasks", "push", "--output-dir", runs)
+    status, out, err = launch(*args, "--seeds", 0, 1)
+    assert (status, out) == (0, "") and err.splitlines()[-1] == "nothing to run: every run is done or queued"
+    status, out, err = launch(*args, "--seeds", 0)
+    assert (status, out) == (0, "") and err.splitlines()[-1] == "nothing to run: every run is done"
