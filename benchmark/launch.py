@@ -289,7 +289,7 @@ def flag_name(flag: str) -> str:
 def build_runs(opts: Options) -> list:
     experiment = EXPERIMENTS[opts.experiment]
     for name, value in (("workers", opts.workers), ("budget", opts.budget), ("num-positives", opts.num_positives),
-                        ("max-running", opts.max_running or 1), ("cpus", opts.cpus)):
+                        ("max-running", 1 if opts.max_running is None else opts.max_running), ("cpus", opts.cpus)):
         if value < 1:
             fail(f"--{name} must be a positive integer, got {value}")
     if not opts.seeds or not opts.tasks:

@@ -49,7 +49,8 @@ def left_out_mutants(path: Path = LEFT_OUT) -> dict:
         for n in numbers(tokens):
             kinds[f"{mangled(module, function)}__mutmut_{n}"] = kind
         if kind not in KINDS:
-            raise ValueError(f"{path.name}: {line!r} is not `MODULE FUNCTION NUMBERS  # KIND: why`, KIND one of {KINDS}")
+            raise ValueError(f"{path.name}: {line!r} is not `MODULE FUNCTION NUMBERS  # KIND: why`, "
+                             f"KIND one of {KINDS}")
     return kinds
 
 

@@ -13,27 +13,10 @@ from pathlib import Path
 import pytest
 
 from conftest import ROOT, load_script
+from test_launch import launch  # noqa: F401 (the fixture: the launcher's main in this process)
 
 launch_module = load_script("benchmark/launch.py")
 PlannedRun, Options = launch_module.PlannedRun, launch_module.Options
-
-
-@pytest.fixture
-def launch(monkeypatch, capfd):
-    """launch(*args) -> (exit status, stdout, stderr) of the launcher's main in this process, typed at the repository
-    root (its working directory comes back after)."""
-    monkeypatch.chdir(ROOT)
-
-    def call(*args):
-        capfd.readouterr()
-        try:
-            status = launch_module.main([str(a) for a in args])
-        except SystemExit as e:
-            status = e.code
-        out, err = capfd.readouterr()
-        return status, out, err
-
-    return call
 
 
 def run_of(key: str, argv: list, **fields) -> PlannedRun:
@@ -373,11 +356,12 @@ def refusal(capfd, call) -> str:
 
 
 @pytest.mark.parametrize("field, flag, value", [("budget", "--budget", 0), ("num_positives", "--num-positives", 0),
-                                                ("max_running", "--max-running", -1), ("cpus", "--cpus", -2)])
+                                                ("max_running", "--max-running", -1),
+                                                ("max_running", "--max-running", 0), ("cpus", "--cpus", -2)])
 def test_a_count_below_one_is_refused_with_the_options_own_name(capfd, field, flag, value):
     """--budget, --num-positives, --max-running and --cpus each take a positive integer: a value below 1 stops the
     launcher with `error: FLAG must be a positive integer, got VALUE`, the flag spelled as it is typed (dashes,
-    lower case)."""
+    lower case). --max-running 0 too (unset, it puts no limit)."""
     opts = Options("table1", tasks=("push",), seeds=(0,), **{field: value})
     err = refusal(capfd, lambda: launch_module.build_runs(opts))
     assert err == f"error: {flag} must be a positive integer, got {value}\n"
