@@ -11,6 +11,7 @@ import numpy as np
 import pytest
 import torch
 
+from conftest import one_error_line
 from fudrl_utils import checkpoint, positives_file, safe_storage, weights
 from fudrl_utils.errors import UsageError
 
@@ -593,3 +594,234 @@ def test_emulated_bfloat16_is_warned_only_on_a_cpu_without_it(monkeypatch, capsy
         assert out.count("\n") == 1
     else:
         assert out == ""
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# checkpoint: the rings' row files, the objects' states, the RNG states, Checkpointer.save / restore
+
+
+class Rows:
+    """A ring of `size` slots whose row c holds the value c in each field (x: float32, `dtype` for the field y):
+    the state dict of a ring (size, count, rows: the filled slots in slot order)."""
+
+    def __init__(self, size: int, dtype=torch.float32, fields=("x",)):
+        self.size, self.count, self.fields = size, 0, fields
+        self.data = {f: torch.full((size,), -1, dtype=torch.float32 if f == "x" else dtype) for f in fields}
+
+    def add(self, n: int) -> None:
+        rows = torch.arange(self.count, self.count + n)
+        for value in self.data.values():
+            value[rows % self.size] = rows.to(value.dtype)
+        self.count += n
+
+    def state_dict(self) -> dict:
+        return {"size": self.size, "count": self.count,
+                "rows": {f: v[: min(self.count, self.size)] for f, v in self.data.items()}}
+
+    def load_state_dict(self, state: dict) -> None:
+        self.count = state["count"]
+        for f, v in state["rows"].items():
+            self.data[f][: len(v)] = v
+
+
+@dataclass
+class CheckpointArgs:  # what a checkpoint records of a run's arguments
+    seed: int = 0
+    save_model: bool = True
+    keep_checkpoint: bool = False
+
+
+def write_ckpt(run_dir, rows, serial: int, **rings) -> tuple:
+    return checkpoint.write_checkpoint(run_dir, rows, serial, checkpoint.capture(rings), "sac_x", CheckpointArgs(),
+                                       {"loop": {"global_step": serial}})
+
+
+def test_a_run_that_ends_at_the_rings_last_slot_is_one_run_of_slots():
+    """Rows 2-5 of a ring of 6 slots fill slots 2-5 and end at its last slot: one run (2, 6, 0), no wrap; rows 4-7
+    wrap: slots 4-5 then slots 0-1 from the run's third row, [(4, 6, 0), (0, 2, 2)]."""
+    assert checkpoint._pieces(2, 6, 6) == [(2, 6, 0)]
+    assert checkpoint._pieces(4, 8, 6) == [(4, 6, 0), (0, 2, 2)]
+
+
+def test_a_row_file_holds_only_its_rows_in_storage_of_their_own_also_in_bfloat16(tmp_path):
+    """A ring of 1000 float32 slots with 10 rows added since the last checkpoint: the row file's tensor owns a
+    storage of 10 x 4 = 40 bytes, not the ring's 4000 (torch.save of a slice writes the whole storage). A bfloat16
+    field (NumPy has none) comes back with its dtype and values (rows 0-3: 0, 1, 2, 3, exact in bfloat16), and an
+    int64 field read back stays int64 (the rows are not turned into float32)."""
+    big, rows = Rows(1000), checkpoint.RingRows(tmp_path)
+    big.add(1000)
+    rows.listed = {"big": {"fields": ["x"], "files": [{"file": "old", "first": 0, "end": 990}]}}
+    listing, nbytes = rows.write("big", big.state_dict(), 2)
+    assert nbytes == 40 and listing["files"][-1] == {"file": "big.000002.pt", "first": 990, "end": 1000}
+    part = torch.load(tmp_path / checkpoint.ROWS / "big.000002.pt", weights_only=True)
+    assert part["rows"]["x"].untyped_storage().nbytes() == 40
+
+    for dtype in (torch.bfloat16, torch.int64):
+        ring, rows = Rows(6, dtype, fields=("x", "y")), checkpoint.RingRows(tmp_path / str(dtype))
+        (tmp_path / str(dtype)).mkdir()
+        ring.add(4)
+        listing, _ = rows.write("ring", ring.state_dict(), 1)
+        back = checkpoint.RingRows(tmp_path / str(dtype), {"ring": listing}).read("ring", ring.state_dict())
+        assert back["y"].dtype == dtype and back["y"].tolist() == [0, 1, 2, 3], dtype
+        assert back["x"].dtype == torch.float32
+
+
+def test_a_checkpoint_returns_the_bytes_of_all_new_rows_and_keeps_the_rows_out_of_checkpoint_pt(tmp_path):
+    """Two rings of float32 rows, 4 and 3 new rows: 4 x 4 + 3 x 4 = 28 bytes written, in seconds between 0 and a
+    minute. checkpoint.pt holds each ring's state dict without its rows (those are in the row files). A second
+    checkpoint with no new row writes 0 bytes. A file whose rows are all overwritten goes: a ring of 6 slots with rows
+    0-3 in a first file and rows 4-9 in a second has slots 4, 5, 0-3 = rows 4-9 (count - size = 4 = the first file's
+    end), so only the second file is listed."""
+    a, b, rows = Rows(6), Rows(6), checkpoint.RingRows(tmp_path)
+    a.add(4)
+    b.add(3)
+    seconds, nbytes = write_ckpt(tmp_path, rows, 1, a=a, b=b)
+    assert nbytes == 28 and 0 <= seconds < 60
+    ckpt = checkpoint.load(str(tmp_path), "sac_x")
+    assert ckpt["objects"]["a"] == {"size": 6, "count": 4} and ckpt["objects"]["b"] == {"size": 6, "count": 3}
+    assert write_ckpt(tmp_path, rows, 2, a=a, b=b)[1] == 0
+    assert rows.write("a", a.state_dict(), 3)[1] == 0
+    a.add(6)
+    write_ckpt(tmp_path, rows, 4, a=a, b=b)
+    assert checkpoint.load(str(tmp_path), "sac_x")["rows"]["a"]["files"] == [
+        {"file": "a.000004.pt", "first": 4, "end": 10}]
+
+
+def test_row_files_holding_more_rows_than_the_ring_are_a_value_error_with_both_counts(tmp_path):
+    """Files listed up to row 8 for a ring of 5 rows: "ring: the files hold 8 rows, the ring 5"."""
+    ring = Rows(6)
+    ring.add(5)
+    rows = checkpoint.RingRows(tmp_path, {"ring": {"fields": ["x"], "files": [{"file": "f", "first": 0, "end": 8}]}})
+    with pytest.raises(ValueError, match=r"^ring: the files hold 8 rows, the ring 5$"):
+        rows.write("ring", ring.state_dict(), 2)
+
+
+def listed_rows(tmp_path, files, count: int, size: int = 10):
+    """RingRows.read of a ring of `size` slots and `count` rows, listed as the files (first, end)."""
+    listing = {"fields": ["x"], "files": [{"file": f"ring.{i:06d}.pt", "first": s, "end": e}
+                                          for i, (s, e) in enumerate(files, 1)]}
+    return checkpoint.RingRows(tmp_path, {"ring": listing}).read("ring", {"size": size, "count": count})
+
+
+@pytest.mark.parametrize("files, count", [
+    ([(1, 4)], 4),  # row 0 of the 4 rows is in no file
+    ([(0, 4), (5, 7)], 7),  # row 4 is in no file
+    ([(0, 4), (4, 6)], 7),  # row 6 is in no file
+    ([], 3),  # no file for 3 rows
+])  # fmt: skip
+def test_row_files_that_do_not_hold_every_row_of_the_ring_are_one_line(tmp_path, capsys, files, count):
+    """A listing that leaves a row out (before its first file, between two files, after its last, or no file at all)
+    is refused before any file is read: "lists row files of ring that do not hold its N rows"."""
+    with pytest.raises(SystemExit):
+        listed_rows(tmp_path, files, count)
+    assert one_error_line(capsys.readouterr().err) == (
+        f"error: --resume: checkpoint.pt lists row files of ring that do not hold its {count} rows")
+
+
+def test_a_row_file_that_is_not_the_one_listed_is_one_line(tmp_path, capsys):
+    """A row file whose header names other rows (first row 1, not 0), or whose header is right but which holds no
+    rows, or which cannot be read: each one line naming checkpoint-rows/ring.000001.pt."""
+    folder = tmp_path / checkpoint.ROWS
+    folder.mkdir()
+    for content, words in [({"ring": "ring", "first": 1, "end": 4, "rows": {"x": torch.zeros(3)}}, "is not the file"),
+                           ({"ring": "ring", "first": 0, "end": 4}, "is not the file")]:
+        torch.save(content, folder / "ring.000001.pt")
+        with pytest.raises(SystemExit):
+            listed_rows(tmp_path, [(0, 4)], 4)
+        assert one_error_line(capsys.readouterr().err) == (
+            "error: --resume: checkpoint-rows/ring.000001.pt is not the file checkpoint.pt lists")
+    (folder / "ring.000001.pt").write_bytes(b"not a torch file")
+    with pytest.raises(SystemExit):
+        listed_rows(tmp_path, [(0, 4)], 4)
+    assert one_error_line(capsys.readouterr().err).startswith(
+        "error: --resume: cannot read checkpoint-rows/ring.000001.pt (")
+
+
+def test_row_files_are_read_memory_mapped(tmp_path, monkeypatch):
+    """A resume reads each row file memory-mapped (torch.load's mmap=True): a replay buffer's 1.2 GB of rows are not
+    held in memory a second time beside the ring they are copied into."""
+    ring, rows = Rows(6), checkpoint.RingRows(tmp_path)
+    ring.add(4)
+    listing, _ = rows.write("ring", ring.state_dict(), 1)
+    real, seen = torch.load, []
+    monkeypatch.setattr(torch, "load", lambda *a, **k: seen.append(k.get("mmap")) or real(*a, **k))
+    checkpoint.RingRows(tmp_path, {"ring": listing}).read("ring", ring.state_dict())
+    assert seen == [True]
+
+
+def test_every_object_that_differs_is_named_in_the_one_line(capsys):
+    """Objects none (absent from the run), a and b; the checkpoint holds no part a and b without its `count`: the line
+    names both, in order, "a is missing, b.count is missing" (an absent object is skipped, not the end of the
+    check)."""
+    b = Rows(6).state_dict()
+    del b["count"]
+    with pytest.raises(SystemExit):
+        checkpoint.refuse_other_states({"none": None, "a": Rows(6), "b": Rows(6)}, {"b": checkpoint._entries(b)})
+    assert one_error_line(capsys.readouterr().err) == (
+        "error: --resume: the checkpoint's a is missing, b.count is missing: it was written by another version of the "
+        "code, which this one cannot resume")
+
+
+def test_the_cuda_generators_are_saved_and_put_back_only_where_there_is_cuda(monkeypatch):
+    """rng_state holds CUDA's generators where CUDA is available, None where not; set_rng_state puts them back only
+    where the state holds some and CUDA is available (a CPU run's checkpoint resumed on a GPU, or a GPU run's on a
+    CPU, leaves CUDA's generators alone). CUDA is stood in for by a list of one state, "S"."""
+    put = []
+    monkeypatch.setattr(torch.cuda, "get_rng_state_all", lambda: ["S"])
+    monkeypatch.setattr(torch.cuda, "set_rng_state_all", put.append)
+    for available in (False, True):
+        monkeypatch.setattr(torch.cuda, "is_available", lambda: available)
+        state = checkpoint.rng_state()
+        assert state["cuda"] == (["S"] if available else None)
+        for cuda in (None, ["S"]):
+            checkpoint.set_rng_state({**state, "cuda": cuda})
+    assert put == [["S"]]
+
+
+class Stdout(io.StringIO):
+    """sys.stdout that records whether each write was flushed."""
+
+    def __init__(self):
+        super().__init__()
+        self.flushed = []
+
+    def flush(self):
+        self.flushed.append(self.getvalue())
+
+
+def test_checkpointer_numbers_its_checkpoints_says_each_at_once_and_resumes(tmp_path, monkeypatch, capsys):
+    """Two checkpoints of a run: serials 1 and 2 (row files ring.000001.pt of rows 0-3 and ring.000002.pt of the
+    375,000 rows added since), each announced in a line flushed at once: "checkpoint at step 1,000 (..., 0 MB of new
+    rows)" then, 375,000 float32 rows = 1,500,000 bytes = 1.5 MB, rounded to "2 MB"; agent.pt holds the step of the
+    last one. A restore puts the ring back and says "resumed at step 2,000 (episode 4)". (MuJoCo's state is stood in
+    for: no env here.)"""
+    monkeypatch.setattr(checkpoint, "env_state", lambda env: {"mj": np.zeros(2)})
+    monkeypatch.setattr(checkpoint, "set_env_state", lambda env, state: None)
+    ring = Rows(400_000)
+    args = CheckpointArgs()
+    agent = {"actor": torch.nn.Linear(2, 1)}
+    saver = checkpoint.Checkpointer(tmp_path, "scripts/sac_x.py", args, None, {"ring": ring}, agent, (2, 1, None))
+    out = Stdout()
+    monkeypatch.setattr("sys.stdout", out)
+    ring.add(4)
+    saver.save(1000, {"log_rows": 2})
+    ring.add(375_000)
+    saver.save(2000, {"log_rows": 4})
+    monkeypatch.undo()
+    lines = out.getvalue().splitlines()
+    assert [re.sub(r"\(\d+\.\d s, ", "(S s, ", line) for line in lines] == [
+        "checkpoint at step 1,000 (S s, 0 MB of new rows)", "checkpoint at step 2,000 (S s, 2 MB of new rows)"]
+    assert out.flushed[-1] == out.getvalue() and lines[0] + "\n" in out.flushed
+    ckpt = checkpoint.load(str(tmp_path), "sac_x")
+    assert ckpt["serial"] == 2 and [f["file"] for f in ckpt["rows"]["ring"]["files"]] == [
+        "ring.000001.pt", "ring.000002.pt"]
+    assert torch.load(tmp_path / "agent.pt", weights_only=True)["global_step"] == 2000
+
+    monkeypatch.setattr(checkpoint, "set_env_state", lambda env, state: None)
+    fresh = Rows(400_000)
+    capsys.readouterr()
+    loop = checkpoint.Checkpointer(tmp_path, "scripts/sac_x.py", args, None, {"ring": fresh}, agent,
+                                   (2, 1, None)).restore(ckpt)
+    assert loop == {"log_rows": 4, "global_step": 2000} and fresh.count == 375_004
+    assert torch.equal(fresh.data["x"], ring.data["x"])
+    assert capsys.readouterr().out == "resumed at step 2,000 (episode 4)\n"
