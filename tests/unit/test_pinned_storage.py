@@ -825,3 +825,73 @@ def test_checkpointer_numbers_its_checkpoints_says_each_at_once_and_resumes(tmp_
     assert loop == {"log_rows": 4, "global_step": 2000} and fresh.count == 375_004
     assert torch.equal(fresh.data["x"], ring.data["x"])
     assert capsys.readouterr().out == "resumed at step 2,000 (episode 4)\n"
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# weights.clip_from_openai_state_dict, weights.check_runs
+
+
+def open_clip_state_dict(vision: dict) -> dict:
+    """The state dict of a small open_clip CLIP with QuickGELU (OpenAI's layout, key for key): the image tower
+    `vision`, a one-layer text transformer of width 64 over 8 tokens of a 100-token vocabulary, 32-d embeddings."""
+    from open_clip.model import CLIP, CLIPTextCfg, CLIPVisionCfg
+
+    torch.manual_seed(0)
+    text = CLIPTextCfg(context_length=8, vocab_size=100, width=64, heads=1, layers=1)
+    return CLIP(embed_dim=32, vision_cfg=CLIPVisionCfg(**vision), text_cfg=text, quick_gelu=True).state_dict()
+
+
+@pytest.mark.parametrize("vision", [
+    dict(layers=(1, 2, 3, 4), width=8, image_size=32),  # a ResNet tower whose four stages all differ, on 32 px
+    dict(layers=1, width=64, patch_size=32, image_size=32),  # a ViT of one 32-px patch
+])  # fmt: skip
+def test_the_architecture_is_read_off_the_state_dict_down_to_a_grid_of_one(vision):
+    """The model built from a state dict has the architecture the state dict was written by: each ResNet stage its
+    own number of blocks (1, 2, 3, 4), and an image size of 32 px from a positional embedding of 1 x 1 + 1 = 2 rows
+    (a grid of one: ResNet's 32-px stride, or one 32-px patch), so every weight loads strictly, shape for shape."""
+    sd = open_clip_state_dict(vision)
+    model = weights.clip_from_openai_state_dict(sd)
+    assert {k: v.shape for k, v in model.state_dict().items()} == {k: v.shape for k, v in sd.items()}
+    size = model.visual.image_size
+    assert (size if isinstance(size, tuple) else (size, size)) == (32, 32)
+
+
+class Probe:
+    """A model for check_runs: no preprocess_cfg on its image tower; records what it is given, and raises `error`
+    on the image."""
+
+    def __init__(self, error=None):
+        self.visual, self.seen, self.error = object(), [], error
+
+    def eval(self):
+        return self
+
+    def encode_text(self, tokens):
+        self.seen.append(("text", tokens))
+
+    def encode_image(self, images):
+        self.seen.append(("image", tuple(images.shape)))
+        if self.error is not None:
+            raise self.error
+
+
+def test_the_probe_is_one_image_of_224_px_without_a_preprocess_size():
+    """An image tower that names no preprocessing size is probed with one 3 x 224 x 224 image (CLIP's default
+    size), after one text."""
+    probe = Probe()
+    weights.check_runs(probe, lambda texts: texts, "w.pt")
+    assert probe.seen[0][0] == "text" and probe.seen[1] == ("image", (1, 3, 224, 224))
+
+
+@pytest.mark.parametrize("error, shown", [
+    (RuntimeError("size mismatch for the grid\nsecond line"), "RuntimeError: size mismatch for the grid"),
+    (RuntimeError(), "RuntimeError: RuntimeError"),  # no message: its kind
+    (ValueError("x" * 250), "ValueError: " + "x" * 200),  # the first 200 characters
+])  # fmt: skip
+def test_weights_that_load_but_do_not_run_are_one_line_with_the_errors_first_line(error, shown, capsys):
+    """The probe's error is shown as its kind and the first line of its message, at most 200 characters (the kind
+    again where it has no message)."""
+    with pytest.raises(SystemExit):
+        weights.check_runs(Probe(error), lambda texts: texts, "w.pt")
+    assert one_error_line(capsys.readouterr().err) == (
+        f"error: --vlm-checkpoint: the weights of 'w.pt' load but do not run ({shown})")
