@@ -12,7 +12,7 @@ import pytest
 import torch
 
 from conftest import one_error_line
-from fudrl_utils import checkpoint, positives_file, safe_storage, weights
+from fudrl_utils import checkpoint, positives_file, records, safe_storage, weights
 from fudrl_utils.errors import UsageError
 
 # ---------------------------------------------------------------------------------------------------------------
@@ -895,3 +895,24 @@ def test_weights_that_load_but_do_not_run_are_one_line_with_the_errors_first_lin
         weights.check_runs(Probe(error), lambda texts: texts, "w.pt")
     assert one_error_line(capsys.readouterr().err) == (
         f"error: --vlm-checkpoint: the weights of 'w.pt' load but do not run ({shown})")
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# records.save_gif
+
+
+def test_each_gif_frame_is_its_fast_octree_palette_not_the_median_cut(tmp_path):
+    """Each frame of the GIF is the frame as PIL's fast octree quantizes it to 256 colours (the documented palette,
+    ~1 ms a frame), pixel for pixel, not GIF's default median cut (which, on noise, gives other colours)."""
+    from PIL import Image
+
+    frames = [np.random.default_rng(t).integers(0, 256, (24, 32, 3), dtype=np.uint8) for t in range(2)]
+    records.save_gif(frames, tmp_path / "a.gif")
+
+    def quantized(frame, method):
+        return np.asarray(Image.fromarray(frame).quantize(method=method).convert("RGB"))
+
+    with Image.open(tmp_path / "a.gif") as gif:
+        got = np.asarray(gif.convert("RGB"))
+    assert np.array_equal(got, quantized(frames[0], Image.Quantize.FASTOCTREE))
+    assert not np.array_equal(got, quantized(frames[0], Image.Quantize.MEDIANCUT))
