@@ -916,3 +916,81 @@ def test_each_gif_frame_is_its_fast_octree_palette_not_the_median_cut(tmp_path):
         got = np.asarray(gif.convert("RGB"))
     assert np.array_equal(got, quantized(frames[0], Image.Quantize.FASTOCTREE))
     assert not np.array_equal(got, quantized(frames[0], Image.Quantize.MEDIANCUT))
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# checkpoint.load: what a resume refuses, and how every file is read
+
+
+def saved_checkpoint(run_dir, **entries):
+    """checkpoint.pt of a run of sac_x in this code's format, with `entries` over the usual ones."""
+    run_dir.mkdir(exist_ok=True)
+    torch.save({"format": checkpoint.FORMAT, "script": "sac_x", "args": {"seed": 0}, "rows": {}, **entries},
+               run_dir / checkpoint.CHECKPOINT)
+    return str(run_dir)
+
+
+def refusal(capsys, run_dir: str) -> str:
+    with pytest.raises(SystemExit):
+        checkpoint.load(run_dir, "sac_x")
+    return one_error_line(capsys.readouterr().err).removeprefix(f"error: --resume {run_dir!r}: ")
+
+
+def test_a_checkpoint_without_arguments_or_of_another_format_or_missing_row_files_is_one_line(tmp_path, capsys):
+    """checkpoint.pt with no run's arguments; in a format of a later code (fudrl-checkpoint/3: the line names it);
+    listing two row files that are gone (both named, "are" not there)."""
+    run_dir = tmp_path / "run"
+    torch.save({"format": checkpoint.FORMAT, "script": "sac_x"}, run_dir.mkdir() or run_dir / "checkpoint.pt")
+    assert refusal(capsys, str(run_dir)) == "cannot read checkpoint.pt (it holds no run's arguments)"
+    assert refusal(capsys, saved_checkpoint(run_dir, format="fudrl-checkpoint/3")) == (
+        "checkpoint.pt is in the format fudrl-checkpoint/3, which this code does not resume (it writes "
+        "fudrl-checkpoint/2); finish the run with the version of the code that wrote it, or start it again")
+    listing = {name: {"fields": ["x"], "files": [{"file": f"{name}.000001.pt", "first": 0, "end": 1}]}
+               for name in ("a", "b")}
+    assert refusal(capsys, saved_checkpoint(run_dir, rows=listing)) == (
+        "checkpoint.pt needs checkpoint-rows/a.000001.pt, checkpoint-rows/b.000001.pt, which are not there")
+
+
+def test_an_error_reading_a_file_is_its_kind_and_the_first_200_characters_of_its_message(tmp_path, monkeypatch,
+                                                                                         capsys):
+    """A row file whose read raises RuntimeError("y" * 250), and a checkpoint.pt whose decode raises
+    ValueError("z" * 250): each line says the kind and the message's first 200 characters."""
+    run_dir = saved_checkpoint(tmp_path / "run")
+    monkeypatch.setattr(checkpoint, "decode", lambda obj: (_ for _ in ()).throw(ValueError("z" * 250)))
+    assert refusal(capsys, run_dir) == f"cannot read checkpoint.pt (ValueError: {'z' * 200})"
+    monkeypatch.setattr(torch, "load", lambda *a, **k: (_ for _ in ()).throw(RuntimeError("y" * 250)))
+    with pytest.raises(SystemExit):
+        listed_rows(tmp_path, [(0, 4)], 4)
+    assert one_error_line(capsys.readouterr().err) == (
+        f"error: --resume: cannot read checkpoint-rows/ring.000001.pt (RuntimeError: {'y' * 200})")
+
+
+def test_every_file_is_loaded_weights_only_onto_the_cpu_even_where_torch_would_default_otherwise(
+        tmp_path, monkeypatch, capsys):
+    """checkpoint.pt and the row files are loaded with weights_only=True even under
+    TORCH_FORCE_NO_WEIGHTS_ONLY_LOAD=1 (which turns off torch's own default, weights-only, where a call does not say
+    it): a checkpoint.pt whose pickle would run a command is refused, the command not run. And onto the CPU
+    (map_location="cpu"): a GPU run's checkpoint resumes on a machine without one."""
+    from conftest import Payload
+
+    monkeypatch.setenv("TORCH_FORCE_NO_WEIGHTS_ONLY_LOAD", "1")
+    marker = tmp_path / "MARKER"
+    run_dir = saved_checkpoint(tmp_path / "run", evil=Payload(marker))
+    assert refusal(capsys, run_dir).startswith("checkpoint.pt holds objects a safe load refuses")
+    assert not marker.exists()
+    real, seen = torch.load, []
+    monkeypatch.setattr(torch, "load", lambda *a, **k: seen.append(k.get("map_location")) or real(*a, **k))
+    checkpoint.load(saved_checkpoint(tmp_path / "good"), "sac_x")
+    ring, rows = Rows(6), checkpoint.RingRows(tmp_path)
+    ring.add(2)
+    listing, _ = rows.write("ring", ring.state_dict(), 1)
+    checkpoint.RingRows(tmp_path, {"ring": listing}).read("ring", ring.state_dict())
+    assert seen == ["cpu", "cpu"]
+
+
+def test_a_checkpoint_that_cannot_be_stored_safely_names_checkpoint_pt(tmp_path):
+    """A state holding a NumPy array of Python objects is refused at the save, the error naming where in checkpoint.pt:
+    checkpoint.pt['loop']['bad']."""
+    state = {"loop": {"bad": np.array([object()], dtype=object)}}
+    with pytest.raises(TypeError, match=r"^checkpoint\.pt\['loop'\]\['bad'\]: a NumPy array of Python objects cannot be stored safely"):
+        checkpoint.save_checkpoint(tmp_path, "sac_x", CheckpointArgs(), state)
