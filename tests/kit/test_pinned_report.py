@@ -975,18 +975,22 @@ def test_fig4_mean_curve_band_and_ttfs_line(tmp_path):
         "fudrl_rho0.05_lam30: 1 seed; fudrl_rho0.05_lam80: 1 seed; furl_rho1.0: 1 seed")
 
 
+def sac_and_furl_settings(root: Path, tasks: list) -> dict:
+    """The settings of one seed of `sac` and of `furl_scratch_rho0.05` on each task, two episodes each (0 then 1)."""
+    for task in tasks:
+        write_run_folder(root, task, "sac", 0, [0, 1])
+        write_run_folder(root, task, "furl_scratch_rho0.05", 0, [0, 1])
+    return report.by_setting(report.load_runs(root)[0])
+
+
 def test_curves_panels_are_titled_and_labelled_and_the_spare_ones_hidden(tmp_path):
     """Four tasks on three columns: two rows, each panel titled with its task, its axes "env steps" and "RAS (%),
     w=2"; the two spare panels are switched off. The legend's TTFS line is dashed in Fig. 4 (the mean-TTFS lines are
     dashed), solid in Fig. 3 (one solid line per seed)."""
     import matplotlib.pyplot as plt
 
-    root = tmp_path / "runs"
     tasks = ["door-open", "drawer-open", "push", "window-open"]
-    for task in tasks:
-        write_run_folder(root, task, "sac", 0, [0, 1])
-        write_run_folder(root, task, "furl_scratch_rho0.05", 0, [0, 1])
-    settings = report.by_setting(report.load_runs(root)[0])
+    settings = sac_and_furl_settings(tmp_path / "runs", tasks)
     fig = report.curves_figure(settings, ["sac"], tasks, 2, "F")
     plt.close(fig)
     assert len(fig.axes) == 6
@@ -1024,12 +1028,8 @@ def test_write_figures_lays_out_each_figure_and_saves_it_at_120_dpi(tmp_path, mo
         return fig
 
     monkeypatch.setattr(report, "curves_figure", recorded)
-    root = tmp_path / "runs"
     tasks = ["door-open", "button-press-topdown", "push", "window-open"]
-    for task in tasks:
-        write_run_folder(root, task, "sac", 0, [0, 1])
-        write_run_folder(root, task, "furl_scratch_rho0.05", 0, [0, 1])
-    settings = report.by_setting(report.load_runs(root)[0])
+    settings = sac_and_furl_settings(tmp_path / "runs", tasks)
     out = tmp_path / "report"
     out.mkdir()
     report.write_figures(settings, {}, None, out, 2, 0.5)
