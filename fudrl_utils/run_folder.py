@@ -35,8 +35,9 @@ def git_state() -> dict:
     try:
         here = Path(__file__).resolve().parents[1]
 
-        def git(*cmd):
-            return subprocess.run(["git", *cmd], cwd=here, capture_output=True, text=True, timeout=5).stdout.strip()
+        def git(*cmd):  # "" where git fails: before the first commit, `rev-parse HEAD` prints "HEAD" and fails
+            done = subprocess.run(["git", *cmd], cwd=here, capture_output=True, text=True, timeout=5)
+            return done.stdout.strip() if done.returncode == 0 else ""
 
         commit = git("rev-parse", "HEAD") or None
         return {"git_commit": commit, "git_dirty": bool(git("status", "--porcelain", "--untracked-files=no"))

@@ -99,6 +99,15 @@ def test_git_state_outside_a_repository_is_none_none(git_env, monkeypatch):
     assert state_of(plain, monkeypatch) == {"git_commit": None, "git_dirty": None}
 
 
+def test_git_state_of_a_repository_without_a_commit_is_none_none(git_env, monkeypatch):
+    """`git init` and nothing committed: there is no HEAD to record, so None, None as outside git (git rev-parse
+    HEAD fails there and prints its argument, "HEAD", back)."""
+    repo = git_env / "repo"
+    (repo / "fudrl_utils").mkdir(parents=True)
+    git(repo, "init", "-q")
+    assert state_of(repo, monkeypatch) == {"git_commit": None, "git_dirty": None}
+
+
 def test_git_state_without_git_on_the_path_is_none_none(git_env, monkeypatch):
     """No git program at all (PATH holds only an empty folder): no error, the same two keys, both None."""
     repo = make_repo(git_env)
