@@ -643,6 +643,28 @@ def test_a_run_that_ends_at_the_rings_last_slot_is_one_run_of_slots():
     assert checkpoint._pieces(4, 8, 6) == [(4, 6, 0), (0, 2, 2)]
 
 
+class OnTheGpu:
+    """A ring field as a CUDA tensor looks to checkpoint._slots: its device type, slicing, and .cpu() (here a copy of
+    the CPU tensor it wraps, where CUDA would copy from the card)."""
+    device = torch.device("cuda")
+
+    def __init__(self, rows: torch.Tensor):
+        self.rows = rows
+
+    def __getitem__(self, index):
+        return OnTheGpu(self.rows[index])
+
+    def cpu(self) -> torch.Tensor:
+        return self.rows.clone()
+
+
+def test_a_gpu_rings_rows_are_copied_to_the_cpu_in_their_slots_order():
+    """Rows 2-4 of a GPU ring of 10 slots (slot c holds 10 c) lie in one run of slots: 20, 30, 40, copied off the
+    card into a tensor of their own."""
+    rows = checkpoint._slots(OnTheGpu(torch.arange(10) * 10), 2, 5, 10)
+    assert isinstance(rows, torch.Tensor) and rows.tolist() == [20, 30, 40]
+
+
 def test_a_row_file_holds_only_its_rows_in_storage_of_their_own_also_in_bfloat16(tmp_path):
     """A ring of 1000 float32 slots with 10 rows added since the last checkpoint: the row file's tensor owns a
     storage of 10 x 4 = 40 bytes, not the ring's 4000 (torch.save of a slice writes the whole storage). A bfloat16
