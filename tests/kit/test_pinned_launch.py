@@ -551,3 +551,30 @@ def test_nothing_left_says_whether_queued_runs_are_among_the_left_out(launch, mo
     assert (status, out) == (0, "") and err.splitlines()[-1] == "nothing to run: every run is done or queued"
     status, out, err = launch(*args, "--seeds", 0)
     assert (status, out) == (0, "") and err.splitlines()[-1] == "nothing to run: every run is done"
+
+
+def test_help_of_a_freshly_loaded_launcher_gives_each_option_its_docstring_and_its_default(monkeypatch, capfd):
+    """The help texts are made when launch.py is loaded (its Options class is decorated then), so this test loads it
+    afresh. Each option's help is its docstring with the line breaks joined: --workers "runs at once on this machine;
+    with more than 1, ...". An empty tuple reads "(default: none)" (--exp-names, --goal-texts, --baseline-texts),
+    an appended option stays "(repeatable)" (--sbatch, not "none"), and a tuple with values shows them (--seeds:
+    the paper's 0 1 2 3)."""
+    fresh = load_script("benchmark/launch.py")
+    monkeypatch.setenv("COLUMNS", "1000")
+    with pytest.raises(SystemExit) as stop:
+        fresh.main(["--help"])
+    assert stop.value.code == 0
+    rows = [line.strip("│ ").strip() for line in capfd.readouterr().out.splitlines() if line.startswith("│")]
+    entries = {}  # flag: its entry's text (a long flag's help starts on the row after it)
+    for row in rows:
+        if row.startswith(("-", "EXPERIMENT")):
+            flag = row.split()[0].rstrip(",")
+            entries[flag] = row
+        else:
+            entries[flag] += " " + row
+    assert "runs at once on this machine; with more than 1, each run's output goes to OUTPUT_DIR/logs/{run}.log" \
+        in entries["--workers"]
+    for flag in ("--exp-names", "--goal-texts", "--baseline-texts"):
+        assert entries[flag].endswith("(default: none)"), entries[flag]
+    assert entries["--sbatch"].endswith("(repeatable)") and "none" not in entries["--sbatch"], entries["--sbatch"]
+    assert entries["--seeds"].endswith("(default: 0 1 2 3)") and "none" not in entries["--seeds"], entries["--seeds"]
