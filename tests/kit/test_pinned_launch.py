@@ -578,3 +578,39 @@ def test_help_of_a_freshly_loaded_launcher_gives_each_option_its_docstring_and_i
         assert entries[flag].endswith("(default: none)"), entries[flag]
     assert entries["--sbatch"].endswith("(repeatable)") and "none" not in entries["--sbatch"], entries["--sbatch"]
     assert entries["--seeds"].endswith("(default: 0 1 2 3)") and "none" not in entries["--seeds"], entries["--seeds"]
+
+
+def texts_of(tmp_path, capsys, data=None, goal_texts=(), tasks=("door-open",)) -> tuple:
+    """(task_texts' answer or None, its error line) for a --texts-file holding `data` (JSON) and --goal-texts."""
+    from types import SimpleNamespace
+
+    path = None
+    if data is not None:
+        path = tmp_path / "texts.json"
+        path.write_text(json.dumps(data))
+    opts = SimpleNamespace(texts_file=None if path is None else str(path), goal_texts=goal_texts, baseline_texts=())
+    try:
+        return launch_module.task_texts(opts, list(tasks)), ""
+    except SystemExit:
+        return None, capsys.readouterr().err.strip()
+
+
+@pytest.mark.parametrize("data", [["open the door"], {"door-open": "open the door"}])
+def test_a_texts_file_that_is_not_an_object_of_objects_is_refused_naming_the_layout(tmp_path, capsys, data):
+    """--texts-file must hold {task: {"goal_text": ...}}: a JSON list, or an object whose entry is a bare string,
+    is refused with the one line that shows the layout."""
+    texts, err = texts_of(tmp_path, capsys, data)
+    assert texts is None and err == (f"error: --texts-file {str(tmp_path / 'texts.json')!r}: not a JSON object of "
+                                     '{task: {"goal_text": ...}}')
+
+
+def test_a_texts_file_entry_with_a_field_that_is_not_a_text_is_refused(tmp_path, capsys):
+    """An entry may hold only goal_text and baseline_text: a misspelt "goal_txt" is refused, not dropped."""
+    texts, err = texts_of(tmp_path, capsys, {"door-open": {"goal_txt": "open the door"}})
+    assert texts is None and err.endswith("door-open's entry takes only the texts ('goal_text', 'baseline_text')")
+
+
+def test_a_goal_text_may_hold_an_equals_sign(tmp_path, capsys):
+    """TASK=TEXT is split at the first "=": `door-open=a=b` gives door-open the goal text "a=b"."""
+    texts, err = texts_of(tmp_path, capsys, goal_texts=("door-open=set x=1",))
+    assert err == "" and texts == {"door-open": {"goal_text": "set x=1"}}
