@@ -76,10 +76,12 @@ demo: setup
 # Mutation testing of the modules with fast tests (setup.cfg's [mutmut]); not part of `make test`. Installs mutmut
 # (requirements-dev.txt). MUTANTS: which mutants, by module glob (MUTANTS="fudrl_utils.metrics*"; default: all);
 # JOBS: parallel test processes. It ends with the score of each module (tests/mutation_scores.py, which leaves out the
-# mutants of tests/mutants_left_out.txt); `$(PY) -m mutmut show NAME` prints a survivor.
+# mutants of tests/mutants_left_out.txt); `$(PY) -m mutmut show NAME` prints a survivor. No file may grow past 2 GB
+# (ulimit -f, in 1 KiB blocks): a mutant that turns the tiny test CLIP into a full-width one would write 12 GB
+# checkpoints until the disk is full, and every later mutant's tests would then fail for want of space.
 MUTANTS ?=
 JOBS ?= 2
 mutants: setup
 	$(PY) -m pip install -q -r requirements-dev.txt
-	MUJOCO_GL=egl OMP_NUM_THREADS=1 $(PY) -m mutmut run --max-children $(JOBS) $(MUTANTS)
+	ulimit -f 2097152 && MUJOCO_GL=egl OMP_NUM_THREADS=1 $(PY) -m mutmut run --max-children $(JOBS) $(MUTANTS)
 	$(PY) tests/mutation_scores.py
