@@ -77,8 +77,8 @@ demo: setup
 # (requirements-dev.txt). MUTANTS: which mutants, by module glob (MUTANTS="fudrl_utils.metrics*"; default: all);
 # JOBS: parallel test processes. It ends with the score of each module (tests/mutation_scores.py, which leaves out the
 # mutants of tests/mutants_left_out.txt); `$(PY) -m mutmut show NAME` prints a survivor. No file may grow past 2 GB
-# (ulimit -f, in 1 KiB blocks): a mutant of the tiny test CLIP's sizes can write checkpoints of 12 GB each
-# checkpoints until the disk is full, and every later mutant's tests would then fail for want of space.
+# (ulimit -f, in 1 KiB blocks): a mutant of the tiny test CLIP's sizes can write checkpoints of 12 GB each until the
+# disk is full, and every later mutant's tests would then fail for want of space.
 MUTANTS ?=
 JOBS ?= 2
 mutants: setup
