@@ -112,3 +112,20 @@ def test_fig4_band_is_in_its_settings_colour(tmp_path):
     plt.close(fig)
     (band,) = [c for c in fig.axes[0].collections if len(c.get_paths())]
     assert [tuple(rgba[:3]) for rgba in band.get_facecolor()] == [to_rgb("tab:green")]
+
+
+def test_a_setting_without_runs_on_a_task_leaves_the_next_settings_curves_on_that_panel(tmp_path):
+    """furl_scratch_rho0.05 ran on drawer-open only, furl_stage1_rho0.05 on door-open ([1, 1], w=2): the door-open
+    panel skips the first setting and still draws the second's seed, 100, 100 % at steps 500 and 1,000."""
+    import matplotlib.pyplot as plt
+
+    root = tmp_path / "runs"
+    write_run_folder(root, "drawer-open", "furl_scratch_rho0.05", 0, [0, 1])
+    write_run_folder(root, "door-open", "furl_stage1_rho0.05", 0, [1, 1])
+    settings = report.by_setting(report.load_runs(root)[0])
+    fig = report.curves_figure(settings, ["furl_scratch_rho0.05", "furl_stage1_rho0.05"], ["door-open"], 2, "Fig. 3",
+                               per_seed=True)
+    plt.close(fig)
+    curves = [line for line in fig.axes[0].get_lines() if line.get_marker() not in ("None", "", None)]
+    assert [list(c.get_ydata()) for c in curves] == [[100, 100]]
+    assert [list(c.get_xdata()) for c in curves] == [[500, 1000]]
