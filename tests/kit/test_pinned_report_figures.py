@@ -27,6 +27,22 @@ def title_words(fig) -> str:
     return " ".join(fig._suptitle.get_text().split())
 
 
+def door_open_seed_curves(tmp_path, runs: list) -> tuple:
+    """(marked curves, all lines) of the door-open panel of Fig. 3's style (per seed, w=2) with the settings
+    furl_scratch_rho0.05 then furl_stage1_rho0.05, from `runs`: [(task, setting, successes)], seed 0 each."""
+    import matplotlib.pyplot as plt
+
+    root = tmp_path / "runs"
+    for task, setting, successes in runs:
+        write_run_folder(root, task, setting, 0, successes)
+    settings = report.by_setting(report.load_runs(root)[0])
+    fig = report.curves_figure(settings, ["furl_scratch_rho0.05", "furl_stage1_rho0.05"], ["door-open"], 2, "Fig. 3",
+                               per_seed=True)
+    plt.close(fig)
+    lines = fig.axes[0].get_lines()
+    return [line for line in lines if line.get_marker() not in ("None", "", None)], lines
+
+
 def test_report_writes_and_links_one_figure_per_ras_table_and_fig6(tmp_path, monkeypatch):
     """One seed on door-open of a row of every table (Table I's furl_scratch_rho0.05, Fig. 3's setting; sac and
     furl_rho0.05, Fig. 4's; the FuD-RL rows of Tables III-VII), of a setting outside the tables, and Fig. 6's run
@@ -82,17 +98,8 @@ def test_fig3_per_seed_plots_the_settings_after_the_first_in_each_panel(tmp_path
     """Fig. 3's style with two settings on door-open, one seed each: furl_scratch_rho0.05 [0, 1] and
     furl_stage1_rho0.05 [1, 1]; w=2: the second setting's seed is drawn too, its RAS 100, 100 % at steps 500 and
     1,000 (after the first's 0, 50 %), and its TTFS line at step 500 beside the first's at 1,000."""
-    import matplotlib.pyplot as plt
-
-    root = tmp_path / "runs"
-    write_run_folder(root, "door-open", "furl_scratch_rho0.05", 0, [0, 1])
-    write_run_folder(root, "door-open", "furl_stage1_rho0.05", 0, [1, 1])
-    settings = report.by_setting(report.load_runs(root)[0])
-    fig = report.curves_figure(settings, ["furl_scratch_rho0.05", "furl_stage1_rho0.05"], ["door-open"], 2, "Fig. 3",
-                               per_seed=True)
-    plt.close(fig)
-    lines = fig.axes[0].get_lines()
-    curves = [line for line in lines if line.get_marker() not in ("None", "", None)]
+    curves, lines = door_open_seed_curves(tmp_path, [("door-open", "furl_scratch_rho0.05", [0, 1]),
+                                                     ("door-open", "furl_stage1_rho0.05", [1, 1])])
     assert [list(c.get_ydata()) for c in curves] == [[0, 50], [100, 100]]
     assert [list(c.get_xdata()) for c in curves] == [[500, 1000], [500, 1000]]
     assert sorted(line.get_xdata()[0] for line in lines if line not in curves) == [500, 1000]
@@ -117,15 +124,7 @@ def test_fig4_band_is_in_its_settings_colour(tmp_path):
 def test_a_setting_without_runs_on_a_task_leaves_the_next_settings_curves_on_that_panel(tmp_path):
     """furl_scratch_rho0.05 ran on drawer-open only, furl_stage1_rho0.05 on door-open ([1, 1], w=2): the door-open
     panel skips the first setting and still draws the second's seed, 100, 100 % at steps 500 and 1,000."""
-    import matplotlib.pyplot as plt
-
-    root = tmp_path / "runs"
-    write_run_folder(root, "drawer-open", "furl_scratch_rho0.05", 0, [0, 1])
-    write_run_folder(root, "door-open", "furl_stage1_rho0.05", 0, [1, 1])
-    settings = report.by_setting(report.load_runs(root)[0])
-    fig = report.curves_figure(settings, ["furl_scratch_rho0.05", "furl_stage1_rho0.05"], ["door-open"], 2, "Fig. 3",
-                               per_seed=True)
-    plt.close(fig)
-    curves = [line for line in fig.axes[0].get_lines() if line.get_marker() not in ("None", "", None)]
+    curves, _ = door_open_seed_curves(tmp_path, [("drawer-open", "furl_scratch_rho0.05", [0, 1]),
+                                                 ("door-open", "furl_stage1_rho0.05", [1, 1])])
     assert [list(c.get_ydata()) for c in curves] == [[100, 100]]
     assert [list(c.get_xdata()) for c in curves] == [[500, 1000]]
