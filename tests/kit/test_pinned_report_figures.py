@@ -28,16 +28,17 @@ def title_words(fig) -> str:
 
 
 def door_open_seed_curves(tmp_path, runs: list) -> tuple:
-    """(marked curves, all lines) of the door-open panel of Fig. 3's style (per seed, w=2) with the settings
-    furl_scratch_rho0.05 then furl_stage1_rho0.05, from `runs`: [(task, setting, successes)], seed 0 each."""
+    """(marked curves, all lines) of the door-open panel of Fig. 3's style (per seed, w=2; tasks door-open then
+    drawer-open) with the settings furl_scratch_rho0.05 then furl_stage1_rho0.05, from `runs`: [(task, setting,
+    successes)], seed 0 each."""
     import matplotlib.pyplot as plt
 
     root = tmp_path / "runs"
     for task, setting, successes in runs:
         write_run_folder(root, task, setting, 0, successes)
     settings = report.by_setting(report.load_runs(root)[0])
-    fig = report.curves_figure(settings, ["furl_scratch_rho0.05", "furl_stage1_rho0.05"], ["door-open"], 2, "Fig. 3",
-                               per_seed=True)
+    exp_names = ["furl_scratch_rho0.05", "furl_stage1_rho0.05"]
+    fig = report.curves_figure(settings, exp_names, ["door-open", "drawer-open"], 2, "Fig. 3", per_seed=True)
     plt.close(fig)
     lines = fig.axes[0].get_lines()
     return [line for line in lines if line.get_marker() not in ("None", "", None)], lines
@@ -122,8 +123,9 @@ def test_fig4_band_is_in_its_settings_colour(tmp_path):
 
 
 def test_a_setting_without_runs_on_a_task_leaves_the_next_settings_curves_on_that_panel(tmp_path):
-    """furl_scratch_rho0.05 ran on drawer-open only, furl_stage1_rho0.05 on door-open ([1, 1], w=2): the door-open
-    panel skips the first setting and still draws the second's seed, 100, 100 % at steps 500 and 1,000."""
+    """furl_scratch_rho0.05 ran on drawer-open only, furl_stage1_rho0.05 on door-open ([1, 1], w=2): both tasks get
+    a panel, and the door-open one skips the first setting and still draws the second's seed, 100, 100 % at steps
+    500 and 1,000."""
     curves, _ = door_open_seed_curves(tmp_path, [("drawer-open", "furl_scratch_rho0.05", [0, 1]),
                                                  ("door-open", "furl_stage1_rho0.05", [1, 1])])
     assert [list(c.get_ydata()) for c in curves] == [[100, 100]]
