@@ -36,6 +36,7 @@ a column has no bold entry, nor has Avg unless every row has the same tasks at t
 """
 import argparse
 import csv
+import itertools
 import json
 import sys
 import textwrap
@@ -385,13 +386,15 @@ def colors(exp_names: list) -> dict:
     """FuD-RL in reds, FuRL in blues, SAC in green (Fig. 4); anything else from tab10."""
     import matplotlib
 
-    out, others = {}, iter(matplotlib.colormaps["tab10"].colors)
+    out = {}
     for prefix, cmap in (("fudrl", "Reds"), ("furl", "Blues")):
         members = [e for e in exp_names if family(e) == prefix]
         for i, e in enumerate(members):
             out[e] = matplotlib.colormaps[cmap](0.45 + 0.5 * (i + 1) / (len(members) + 1))
+    others = itertools.cycle(matplotlib.colormaps["tab10"].colors)  # in turn, from tab:blue on, however many
     for e in exp_names:
-        out.setdefault(e, "tab:green" if family(e) == "sac" else next(others))
+        if e not in out:
+            out[e] = "tab:green" if family(e) == "sac" else next(others)
     return out
 
 

@@ -1,6 +1,6 @@
 """benchmark/report.py's figures, by what they draw: which files the report writes and links, each figure's name in
-its title, the curves' legend entries and the Fig. 4 band's colour. Their look (sizes, widths, fonts, positions,
-palette) is not pinned. Episodes are 500 steps; RAS(e; w) is the mean success of episodes e-w+1..e."""
+its title, the curves' legend entries, the Fig. 4 band's colour and the shades that tell settings and seeds apart.
+Their look (sizes, widths, fonts, positions) is not pinned. Episodes are 500 steps; RAS(e; w) is the mean success of episodes e-w+1..e."""
 from pathlib import Path
 
 from conftest import write_run_folder
@@ -130,3 +130,50 @@ def test_a_setting_without_runs_on_a_task_leaves_the_next_settings_curves_on_tha
                                                  ("door-open", "furl_stage1_rho0.05", [1, 1])])
     assert [list(c.get_ydata()) for c in curves] == [[100, 100]]
     assert [list(c.get_xdata()) for c in curves] == [[500, 1000]]
+
+
+def test_settings_of_a_family_get_evenly_spaced_shades_of_its_colormap():
+    """Three FuD-RL settings and two FuRL ones: the n settings of a family take its colormap (Reds, Blues) at
+    0.45 + 0.5 * i / (n + 1), i = 1..n (0.575, 0.7 and 0.825; 0.6167 and 0.7833), a shade each; sac is tab:green
+    and the first setting of no family tab10's first colour."""
+    import matplotlib
+
+    reds = matplotlib.colormaps["Reds"]
+    blues = matplotlib.colormaps["Blues"]
+    got = report.colors(["fudrl_rho0.05_lam80", "furl_rho0.05", "sac", "fudrl_rho0.05_lam40", "other",
+                         "furl_rho0.1", "fudrl_rho0.1_lam80"])  # fmt: skip
+    assert got == {"fudrl_rho0.05_lam80": reds(0.575), "fudrl_rho0.05_lam40": reds(0.7),
+                   "fudrl_rho0.1_lam80": reds(0.825), "furl_rho0.05": blues(0.45 + 0.5 / 3),
+                   "furl_rho0.1": blues(0.45 + 1 / 3), "sac": "tab:green",
+                   "other": matplotlib.colormaps["tab10"].colors[0]}  # fmt: skip
+
+
+def test_settings_of_no_family_take_tab10s_colours_in_turn_however_many():
+    """Twelve settings of no family beside eleven FuD-RL ones: the twelve take tab10's ten colours in order, then its
+    first two again (the FuD-RL settings take none of them), and the eleven get eleven different reds."""
+    import matplotlib
+
+    tab10 = matplotlib.colormaps["tab10"].colors
+    fudrl = [f"fudrl_rho0.05_lam{lam}" for lam in range(11)]
+    others = [f"other{i}" for i in range(12)]
+    got = report.colors([name for pair in zip(fudrl, others) for name in pair] + others[11:])
+    assert [got[e] for e in others] == list(tab10) + list(tab10[:2])
+    assert len({got[e] for e in fudrl}) == 11
+
+
+def test_per_seed_curves_get_evenly_spaced_blues(tmp_path):
+    """Fig. 3's style, one setting with three seeds on door-open: seed j's curve (j = 1..3 in the order the runs
+    load, by seed) is Blues at 0.45 + 0.5 * j / 4 (0.575, 0.7, 0.825), so the seeds differ in shade."""
+    import matplotlib
+    import matplotlib.pyplot as plt
+    from matplotlib.colors import to_rgba
+
+    root = tmp_path / "runs"
+    for seed in range(3):
+        write_run_folder(root, "door-open", "furl_scratch_rho0.05", seed, [0, 1])
+    settings = report.by_setting(report.load_runs(root)[0])
+    fig = report.curves_figure(settings, ["furl_scratch_rho0.05"], ["door-open"], 2, "Fig. 3", per_seed=True)
+    plt.close(fig)
+    curves = [line for line in fig.axes[0].get_lines() if line.get_marker() not in ("None", "", None)]
+    blues = matplotlib.colormaps["Blues"]
+    assert [to_rgba(c.get_color()) for c in curves] == [blues(0.575), blues(0.7), blues(0.825)]

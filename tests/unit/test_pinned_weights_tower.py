@@ -37,6 +37,7 @@ def test_tiny_clip_is_openais_resnet_clip_as_small_as_it_goes_on_64_pixel_images
     assert want["visual.conv1.weight"] == (4, 3, 3, 3) and want["visual.attnpool.positional_embedding"] == (5, 256)
     assert tuple(model.visual.image_size) == (64, 64)
     assert model.visual.preprocess_cfg["size"] == (64, 64)
+    assert model.transformer.resblocks[0].attn.num_heads == 1  # the heads split no weight: not in the shapes
 
 
 # ---------------------------------------------------------------------------------------------------------------
@@ -136,6 +137,103 @@ def test_an_error_without_a_message_is_named_by_its_type(tmp_path):
         raise ZeroDivisionError
 
     assert load_error(tmp_path, weights.tiny_clip().state_dict(), build) == "ZeroDivisionError: ZeroDivisionError"
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# weights.load_clip, fingerprint
+
+
+def test_random_rn50_is_open_clips_rn50_with_quickgelu():
+    """--vlm random:RN50 builds open_clip's RN50-quickgelu (LIV's architecture: OpenAI's RN50 with its QuickGELU
+    text activation), not the tiny CLIP: stages of 3, 4, 6 and 3 bottlenecks, 224x224 images, 1024-d embeddings."""
+    from open_clip.transformer import QuickGELU
+
+    model, _, _ = weights.load_clip("random:RN50", None, 0)
+    assert [len(getattr(model.visual, f"layer{b}")) for b in (1, 2, 3, 4)] == [3, 4, 6, 3]
+    assert tuple(model.visual.image_size) == (224, 224) and model.text_projection.shape == (512, 1024)
+    assert isinstance(model.transformer.resblocks[0].mlp.gelu, QuickGELU)
+
+
+def test_random_weights_come_with_a_banner_of_three_lines(capsys):
+    """The banner of random weights: a row of 100 '=', the warning, and the same row again."""
+    weights.load_clip("random:tiny", None, 0)
+    rule = "=" * 100
+    warning = ("WARNING: --vlm random:tiny has RANDOM WEIGHTS: the VLM reward is meaningless (tests, timing, demos "
+               "only).")
+    assert capsys.readouterr().out.splitlines() == [rule, warning, rule]
+
+
+def test_an_openclip_checkpoint_silences_only_open_clips_no_weights_warning(tmp_path, monkeypatch, caplog):
+    """`openclip:MODEL` with a --vlm-checkpoint builds the model without weights, and open_clip's factory then warns
+    that none were loaded, which is untrue: they load next. That one logger is silenced for the build alone: a
+    warning of another logger during the build, and the factory's own after it, still reach the log."""
+    import logging
+
+    import open_clip
+
+    path = tmp_path / "state_dict.pt"
+    torch.save(weights.tiny_clip().state_dict(), path)
+
+    def create_model(name, pretrained=None, **kwargs):
+        logging.getLogger("open_clip.factory").warning("No pretrained weights loaded for model 'RN50'.")
+        logging.getLogger("another").warning("another logger's warning")
+        return weights.tiny_clip()
+
+    monkeypatch.setattr(open_clip, "create_model", create_model)
+    caplog.set_level(logging.WARNING)
+    weights.load_clip("openclip:RN50", str(path), 0)
+    logging.getLogger("open_clip.factory").warning("after the build")
+    assert [(r.name, r.getMessage()) for r in caplog.records] == [("another", "another logger's warning"),
+                                                                  ("open_clip.factory", "after the build")]
+
+
+def test_openclip_weights_without_a_network_are_one_line_and_nothing_built(monkeypatch, capsys):
+    """`openclip:MODEL:PRETRAINED` with no checkpoint where the hub cannot be reached: this one error line, and no
+    model is built (a build would try the download)."""
+    import open_clip
+
+    built = []
+    monkeypatch.setattr(weights, "hub_reachable", lambda: False)
+    monkeypatch.setattr(open_clip, "create_model", lambda *args, **kwargs: built.append(args) or weights.tiny_clip())
+    with pytest.raises(SystemExit) as exc:
+        weights.load_clip("openclip:RN50:openai", None, 0)
+    assert str(exc.value) == ("cannot download open_clip weights RN50:openai: no network. Pass --vlm-checkpoint PATH "
+                              "(an open_clip state dict), or --vlm random:tiny for an offline demo")
+    assert built == []
+    one_error_line(capsys.readouterr().err)
+
+
+class DeviceTensor:
+    """A weight on an accelerator, as torch has it: .numpy() refuses it until .to() is given the CPU."""
+
+    def __init__(self, value: torch.Tensor):
+        self.value = value
+
+    def detach(self):
+        return self
+
+    def to(self, *args, **kwargs):
+        device = kwargs.get("device", args[0] if args and not isinstance(args[0], torch.dtype) else None)
+        dtype = kwargs.get("dtype", next((a for a in args if isinstance(a, torch.dtype)), None))
+        moved = self.value.to(dtype)
+        return moved if device is not None and torch.device(device) == CPU else DeviceTensor(moved)
+
+    def contiguous(self):
+        return self
+
+    def numpy(self):
+        raise TypeError("can't convert cuda:0 device type tensor to numpy. Use Tensor.cpu() to copy the tensor to "
+                        "host memory first.")
+
+
+def test_a_model_on_an_accelerator_is_fingerprinted_as_its_cpu_copy():
+    """fingerprint reads every weight through the CPU in float32: a model whose weights sit on a GPU (stood in for
+    by DeviceTensor, which refuses numpy off the CPU as torch does) has the fingerprint of the same model on the
+    CPU."""
+    model = weights.tiny_clip()
+    on_device = {k: DeviceTensor(v) for k, v in model.state_dict().items()}
+    stand_in = argparse.Namespace(state_dict=lambda: on_device)
+    assert weights.fingerprint(stand_in) == weights.fingerprint(model)
 
 
 # ---------------------------------------------------------------------------------------------------------------
@@ -247,3 +345,41 @@ def test_the_fused_graph_is_specialised_to_one_frame_at_build():
     image_tower(a_frame())
     graph = str(torch.jit.last_executed_optimized_graph())
     assert image_tower.fused and set(re.findall(r"Float\((\d+), 3, 64, 64\b", graph)) == {"1"}
+
+
+def test_bfloat16_on_a_cpu_without_it_is_said_in_this_line(monkeypatch, capsys):
+    """The emulated-bfloat16 warning, word for word."""
+    from fudrl_utils import hardware
+
+    monkeypatch.setattr(hardware, "cpu_has_bf16", lambda: False)
+    tower.emulated_bf16_warning(CPU, torch.bfloat16)
+    assert capsys.readouterr().out == (
+        "WARNING: --vlm-dtype bfloat16 on a CPU without native bfloat16 is emulated: the image tower runs many times "
+        "slower than in float32; --vlm-dtype auto picks float32 on such a CPU\n")
+
+
+def test_a_half_tower_runs_batches_in_channels_last():
+    """In bfloat16 or float16 the batch tower is the module in channels_last (autocast's convolutions are fastest in
+    that layout): its 4-d weights are channels_last, not NCHW."""
+    image_tower = tower.ImageTower(tiny_visual(), (64, 64), CPU, torch.bfloat16)
+    convolutions = [p for p in image_tower.batch.parameters() if p.dim() == 4 and p.shape[-1] == 3]
+    assert convolutions and all(c.is_contiguous(memory_format=torch.channels_last) and not c.is_contiguous()
+                                for c in convolutions)  # fmt: skip
+
+
+def test_a_gpu_tower_traces_nothing():
+    """On a GPU the tower runs the eager module under autocast, frames and batches alike: no one-frame graph is
+    traced (so nothing is placed on the device at build: this runs on a machine without one), none is fused, and
+    building took no time."""
+    image_tower = tower.ImageTower(tiny_visual(), (64, 64), torch.device("cuda"), torch.float16)
+    assert image_tower.frame is None and not image_tower.fused and image_tower.build_seconds == 0.0
+
+
+def test_the_build_seconds_are_those_of_the_trace():
+    """build_seconds is the time the trace took: above 0 and within the wall time of building the tower."""
+    import time
+
+    t0 = time.time()
+    image_tower = tower.ImageTower(tiny_visual(), (64, 64), CPU, torch.float32)
+    wall = time.time() - t0
+    assert 0 < image_tower.build_seconds <= wall
