@@ -177,3 +177,21 @@ def test_per_seed_curves_get_evenly_spaced_blues(tmp_path):
     curves = [line for line in fig.axes[0].get_lines() if line.get_marker() not in ("None", "", None)]
     blues = matplotlib.colormaps["Blues"]
     assert [to_rgba(c.get_color()) for c in curves] == [blues(0.575), blues(0.7), blues(0.825)]
+
+
+def test_fig4_band_runs_from_the_lowest_to_the_highest_seed(tmp_path):
+    """Fig. 4's style, w=2, sac with seeds [1, 1, 1] and [0, 1, 1]: RAS is 100, 100, 100 % and 0, 50, 100 %, so at
+    the episodes' end steps 500, 1,000 and 1,500 the band runs from 0, 50 and 100 % (its lower edge) up to 100 %."""
+    import matplotlib.pyplot as plt
+
+    root = tmp_path / "runs"
+    write_run_folder(root, "door-open", "sac", 0, [1, 1, 1])
+    write_run_folder(root, "door-open", "sac", 1, [0, 1, 1])
+    settings = report.by_setting(report.load_runs(root)[0])
+    fig = report.curves_figure(settings, ["sac"], ["door-open"], 2, "Fig. 4")
+    plt.close(fig)
+    (band,) = [c for c in fig.axes[0].collections if len(c.get_paths())]
+    edges = {}
+    for x, y in band.get_paths()[0].vertices:
+        edges.setdefault(float(x), set()).add(round(float(y), 9))
+    assert {x: (min(ys), max(ys)) for x, ys in edges.items()} == {500: (0, 100), 1000: (50, 100), 1500: (100, 100)}
