@@ -38,6 +38,9 @@ def test_tiny_clip_is_openais_resnet_clip_as_small_as_it_goes_on_64_pixel_images
     assert tuple(model.visual.image_size) == (64, 64)
     assert model.visual.preprocess_cfg["size"] == (64, 64)
     assert model.transformer.resblocks[0].attn.num_heads == 1  # the heads split no weight: not in the shapes
+    from open_clip.transformer import QuickGELU
+
+    assert isinstance(model.transformer.resblocks[0].mlp.gelu, QuickGELU)  # OpenAI's activation, as LIV's RN50
 
 
 # ---------------------------------------------------------------------------------------------------------------
@@ -201,6 +204,76 @@ def test_openclip_weights_without_a_network_are_one_line_and_nothing_built(monke
                               "(an open_clip state dict), or --vlm random:tiny for an offline demo")
     assert built == []
     one_error_line(capsys.readouterr().err)
+
+
+@pytest.mark.parametrize("name, message", [
+    ("openclip:RN50", "--vlm 'openclip:RN50' names no pretrained weights: use openclip:RN50:TAG (tags: none) or pass "
+                      "--vlm-checkpoint"),
+    ("openclip:RN50:openai", "--vlm 'openclip:RN50:openai': open_clip has no pretrained weights 'openai' for RN50 "
+                             "(tags: none)"),
+])  # fmt: skip
+def test_a_model_open_clip_lists_no_weights_for_says_tags_none(name, message, monkeypatch, capsys):
+    """A model for which open_clip lists no pretrained weights (its list of tags is empty): the refusal says
+    `tags: none`."""
+    import open_clip
+
+    monkeypatch.setattr(open_clip, "list_pretrained_tags_by_model", lambda model: [])
+    with pytest.raises(SystemExit) as exc:
+        weights.check_vlm_name(name, None)
+    assert str(exc.value) == message
+    one_error_line(capsys.readouterr().err)
+
+
+def open_clip_building(monkeypatch, build) -> list:
+    """open_clip.create_model replaced by `build(name, pretrained)`, with the hub reachable; the (name, pretrained)
+    of every call are kept in the returned list."""
+    import open_clip
+
+    made = []
+
+    def create_model(name, pretrained=None, **kwargs):
+        made.append((name, pretrained))
+        return build(name, pretrained)
+
+    monkeypatch.setattr(weights, "hub_reachable", lambda: True)
+    monkeypatch.setattr(open_clip, "create_model", create_model)
+    return made
+
+
+def test_openclip_weights_from_the_hub_are_open_clips_pretrained_model(monkeypatch):
+    """`openclip:RN50:openai` without a checkpoint: open_clip builds RN50 with the `openai` weights (its download),
+    and that model is the VLM; a tower that records no preprocessing is resized bicubic (open_clip's default)."""
+    built = weights.tiny_clip()
+    del built.visual.preprocess_cfg
+    made = open_clip_building(monkeypatch, lambda name, pretrained: built)
+    model, _, resize = weights.load_clip("openclip:RN50:openai", None, 0)
+    assert made == [("RN50", "openai")] and model is built and resize == "bicubic"
+
+
+def test_a_failed_download_is_one_line_with_the_error_cut_at_200_characters(monkeypatch, capsys):
+    """open_clip failing to fetch the weights: one line naming the weights, the error's type and its text's first
+    200 characters."""
+
+    def build(name, pretrained):
+        raise RuntimeError("x" * 300)
+
+    open_clip_building(monkeypatch, build)
+    with pytest.raises(SystemExit) as exc:
+        weights.load_clip("openclip:RN50:openai", None, 0)
+    assert str(exc.value) == "cannot load open_clip weights RN50:openai (RuntimeError: " + "x" * 200 + ")"
+    one_error_line(capsys.readouterr().err)
+
+
+def test_an_openclip_checkpoint_is_loaded_strictly(tmp_path, monkeypatch):
+    """`openclip:MODEL` with a checkpoint that lacks one of the model's weights (logit_scale): refused with torch's
+    'Missing key(s)' line, not loaded with that weight left as built."""
+    sd = weights.tiny_clip().state_dict()
+    del sd["logit_scale"]
+    path = tmp_path / "state_dict.pt"
+    torch.save(sd, path)
+    open_clip_building(monkeypatch, lambda name, pretrained: weights.tiny_clip())
+    with pytest.raises(SystemExit, match=r'\(RuntimeError: Missing key\(s\) in state_dict: "logit_scale"\.\)$'):
+        weights.load_clip("openclip:RN50", str(path), 0)
 
 
 class DeviceTensor:
