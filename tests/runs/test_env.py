@@ -8,7 +8,7 @@ import pytest
 import sac_baseline as sb
 import sac_furl
 from benchmark.experiments import PAPER_TASKS
-from conftest import run_python
+from conftest import run_python, start_process
 from fudrl_utils import tasks
 
 TASKS = list(PAPER_TASKS)
@@ -68,12 +68,14 @@ def test_goal_fixed_across_resets_and_hidden(task):
 def test_goal_same_across_processes_and_differs_across_seeds():
     # a fresh interpreter (a process forked from the warm one would share whatever state it holds) against this
     # one, which has run other tests and drawn from every global generator meanwhile
-    proc = run_python("-c", SNAPSHOT, fresh=True, timeout=120)
+    process = start_process("-c", SNAPSHOT, fresh=True)
+    here = {f"{task}/{seed}": snapshot(sb.make_env(task, seed)) for task in TASKS for seed in (0, 1)}  # meanwhile
+    proc = process.completed(timeout=120)
     assert proc.returncode == 0, proc.stderr
     there = json.loads(proc.stdout.strip().splitlines()[-1])
     for task in TASKS:
         for seed in (0, 1):
-            assert there[f"{task}/{seed}"] == snapshot(sb.make_env(task, seed))  # exact floats: the same configuration
+            assert there[f"{task}/{seed}"] == here[f"{task}/{seed}"]  # exact floats: the same configuration
         s0, s1 = there[f"{task}/0"], there[f"{task}/1"]
         assert s0[1] != s1[1] and s0[2] != s1[2], f"{task}: seeds 0 and 1 give the same goal or objects"
 

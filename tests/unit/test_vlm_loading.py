@@ -16,7 +16,7 @@ import pytest
 import torch
 
 import sac_furl as sf
-from conftest import ROOT, load_script, run_python, run_script, start_process
+from conftest import load_script, run_script, start_process
 from fudrl_utils import hardware, weights
 
 CPU = torch.device("cpu")
@@ -246,54 +246,74 @@ def offline_env(tmp_path, **extra):
     return {"HF_HUB_OFFLINE": "1", "HF_HOME": str(tmp_path / "hf_home"), **extra}
 
 
-@pytest.mark.slow
-def test_liv_without_checkpoint_offline_is_one_clear_line(tmp_path):
-    """Offline: one line, no attempt to reach the hub (the hub's address is a socket of the test's that counts the
-    connections made to it), and seconds of CPU, mostly imports."""
+@pytest.fixture(scope="module")
+def weightless_starts(tmp_path_factory):
+    """sac_furl.py started three ways that cannot get weights, each in a fresh interpreter as a user starts it, all
+    three at once (each is seconds of imports, so the tests below wait for the slowest of them, not for their sum):
+    {case: (its ScriptProcess, its output dir)}, and the connections made to a stand-in hub under "reached".
+    - "offline": LIV offline by flag, the hub's address a socket of the test's that counts the connections made to it
+      (each closed at once, so that a client that calls fails fast);
+    - "unreachable": LIV not offline by flag, but the hub's address refuses connections (port 9): the quick probe;
+    - "openclip": open_clip weights, offline."""
     hub, reached = socket.create_server(("127.0.0.1", 0)), []
 
-    def answer():  # each connection counted and closed at once, so that a client that calls fails fast
+    def answer():
         while True:
             try:
                 connection, _ = hub.accept()
-            except OSError:  # closed below
+            except OSError:  # closed at the end of the module
                 return
             reached.append(1)
             connection.close()
 
     threading.Thread(target=answer, daemon=True).start()
-    env = offline_env(tmp_path, HF_ENDPOINT=f"http://127.0.0.1:{hub.getsockname()[1]}")
-    process = start_process("sac_furl.py", "--task", "door-open", "--output-dir", tmp_path / "runs", fresh=True,
-                            env=env)
-    proc = process.completed(timeout=60)
+    root = tmp_path_factory.mktemp("weightless")
+    cases = {
+        "offline": ((), offline_env(root / "offline", HF_ENDPOINT=f"http://127.0.0.1:{hub.getsockname()[1]}")),
+        "unreachable": ((), {"HF_HOME": str(root / "unreachable" / "hf_home"), "HF_ENDPOINT": "http://127.0.0.1:9",
+                             "HF_HUB_OFFLINE": "0"}),
+        "openclip": (("--vlm", "openclip:ViT-B-32:laion2b_s34b_b79k"), offline_env(root / "openclip")),
+    }  # fmt: skip
+    starts = {}
+    for case, (flags, env) in cases.items():
+        out = root / case / "runs"
+        starts[case] = (start_process("sac_furl.py", "--task", "door-open", *flags, "--output-dir", out, fresh=True,
+                                      env=env), out)  # fmt: skip
+    yield {**starts, "reached": reached}
     hub.close()
-    assert proc.returncode != 0
+
+
+def weightless_error(weightless_starts, case: str) -> str:
+    """The one stderr line of the case's start, which failed and printed no traceback."""
+    process, _ = weightless_starts[case]
+    proc = process.completed(timeout=60)
     lines = proc.stderr.strip().splitlines()
-    assert len(lines) == 1, proc.stderr
-    assert lines[0].startswith("error: ") and "--vlm-checkpoint" in lines[0] and "random:tiny" in lines[0]
-    assert "Traceback" not in proc.stdout + proc.stderr
-    assert not reached, f"an offline start tried the hub {len(reached)} times"
+    assert proc.returncode != 0 and len(lines) == 1, proc.stderr
+    assert lines[0].startswith("error: ") and "Traceback" not in proc.stdout + proc.stderr
+    return lines[0]
+
+
+@pytest.mark.slow
+def test_liv_without_checkpoint_offline_is_one_clear_line(weightless_starts):
+    """Offline: one line, no attempt to reach the hub, seconds of CPU (mostly imports), and no run folder."""
+    line = weightless_error(weightless_starts, "offline")
+    assert "--vlm-checkpoint" in line and "random:tiny" in line
+    assert not weightless_starts["reached"], f"an offline start tried the hub {len(weightless_starts['reached'])} times"
+    process, out = weightless_starts["offline"]
     assert process.cpu_seconds < 30  # CPU-s, whatever the machine's load: imports, not a download or a model build
-    assert not (tmp_path / "runs").exists()  # nothing written for a run that cannot start
+    assert not out.exists()  # nothing written for a run that cannot start
 
 
 @pytest.mark.slow
-def test_liv_without_checkpoint_unreachable_hub_is_one_clear_line(tmp_path):
-    # Not offline by flag, but the hub's address refuses connections (port 9 on this machine): the quick probe.
-    env = {"HF_HOME": str(tmp_path / "hf_home"), "HF_ENDPOINT": "http://127.0.0.1:9", "HF_HUB_OFFLINE": "0"}
-    proc = run_python(ROOT / "sac_furl.py", "--output-dir", tmp_path / "runs", env=env, timeout=60)
-    lines = proc.stderr.strip().splitlines()
-    assert proc.returncode != 0 and len(lines) == 1, proc.stderr
-    assert "not reachable" in lines[0] and "--vlm-checkpoint" in lines[0] and "random:tiny" in lines[0]
+def test_liv_without_checkpoint_unreachable_hub_is_one_clear_line(weightless_starts):
+    line = weightless_error(weightless_starts, "unreachable")
+    assert "not reachable" in line and "--vlm-checkpoint" in line and "random:tiny" in line
 
 
 @pytest.mark.slow
-def test_openclip_without_network_is_one_clear_line(tmp_path):
-    proc = run_python(ROOT / "sac_furl.py", "--vlm", "openclip:ViT-B-32:laion2b_s34b_b79k",
-                      "--output-dir", tmp_path / "runs", env=offline_env(tmp_path), timeout=60)  # fmt: skip
-    lines = proc.stderr.strip().splitlines()
-    assert proc.returncode != 0 and len(lines) == 1, proc.stderr
-    assert "--vlm-checkpoint" in lines[0] and "random:tiny" in lines[0]
+def test_openclip_without_network_is_one_clear_line(weightless_starts):
+    line = weightless_error(weightless_starts, "openclip")
+    assert "--vlm-checkpoint" in line and "random:tiny" in line
 
 
 # ---------------------------------------------------------------------------------------------------------------
