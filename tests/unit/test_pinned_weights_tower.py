@@ -166,23 +166,37 @@ def test_random_weights_come_with_a_banner_of_three_lines(capsys):
     assert capsys.readouterr().out.splitlines() == [rule, warning, rule]
 
 
+def open_clip_building(monkeypatch, build, hub: bool = True) -> list:
+    """open_clip.create_model replaced by `build(name, pretrained)`, with the hub reachable or not (`hub`); the
+    (name, pretrained) of every call are kept in the returned list."""
+    import open_clip
+
+    made = []
+
+    def create_model(name, pretrained=None, **kwargs):
+        made.append((name, pretrained))
+        return build(name, pretrained)
+
+    monkeypatch.setattr(weights, "hub_reachable", lambda: hub)
+    monkeypatch.setattr(open_clip, "create_model", create_model)
+    return made
+
+
 def test_an_openclip_checkpoint_silences_only_open_clips_no_weights_warning(tmp_path, monkeypatch, caplog):
     """`openclip:MODEL` with a --vlm-checkpoint builds the model without weights, and open_clip's factory then warns
     that none were loaded, which is untrue: they load next. That one logger is silenced for the build alone: a
     warning of another logger during the build, and the factory's own after it, still reach the log."""
     import logging
 
-    import open_clip
-
     path = tmp_path / "state_dict.pt"
     torch.save(weights.tiny_clip().state_dict(), path)
 
-    def create_model(name, pretrained=None, **kwargs):
+    def build(name, pretrained):
         logging.getLogger("open_clip.factory").warning("No pretrained weights loaded for model 'RN50'.")
         logging.getLogger("another").warning("another logger's warning")
         return weights.tiny_clip()
 
-    monkeypatch.setattr(open_clip, "create_model", create_model)
+    open_clip_building(monkeypatch, build)
     caplog.set_level(logging.WARNING)
     weights.load_clip("openclip:RN50", str(path), 0)
     logging.getLogger("open_clip.factory").warning("after the build")
@@ -193,16 +207,12 @@ def test_an_openclip_checkpoint_silences_only_open_clips_no_weights_warning(tmp_
 def test_openclip_weights_without_a_network_are_one_line_and_nothing_built(monkeypatch, capsys):
     """`openclip:MODEL:PRETRAINED` with no checkpoint where the hub cannot be reached: this one error line, and no
     model is built (a build would try the download)."""
-    import open_clip
-
-    built = []
-    monkeypatch.setattr(weights, "hub_reachable", lambda: False)
-    monkeypatch.setattr(open_clip, "create_model", lambda *args, **kwargs: built.append(args) or weights.tiny_clip())
+    made = open_clip_building(monkeypatch, lambda name, pretrained: weights.tiny_clip(), hub=False)
     with pytest.raises(SystemExit) as exc:
         weights.load_clip("openclip:RN50:openai", None, 0)
     assert str(exc.value) == ("cannot download open_clip weights RN50:openai: no network. Pass --vlm-checkpoint PATH "
                               "(an open_clip state dict), or --vlm random:tiny for an offline demo")
-    assert built == []
+    assert made == []
     one_error_line(capsys.readouterr().err)
 
 
@@ -222,22 +232,6 @@ def test_a_model_open_clip_lists_no_weights_for_says_tags_none(name, message, mo
         weights.check_vlm_name(name, None)
     assert str(exc.value) == message
     one_error_line(capsys.readouterr().err)
-
-
-def open_clip_building(monkeypatch, build) -> list:
-    """open_clip.create_model replaced by `build(name, pretrained)`, with the hub reachable; the (name, pretrained)
-    of every call are kept in the returned list."""
-    import open_clip
-
-    made = []
-
-    def create_model(name, pretrained=None, **kwargs):
-        made.append((name, pretrained))
-        return build(name, pretrained)
-
-    monkeypatch.setattr(weights, "hub_reachable", lambda: True)
-    monkeypatch.setattr(open_clip, "create_model", create_model)
-    return made
 
 
 def test_openclip_weights_from_the_hub_are_open_clips_pretrained_model(monkeypatch):

@@ -280,6 +280,8 @@ def weightless_starts(tmp_path_factory):
         starts[case] = (start_process("sac_furl.py", "--task", "door-open", *flags, "--output-dir", out, fresh=True,
                                       env=env), out)  # fmt: skip
     yield {**starts, "reached": reached}
+    for process, _ in starts.values():
+        process.kill()  # a start whose test did not run or failed before its end (one that ended is left alone)
     hub.close()
 
 
